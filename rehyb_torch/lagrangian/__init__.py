@@ -1,0 +1,1 @@
+"""rehyb_torch.lagrangian"""
