@@ -1,0 +1,353 @@
+"""Exact Gaussian-process regression with independent outputs batched over output dimensions.
+
+Paper 1 eqs. (3)-(5) (``rehyb-d5.4-gp-system-identification.txt``, Sec. "Gaussian Process
+Regression"), with an optional prior mean ``m(x)`` (e.g. a parametric model)::
+
+    mu(x)      = m(x) + k(x)^T (K + sigma_on^2 I)^{-1} (y - m(X))                        (4)
+    sigma^2(x) = k(x, x) - k(x)^T (K + sigma_on^2 I)^{-1} k(x)                           (5)
+
+``sigma^2`` is the variance of the latent function ``f`` (add ``sigma_on^2`` for a noisy target).
+All solves use one Cholesky factor per output, computed with bounded jitter escalation
+(:func:`~rehyb_torch.gp.numerics.psd_cholesky`), cached and refreshed automatically whenever a
+hyperparameter changes.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable, Mapping
+
+import torch
+from torch import Tensor, nn
+
+from .kernels import SEARDKernel, StationaryKernel
+from .numerics import check_finite, check_matrix, check_positive, psd_cholesky
+from .objective import lml_from_factor, lml_gradient_terms
+
+__all__ = ["ExactGP", "MeanFunction"]
+
+MeanFunction = Callable[[Tensor], Tensor]
+
+
+class ExactGP(nn.Module):
+    """Exact GP regression, ``p`` independent outputs batched (one hyperparameter set per output).
+
+    Args:
+        input_dim: input dimension ``d``.
+        output_dim: number of outputs ``p``.
+        kernel: a kernel with ``batch_shape`` ``()`` (shared hyperparameters) or ``(p,)``;
+            default ``SEARDKernel(input_dim, batch_shape=(p,))``.
+        noise_std: observation noise standard deviation ``sigma_on`` (scalar or ``[p]``), > 0.
+        mean: optional prior mean, an ``nn.Module`` or callable mapping ``[n, d] -> [n, p]``
+            (``[n]`` accepted for ``p = 1``). Its parameters are fitted together with the kernel's.
+        dtype, device: of parameters and stored data (default float64).
+        jitter, max_jitter_tries: passed to :func:`psd_cholesky`.
+
+    Buffers: ``train_X [N, d]``, ``train_Y [N, p]`` (in the ``state_dict``).
+    Parameters: ``kernel.*``, ``raw_log_noise_std [p]`` (``sigma_on = exp(raw)``), ``mean.*``.
+    """
+
+    train_X: Tensor
+    train_Y: Tensor
+
+    def __init__(
+        self,
+        input_dim: int,
+        output_dim: int = 1,
+        kernel: StationaryKernel | None = None,
+        noise_std: float | Tensor = 0.1,
+        mean: nn.Module | MeanFunction | None = None,
+        dtype: torch.dtype = torch.float64,
+        device: torch.device | str | None = None,
+        jitter: float | None = None,
+        max_jitter_tries: int = 6,
+    ) -> None:
+        super().__init__()
+        if not isinstance(input_dim, int) or input_dim < 1:
+            raise ValueError(f"input_dim must be a positive int, got {input_dim!r}")
+        if not isinstance(output_dim, int) or output_dim < 1:
+            raise ValueError(f"output_dim must be a positive int, got {output_dim!r}")
+        self.input_dim = input_dim
+        self.output_dim = output_dim
+        if kernel is None:
+            kernel = SEARDKernel(input_dim, batch_shape=torch.Size([output_dim]), dtype=dtype, device=device)
+        if getattr(kernel, "input_dim", input_dim) != input_dim:
+            raise ValueError(f"kernel.input_dim={kernel.input_dim} does not match input_dim={input_dim}")
+        kb = tuple(getattr(kernel, "batch_shape", ()))
+        if kb not in ((), (output_dim,)):
+            raise ValueError(f"kernel.batch_shape must be () or ({output_dim},), got {kb}")
+        self.kernel = kernel
+        self.raw_log_noise_std = nn.Parameter(torch.zeros(output_dim, dtype=dtype, device=device))
+        self.noise_std = noise_std
+        if mean is not None and not callable(mean):
+            raise ValueError(f"mean must be an nn.Module or a callable [n, d] -> [n, p], got {type(mean).__name__}")
+        self.mean = mean  # registered as submodule when an nn.Module
+        self.jitter = jitter
+        self.max_jitter_tries = int(max_jitter_tries)
+        self.register_buffer("train_X", torch.zeros(0, input_dim, dtype=dtype, device=device))
+        self.register_buffer("train_Y", torch.zeros(0, output_dim, dtype=dtype, device=device))
+        self._cache: dict[str, Tensor] | None = None
+        self.register_load_state_dict_post_hook(ExactGP._after_load)
+
+    # ------------------------------------------------------------------ properties
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.raw_log_noise_std.dtype
+
+    @property
+    def device(self) -> torch.device:
+        return self.raw_log_noise_std.device
+
+    @property
+    def noise_std(self) -> Tensor:
+        """Observation noise standard deviation ``sigma_on``, shape ``[p]``."""
+        return self.raw_log_noise_std.exp()
+
+    @noise_std.setter
+    def noise_std(self, value: float | Tensor) -> None:
+        t = check_positive(torch.as_tensor(value, dtype=torch.float64).detach().cpu(), "noise_std")
+        try:
+            t = t.broadcast_to(self.raw_log_noise_std.shape)
+        except RuntimeError as e:
+            raise ValueError(f"noise_std must be a scalar or of shape [{self.output_dim}], got {tuple(t.shape)}") from e
+        with torch.no_grad():
+            self.raw_log_noise_std.copy_(t.log())
+
+    @property
+    def num_data(self) -> int:
+        return int(self.train_X.shape[0])
+
+    def hyperparameters(self) -> list[nn.Parameter]:
+        """Parameters that define the posterior (kernel, noise and prior mean)."""
+        return [p for p in self.parameters()]
+
+    # ------------------------------------------------------------------ validation
+    def _as_inputs(self, X: Tensor, name: str, min_rows: int = 1) -> Tensor:
+        if isinstance(X, Tensor) and X.dim() == 1 and self.input_dim == 1 and name != "X":
+            X = X.unsqueeze(-1)
+        check_matrix(X, name, cols=self.input_dim, min_rows=min_rows)
+        return X.to(dtype=self.dtype, device=self.device)
+
+    def _as_targets(self, Y: Tensor, n: int) -> Tensor:
+        if not isinstance(Y, Tensor):
+            raise ValueError(f"Y must be a torch.Tensor of shape [{n}, {self.output_dim}], got {type(Y).__name__}")
+        if Y.dim() == 1 and self.output_dim == 1:
+            Y = Y.unsqueeze(-1)
+        if Y.dim() != 2 or Y.shape != (n, self.output_dim):
+            raise ValueError(f"Y must have shape [{n}, {self.output_dim}] (N matching X), got {tuple(Y.shape)}")
+        if not Y.is_floating_point():
+            raise ValueError(f"Y must be a floating point tensor, got dtype {Y.dtype}")
+        check_finite(Y, "Y")
+        return Y.to(dtype=self.dtype, device=self.device)
+
+    def _prior_mean(self, X: Tensor) -> Tensor:
+        """Prior mean ``m(X)``, ``[n, p]`` (zeros without a mean function)."""
+        if self.mean is None:
+            return torch.zeros(X.shape[0], self.output_dim, dtype=X.dtype, device=X.device)
+        m = self.mean(X)
+        if not isinstance(m, Tensor):
+            m = torch.as_tensor(m, dtype=X.dtype, device=X.device)
+        if m.dim() == 1 and self.output_dim == 1:
+            m = m.unsqueeze(-1)
+        if m.shape != (X.shape[0], self.output_dim):
+            raise ValueError(
+                f"mean function must return shape [{X.shape[0]}, {self.output_dim}], got {tuple(m.shape)}"
+            )
+        return m.to(X.dtype)
+
+    # ------------------------------------------------------------------ factorisation
+    def _param_key(self) -> Tensor:
+        ps = [p.detach().reshape(-1).to(torch.float64) for p in self.parameters()]
+        return torch.cat(ps) if ps else torch.zeros(0, dtype=torch.float64)
+
+    def _gram(self, X: Tensor) -> Tensor:
+        """Noise-free Gram matrix ``K [p, n, n]``."""
+        K = self.kernel(X, X)
+        return K.expand(self.output_dim, X.shape[0], X.shape[0]) if K.dim() == 2 else K
+
+    def _factorise(self, X: Tensor, Y: Tensor) -> dict[str, Tensor]:
+        """Cholesky factor ``L [p, N, N]``, ``alpha [p, N]``, residuals ``R [p, N]``, jitter ``[p]``."""
+        R = (Y - self._prior_mean(X)).transpose(0, 1).contiguous()
+        K = self._gram(X)
+        n = X.shape[0]
+        noise_var = (2.0 * self.raw_log_noise_std).exp()
+        Kt = K + noise_var[:, None, None] * torch.eye(n, dtype=K.dtype, device=K.device)
+        L, added = psd_cholesky(
+            Kt, jitter=self.jitter, max_tries=self.max_jitter_tries, name="K + noise_std^2 I"
+        )
+        alpha = torch.cholesky_solve(R.unsqueeze(-1), L).squeeze(-1)
+        if not torch.isfinite(alpha).all():
+            raise ValueError("posterior weights alpha are not finite: the regularised Gram matrix is too ill-conditioned")
+        return {"L": L, "alpha": alpha, "R": R, "jitter": added, "K": K}
+
+    def _ensure_cache(self) -> dict[str, Tensor]:
+        if self.num_data == 0:
+            raise ValueError("the GP has no training data: call set_data(X [N, d], Y [N, p]) with N >= 1 first")
+        key = self._param_key()
+        c = self._cache
+        if c is None or c["key"].shape != key.shape or not torch.equal(c["key"], key):
+            with torch.no_grad():
+                c = self._factorise(self.train_X, self.train_Y)
+            c.pop("K")
+            c["key"] = key
+            self._cache = c
+        return c
+
+    def refresh(self) -> None:
+        """Recompute the cached factorisation (needed only if a mean callable changed hidden state)."""
+        self._cache = None
+        if self.num_data:
+            self._ensure_cache()
+
+    @staticmethod
+    def _after_load(module: "ExactGP", incompatible: Any) -> None:
+        module._cache = None
+
+    def _load_from_state_dict(
+        self,
+        state_dict: Mapping[str, Any],
+        prefix: str,
+        local_metadata: dict,
+        strict: bool,
+        missing_keys: list[str],
+        unexpected_keys: list[str],
+        error_msgs: list[str],
+    ) -> None:
+        # The data buffers change size with the data set: resize them before the default copy.
+        # Everything is validated before any buffer is touched.
+        new_shapes: dict[str, torch.Size] = {}
+        for name, cols in (("train_X", self.input_dim), ("train_Y", self.output_dim)):
+            key = prefix + name
+            if key in state_dict:
+                v = state_dict[key]
+                if not isinstance(v, Tensor) or v.dim() != 2 or v.shape[1] != cols or not torch.isfinite(v).all():
+                    raise ValueError(f"state_dict[{key!r}] must be a finite tensor of shape [N, {cols}]")
+                new_shapes[name] = v.shape
+        if len(new_shapes) == 2 and new_shapes["train_X"][0] != new_shapes["train_Y"][0]:
+            raise ValueError(
+                f"state_dict train_X and train_Y must have the same number of rows, got "
+                f"{tuple(new_shapes['train_X'])} and {tuple(new_shapes['train_Y'])}"
+            )
+        for name, shape in new_shapes.items():
+            setattr(self, name, torch.empty(shape, dtype=self.dtype, device=self.device))
+        super()._load_from_state_dict(
+            state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs
+        )
+
+    # ------------------------------------------------------------------ public API
+    def set_data(self, X: Tensor, Y: Tensor) -> "ExactGP":
+        """Replace the training data and factorise ``K + sigma_on^2 I``.
+
+        Args:
+            X: ``[N, d]`` inputs, finite, ``N >= 1``.
+            Y: ``[N, p]`` targets (``[N]`` for ``p = 1``), finite.
+
+        Raises ``ValueError`` on bad input or a non positive-definite Gram matrix; the model
+        (data and cached factor) is then left unchanged.
+        """
+        if not isinstance(X, Tensor):
+            raise ValueError(f"X must be a torch.Tensor of shape [N, {self.input_dim}], got {type(X).__name__}")
+        if X.dim() == 1 and self.input_dim == 1:
+            X = X.unsqueeze(-1)
+        check_matrix(X, "X", cols=self.input_dim, min_rows=1)
+        X = X.to(dtype=self.dtype, device=self.device)
+        Y = self._as_targets(Y, X.shape[0])
+        with torch.no_grad():
+            c = self._factorise(X, Y)  # raises before anything is stored
+        c.pop("K")
+        c["key"] = self._param_key()
+        self.train_X = X.detach().clone()
+        self.train_Y = Y.detach().clone()
+        self._cache = c
+        return self
+
+    def predict(
+        self, Xs: Tensor, include_noise: bool = False, full_cov: bool = False
+    ) -> tuple[Tensor, Tensor]:
+        """Posterior mean and variance, eqs. (4)-(5).
+
+        Args:
+            Xs: ``[M, d]`` test inputs (``[M]`` accepted for ``d = 1``).
+            include_noise: add ``sigma_on^2`` (predictive variance of a noisy target).
+            full_cov: return the posterior covariance ``[p, M, M]`` instead of the variance.
+
+        Returns:
+            ``mean [M, p]`` and ``var [M, p]`` (or ``cov [p, M, M]``), in the model dtype.
+            Differentiable with respect to ``Xs``.
+        """
+        Xs = self._as_inputs(Xs, "Xs", min_rows=0)
+        c = self._ensure_cache()
+        Ks = self.kernel(Xs, self.train_X)  # [p, M, N] or [M, N]
+        if Ks.dim() == 2:
+            Ks = Ks.expand(self.output_dim, *Ks.shape)
+        mean = (Ks @ c["alpha"].unsqueeze(-1)).squeeze(-1).transpose(0, 1) + self._prior_mean(Xs)
+        V = torch.linalg.solve_triangular(c["L"], Ks.transpose(-1, -2), upper=False)  # [p, N, M]
+        noise_var = (2.0 * self.raw_log_noise_std.detach()).exp()
+        if full_cov:
+            Kss = self.kernel(Xs, Xs)
+            if Kss.dim() == 2:
+                Kss = Kss.expand(self.output_dim, *Kss.shape)
+            cov = Kss - V.transpose(-1, -2) @ V
+            if include_noise:
+                cov = cov + noise_var[:, None, None] * torch.eye(Xs.shape[0], dtype=cov.dtype, device=cov.device)
+            return mean, cov
+        prior = self.kernel.diag(Xs)
+        if prior.dim() == 1:
+            prior = prior.expand(self.output_dim, -1)
+        var = (prior - (V * V).sum(-2)).clamp_min(0.0).transpose(0, 1)
+        if include_noise:
+            var = var + noise_var
+        return mean, var
+
+    def forward(self, Xs: Tensor) -> tuple[Tensor, Tensor]:
+        """Same as :meth:`predict`."""
+        return self.predict(Xs)
+
+    def log_marginal_likelihood(self) -> Tensor:
+        """Eq. (3) per output, ``[p]``, differentiable by autograd w.r.t. all hyperparameters."""
+        if self.num_data == 0:
+            raise ValueError("the GP has no training data: call set_data(X [N, d], Y [N, p]) with N >= 1 first")
+        c = self._factorise(self.train_X, self.train_Y)
+        return lml_from_factor(c["L"], c["alpha"], c["R"])
+
+    def lml_and_grad(self) -> tuple[Tensor, dict[str, Tensor]]:
+        """Eq. (3) ``[p]`` and the analytic gradient eq. (7) of ``sum_p log p(y_p)``.
+
+        Gradients are taken with respect to the raw parameters (``log sigma_f``, ``log l_i``,
+        ``log sigma_on``: multiply by the inverse of ``theta`` for ``d/d theta``). One Cholesky
+        factorisation and one ``cholesky_inverse`` per call; a parametric prior mean's gradient is
+        ``alpha^T dm(X)/d phi`` (back-propagated through ``m`` only).
+
+        Returns:
+            ``(lml [p], grads)`` with ``grads[name]`` shaped like ``dict(self.named_parameters())[name]``.
+        """
+        if self.num_data == 0:
+            raise ValueError("the GP has no training data: call set_data(X [N, d], Y [N, p]) with N >= 1 first")
+        X = self.train_X
+        with torch.no_grad():
+            c = self._factorise(X, self.train_Y)
+            lml = lml_from_factor(c["L"], c["alpha"], c["R"])
+            W = lml_gradient_terms(c["L"], c["alpha"])
+            kgrads = self.kernel.lml_gradient(X, c["K"], W)
+            noise_var = (2.0 * self.raw_log_noise_std).exp()
+            g_noise = noise_var * W.diagonal(dim1=-2, dim2=-1).sum(-1)
+        grads: dict[str, Tensor] = {"raw_log_noise_std": g_noise}
+        for k, v in kgrads.items():
+            grads[f"kernel.{k}"] = v
+        if isinstance(self.mean, nn.Module):
+            mparams = [(n, p) for n, p in self.mean.named_parameters() if p.requires_grad]
+            if mparams:
+                with torch.enable_grad():
+                    m = self._prior_mean(X)  # [N, p]
+                    surrogate = (c["alpha"].transpose(0, 1) * m).sum()
+                    gs = torch.autograd.grad(surrogate, [p for _, p in mparams], allow_unused=True)
+                for (n, p), g in zip(mparams, gs):
+                    grads[f"mean.{n}"] = torch.zeros_like(p) if g is None else g
+        self._cache = {"L": c["L"], "alpha": c["alpha"], "R": c["R"], "jitter": c["jitter"], "key": self._param_key()}
+        return lml, grads
+
+    def lml_grad(self) -> dict[str, Tensor]:
+        """Analytic gradient eq. (7) of ``sum_p log p(y_p)`` w.r.t. the raw parameters (see :meth:`lml_and_grad`)."""
+        return self.lml_and_grad()[1]
+
+    def extra_repr(self) -> str:
+        return f"input_dim={self.input_dim}, output_dim={self.output_dim}, num_data={self.num_data}"

@@ -1,0 +1,236 @@
+"""Stationary covariance functions.
+
+:class:`SEARDKernel` is the squared-exponential kernel with automatic relevance determination,
+paper 1 eq. (2)::
+
+    k(x, x') = sigma_f^2 exp(-sum_i (x_i - x'_i)^2 / (2 l_i^2))
+
+Hyperparameters are held through a log transform (``sigma_f = exp(raw)``, ``l_i = exp(raw_i)``),
+so they are positive by construction and the analytic gradient of the log marginal likelihood
+(paper 1 eq. (7)) is taken with respect to the log parameters.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+import torch
+from torch import Tensor, nn
+
+from .numerics import check_positive
+
+__all__ = ["StationaryKernel", "SEARDKernel", "scaled_sqdist"]
+
+
+def scaled_sqdist(z1: Tensor, z2: Tensor) -> Tensor:
+    """Squared Euclidean distances between the rows of ``z1 [..., n, d]`` and ``z2 [..., m, d]``.
+
+    Uses ``|a|^2 + |b|^2 - 2 a.b`` after centring both sets on the mean of ``z2`` (reduces
+    cancellation), clamped at 0. Returns ``[..., n, m]``.
+    """
+    c = z2.mean(-2, keepdim=True)
+    a = z1 - c
+    b = z2 - c
+    an = (a * a).sum(-1, keepdim=True)
+    bn = (b * b).sum(-1, keepdim=True)
+    d2 = an + bn.transpose(-1, -2) - 2.0 * (a @ b.transpose(-1, -2))
+    return d2.clamp_min_(0.0)
+
+
+class StationaryKernel(nn.Module):
+    """Interface of the kernels used by :class:`~rehyb_torch.gp.ExactGP`.
+
+    A kernel maps ``x1 [..., n, d]`` and ``x2 [..., m, d]`` to ``[*batch, ..., n, m]``, has
+    ``diag(x [..., n, d]) -> [*batch, ..., n]``, a ``batch_shape`` (one hyperparameter set per batch
+    element, e.g. per output dimension), an ``input_dim``, and ``lml_gradient(X, K, W)`` returning,
+    for each raw parameter, ``0.5 * sum(W * dK/d raw)`` (the trace term of paper 1 eq. (7)).
+    """
+
+    input_dim: int
+    batch_shape: torch.Size
+
+    def diag(self, x: Tensor) -> Tensor:  # pragma: no cover - interface
+        raise NotImplementedError
+
+    def lml_gradient(self, X: Tensor, K: Tensor, W: Tensor) -> dict[str, Tensor]:  # pragma: no cover
+        raise NotImplementedError
+
+
+class SEARDKernel(StationaryKernel):
+    """Squared-exponential ARD kernel, paper 1 eq. (2), as an ``nn.Module``.
+
+    Args:
+        input_dim: input dimension ``d``.
+        lengthscale: initial length scales ``l`` (scalar, ``[d]`` or ``[*batch, d]``), > 0.
+        signal_std: initial signal standard deviation ``sigma_f`` (scalar or ``[*batch]``), > 0.
+        batch_shape: shape of independent hyperparameter sets (``(p,)`` for ``p`` outputs).
+        dtype, device: of the raw parameters.
+
+    Attributes:
+        raw_log_lengthscale: ``nn.Parameter [*batch, d]``, ``l = exp(raw)``.
+        raw_log_signal_std: ``nn.Parameter [*batch]``, ``sigma_f = exp(raw)``.
+    """
+
+    def __init__(
+        self,
+        input_dim: int,
+        lengthscale: float | Sequence[float] | Tensor = 1.0,
+        signal_std: float | Sequence[float] | Tensor = 1.0,
+        batch_shape: torch.Size | Sequence[int] = torch.Size(),
+        dtype: torch.dtype = torch.float64,
+        device: torch.device | str | None = None,
+    ) -> None:
+        super().__init__()
+        if not isinstance(input_dim, int) or input_dim < 1:
+            raise ValueError(f"input_dim must be a positive int, got {input_dim!r}")
+        self.input_dim = input_dim
+        self.batch_shape = torch.Size(batch_shape)
+        self.raw_log_lengthscale = nn.Parameter(
+            torch.zeros(*self.batch_shape, input_dim, dtype=dtype, device=device)
+        )
+        self.raw_log_signal_std = nn.Parameter(torch.zeros(self.batch_shape, dtype=dtype, device=device))
+        self.set_hyperparameters(lengthscale=lengthscale, signal_std=signal_std)
+
+    # ------------------------------------------------------------------ hyperparameters
+    @property
+    def lengthscale(self) -> Tensor:
+        """Length scales ``l``, shape ``[*batch, d]``."""
+        return self.raw_log_lengthscale.exp()
+
+    @property
+    def signal_std(self) -> Tensor:
+        """Signal standard deviation ``sigma_f``, shape ``[*batch]``."""
+        return self.raw_log_signal_std.exp()
+
+    @lengthscale.setter
+    def lengthscale(self, value: float | Sequence[float] | Tensor) -> None:
+        self.set_hyperparameters(lengthscale=value)
+
+    @signal_std.setter
+    def signal_std(self, value: float | Sequence[float] | Tensor) -> None:
+        self.set_hyperparameters(signal_std=value)
+
+    def set_hyperparameters(
+        self,
+        lengthscale: float | Sequence[float] | Tensor | None = None,
+        signal_std: float | Sequence[float] | Tensor | None = None,
+    ) -> None:
+        """Set ``l`` (broadcast to ``[*batch, d]``) and/or ``sigma_f`` (broadcast to ``[*batch]``).
+
+        Raises ``ValueError`` (and changes nothing) if a value is non-finite, <= 0 or of a shape that
+        does not broadcast.
+        """
+        new_ls = new_sf = None
+        if lengthscale is not None:
+            t = check_positive(torch.as_tensor(lengthscale, dtype=torch.float64).detach().cpu(), "lengthscale")
+            try:
+                new_ls = t.broadcast_to(self.raw_log_lengthscale.shape)
+            except RuntimeError as e:
+                raise ValueError(
+                    f"lengthscale must broadcast to shape {tuple(self.raw_log_lengthscale.shape)}, got {tuple(t.shape)}"
+                ) from e
+        if signal_std is not None:
+            t = check_positive(torch.as_tensor(signal_std, dtype=torch.float64).detach().cpu(), "signal_std")
+            try:
+                new_sf = t.broadcast_to(self.raw_log_signal_std.shape)
+            except RuntimeError as e:
+                raise ValueError(
+                    f"signal_std must broadcast to shape {tuple(self.raw_log_signal_std.shape)}, got {tuple(t.shape)}"
+                ) from e
+        with torch.no_grad():
+            if new_ls is not None:
+                self.raw_log_lengthscale.copy_(new_ls.log())
+            if new_sf is not None:
+                self.raw_log_signal_std.copy_(new_sf.log())
+
+    # ------------------------------------------------------------------ evaluation
+    def forward(self, x1: Tensor, x2: Tensor) -> Tensor:
+        """Kernel matrix ``k(x1, x2)``, eq. (2).
+
+        Args:
+            x1: ``[n, d]`` (or ``[*batch, n, d]``); x2: ``[m, d]`` (or ``[*batch, m, d]``).
+
+        Returns:
+            ``[*batch, n, m]``.
+        """
+        if x1.shape[-1] != self.input_dim or x2.shape[-1] != self.input_dim:
+            raise ValueError(
+                f"kernel inputs must have last dimension d={self.input_dim}, got {tuple(x1.shape)} and {tuple(x2.shape)}"
+            )
+        ls = self.lengthscale.to(x1.dtype).unsqueeze(-2)  # [*batch, 1, d]
+        z1, z2 = x1 / ls, x2 / ls
+        sf2 = (2.0 * self.raw_log_signal_std).exp().to(x1.dtype)
+        return sf2[..., None, None] * torch.exp(-0.5 * scaled_sqdist(z1, z2))
+
+    def diag(self, x: Tensor) -> Tensor:
+        """Prior variance ``k(x, x) = sigma_f^2``, shape ``[*batch, n]`` for ``x [n, d]``."""
+        sf2 = (2.0 * self.raw_log_signal_std).exp().to(x.dtype)
+        return sf2[..., None].expand(*self.batch_shape, x.shape[-2]) if self.batch_shape else sf2.expand(x.shape[-2])
+
+    def max_variance(self) -> Tensor:
+        """``max_{x, x'} k(x, x') = sigma_f^2``, shape ``[*batch]``."""
+        return (2.0 * self.raw_log_signal_std).exp()
+
+    # ------------------------------------------------------------------ eq. (7)
+    def lml_gradient(self, X: Tensor, K: Tensor, W: Tensor) -> dict[str, Tensor]:
+        """Trace term ``0.5 tr(W dK/d theta)`` of eq. (7) for the raw (log) parameters.
+
+        With ``W = alpha alpha^T - (K + sigma^2 I)^{-1}``, eq. (7) reads
+        ``d log p / d theta = 0.5 tr(W dK/d theta)``. For the SE-ARD kernel
+        ``dK/d log sigma_f = 2 K`` and ``dK_ab / d log l_i = K_ab (x_ai - x_bi)^2 / l_i^2``; the
+        latter contraction is done in ``O(n^2 d)`` via
+        ``sum_ab M_ab (z_ai - z_bi)^2 = 2 sum_a z_ai^2 (M 1)_a - 2 sum_a z_ai (M z)_ai``
+        with ``M = W * K`` (symmetric) and ``z = x / l``.
+
+        Args:
+            X: ``[n, d]`` training inputs; K: ``[*batch, n, n]`` noise-free Gram matrix;
+            W: ``[*batch, n, n]`` symmetric.
+
+        Returns:
+            dict with ``raw_log_lengthscale [*batch, d]`` and ``raw_log_signal_std [*batch]``.
+        """
+        M = W * K
+        g_sf = M.sum((-1, -2))  # 0.5 * sum(W * 2K)
+        z = X / self.lengthscale.to(X.dtype).unsqueeze(-2)  # [*batch, n, d]
+        rows = M.sum(-1)  # [*batch, n]
+        Mz = M @ z  # [*batch, n, d]
+        g_ls = ((z * z) * rows.unsqueeze(-1)).sum(-2) - (z * Mz).sum(-2)
+        if not self.batch_shape:
+            g_sf = g_sf.sum() if g_sf.dim() > 0 else g_sf
+            g_ls = g_ls.reshape(-1, self.input_dim).sum(0)
+        return {"raw_log_lengthscale": g_ls, "raw_log_signal_std": g_sf}
+
+    # ------------------------------------------------------------------ Lipschitz constants
+    def lipschitz_constant(self) -> Tensor:
+        """Lipschitz constant ``L_k`` of ``x -> k(x, x')`` (Euclidean norm), shape ``[*batch]``.
+
+        ``||grad_x k|| = sigma_f^2 exp(-r^2/2) ||u / l^2||`` with ``r = ||u / l||``, ``u = x - x'``;
+        ``||u / l^2|| <= r / l_min`` and ``max_r r exp(-r^2/2) = exp(-1/2)`` give
+        ``L_k = sigma_f^2 exp(-1/2) / l_min`` (attained along the shortest length scale).
+        """
+        return self.max_variance() * math.exp(-0.5) / self.lengthscale.min(-1).values
+
+    def derivative_kernel_bounds(self) -> tuple[Tensor, Tensor]:
+        """Bounds for the partial-derivative kernels ``k^{d_i}(x, x') = d^2 k / dx_i dx'_i``.
+
+        ``k^{d_i}(x, x') = k(x, x') (1 / l_i^2 - u_i^2 / l_i^4)``, so
+        ``max_x sqrt(k^{d_i}(x, x)) = sigma_f / l_i``. Its Lipschitz constant in ``x`` is bounded by
+        ``sigma_f^2 / l_i^2 (h* / l_min + 2 exp(-1/2) / l_i)`` with
+        ``h* = max_r (r + r^3) exp(-r^2/2)`` (at ``r^2 = 1 + sqrt(2)``), from
+        ``|d/du_j [e^{-r^2/2}(1 - s_i^2)]| `` summed in norm with ``s = u / l``.
+
+        Returns:
+            ``(sqrt_diag [*batch, d], lipschitz [*batch, d])``.
+        """
+        ls = self.lengthscale
+        sf = self.signal_std
+        r2 = 1.0 + math.sqrt(2.0)
+        h_star = (math.sqrt(r2) + r2 ** 1.5) * math.exp(-0.5 * r2)
+        lmin = ls.min(-1, keepdim=True).values
+        sqrt_diag = sf.unsqueeze(-1) / ls
+        lip = (sf**2).unsqueeze(-1) / ls**2 * (h_star / lmin + 2.0 * math.exp(-0.5) / ls)
+        return sqrt_diag, lip
+
+    def extra_repr(self) -> str:
+        return f"input_dim={self.input_dim}, batch_shape={tuple(self.batch_shape)}"

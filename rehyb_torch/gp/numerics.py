@@ -1,0 +1,130 @@
+"""Numerical helpers for exact GP regression: Cholesky with bounded jitter escalation, input checks.
+
+All solves in :mod:`rehyb_torch.gp` go through a Cholesky factor of the regularised Gram matrix
+``K + sigma_on^2 I`` (paper 1, eqs. (3)-(5)); no explicit inverse is ever formed for prediction.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import torch
+from torch import Tensor
+
+__all__ = [
+    "psd_cholesky",
+    "CholeskyError",
+    "check_finite",
+    "check_matrix",
+    "check_positive",
+    "default_jitter",
+]
+
+
+class CholeskyError(ValueError):
+    """Raised when a matrix stays non positive definite after the bounded jitter escalation.
+
+    Subclass of :class:`ValueError`, so ``except ValueError`` catches it.
+    """
+
+
+def default_jitter(dtype: torch.dtype) -> float:
+    """Initial relative jitter: ``1e-10`` for float64, ``1e-6`` for float32 / half precision."""
+    return 1e-10 if dtype == torch.float64 else 1e-6
+
+
+def psd_cholesky(
+    A: Tensor,
+    *,
+    jitter: float | None = None,
+    max_tries: int = 6,
+    growth: float = 10.0,
+    name: str = "matrix",
+) -> tuple[Tensor, Tensor]:
+    """Lower Cholesky factor of a (batch of) symmetric positive (semi-)definite matrices.
+
+    First tries the plain factorisation. If it fails for any batch element, a diagonal jitter
+    ``eps * mean(diag(A))`` is added with ``eps = jitter * growth**k``, ``k = 0 .. max_tries - 1``
+    (bounded escalation; each try only touches the failing batch elements). If the matrix is still
+    not positive definite, a :class:`CholeskyError` (a ``ValueError``) is raised that names the
+    matrix size and an estimate of the smallest eigenvalue.
+
+    Args:
+        A: ``[..., n, n]`` symmetric matrix (only the lower triangle is read).
+        jitter: initial relative jitter; default :func:`default_jitter` of ``A.dtype``.
+        max_tries: number of jitter escalations after the plain attempt (bounded).
+        growth: factor by which the jitter grows per try.
+        name: name used in the error message.
+
+    Returns:
+        ``(L, added)`` with ``L`` of shape ``[..., n, n]`` (lower triangular, ``L L^T = A + added I``)
+        and ``added`` of shape ``[...]``: the absolute jitter added per batch element (0 if none).
+    """
+    if A.dim() < 2 or A.shape[-1] != A.shape[-2]:
+        raise ValueError(f"{name}: expected a square matrix of shape [..., n, n], got {tuple(A.shape)}")
+    if not torch.isfinite(A).all():
+        raise ValueError(f"{name}: contains NaN or inf entries (shape {tuple(A.shape)})")
+    n = A.shape[-1]
+    batch = A.shape[:-2]
+    added = torch.zeros(batch, dtype=A.dtype, device=A.device)
+    if n == 0:
+        return A.clone(), added
+    L, info = torch.linalg.cholesky_ex(A)
+    if not bool((info != 0).any()):
+        return L, added
+    eps0 = default_jitter(A.dtype) if jitter is None else float(jitter)
+    diag_mean = A.diagonal(dim1=-2, dim2=-1).abs().mean(-1).clamp_min(torch.finfo(A.dtype).tiny)
+    eye = torch.eye(n, dtype=A.dtype, device=A.device)
+    L = L.clone()
+    failed = info != 0
+    for k in range(max_tries):
+        eps = eps0 * growth**k
+        jit = eps * diag_mean  # [...]
+        Aj = A + jit[..., None, None] * eye
+        Lk, info_k = torch.linalg.cholesky_ex(Aj)
+        newly_ok = failed & (info_k == 0)
+        if bool(newly_ok.any()):
+            L = torch.where(newly_ok[..., None, None], Lk, L)
+            added = torch.where(newly_ok, jit, added)
+        failed = failed & (info_k != 0)
+        if not bool(failed.any()):
+            return L, added
+    # Estimate the smallest eigenvalue of the failing elements for the error message.
+    with torch.no_grad():
+        sym = 0.5 * (A + A.transpose(-1, -2))
+        lam_min = torch.linalg.eigvalsh(sym.to(torch.float64))[..., 0]
+        worst = float(lam_min[failed].min()) if failed.dim() > 0 else float(lam_min)
+    raise CholeskyError(
+        f"{name} of size {n}x{n} (batch {tuple(batch)}) is not positive definite after "
+        f"{max_tries} jitter tries up to {eps0 * growth ** (max_tries - 1):.1e} x mean diagonal; "
+        f"smallest eigenvalue estimate {worst:.3e}"
+    )
+
+
+def check_finite(x: Tensor, name: str) -> None:
+    """Raise ``ValueError`` naming ``name`` if ``x`` holds NaN or inf."""
+    if not torch.isfinite(x).all():
+        raise ValueError(f"{name} contains NaN or inf values (shape {tuple(x.shape)}); all entries must be finite")
+
+
+def check_matrix(x: Tensor, name: str, cols: int | None = None, min_rows: int = 0) -> None:
+    """Raise ``ValueError`` unless ``x`` is a finite ``[n, cols]`` tensor with ``n >= min_rows``."""
+    if not isinstance(x, Tensor):
+        raise ValueError(f"{name} must be a torch.Tensor of shape [n, {cols if cols is not None else 'd'}], got {type(x).__name__}")
+    if x.dim() != 2 or (cols is not None and x.shape[1] != cols):
+        raise ValueError(
+            f"{name} must have shape [n, {cols if cols is not None else 'd'}], got {tuple(x.shape)}"
+        )
+    if x.shape[0] < min_rows:
+        raise ValueError(f"{name} must have at least {min_rows} rows, got shape {tuple(x.shape)}")
+    if not x.is_floating_point():
+        raise ValueError(f"{name} must be a floating point tensor, got dtype {x.dtype}")
+    check_finite(x, name)
+
+
+def check_positive(value: Tensor | float | Sequence[float], name: str) -> Tensor:
+    """Return ``value`` as a tensor after checking that all entries are finite and > 0."""
+    t = torch.as_tensor(value, dtype=torch.float64) if not isinstance(value, Tensor) else value
+    if not torch.isfinite(t).all() or not bool((t > 0).all()):
+        raise ValueError(f"{name} must be finite and strictly positive, got {t.tolist() if t.numel() < 20 else t}")
+    return t
