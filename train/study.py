@@ -31,10 +31,11 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="train/study.py",
         description="Simulated user study: online-learning GP CTC vs low/high/tuned PD and PPO/SAC (paper 1 Sec. V).",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=__doc__,
     )
     d = StudyConfig()
-    p.add_argument("--out", type=Path, default=Path("results/study"), help="report folder")
+    p.add_argument("--out", type=Path, default=Path("results/study"), help="report folder (default results/study)")
     p.add_argument("--full", action="store_true", help="paper-scale study: 5 repetitions per run, 500k PPO / 100k SAC steps, residual RL variants")
     p.add_argument("--participants", type=int, default=None, help=f"number of study participants (default {d.n_participants})")
     p.add_argument("--repetitions", type=int, default=None, help=f"rounded-rectangle repetitions per run (default {d.repetitions}, --full 5)")

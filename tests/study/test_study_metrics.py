@@ -1,0 +1,86 @@
+"""Protocol schedule and metrics of the study (train/study_metrics.py) against numpy oracles."""
+
+from __future__ import annotations
+
+import math
+import sys
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "train"))
+
+from study_metrics import gp_beats_fraction, make_schedule, max_force_norm, sae, summarise, tuning_cost  # noqa: E402
+
+CTRLS = ["low_gain", "high_gain", "gp", "tuned_pd"]
+
+
+def test_schedule_counts_phases_and_seeded_order():
+    s1 = make_schedule("P1", CTRLS, 4, torch.Generator().manual_seed(3))
+    s2 = make_schedule("P1", CTRLS, 4, torch.Generator().manual_seed(3))
+    s3 = make_schedule("P1", CTRLS, 4, torch.Generator().manual_seed(4))
+    assert s1 == s2 and s1 != s3
+    assert len(s1) == 5 * len(CTRLS)
+    # training phase first: one run per controller, then four test runs each
+    assert [r.phase for r in s1] == ["train"] * 4 + ["test"] * 16
+    assert sorted(r.controller for r in s1[:4]) == sorted(CTRLS)
+    assert Counter(r.controller for r in s1[4:]) == {c: 4 for c in CTRLS}
+    assert [r.order for r in s1] == list(range(20))
+    # the test order is actually shuffled (not blocked by controller) for some seed
+    blocked = [c for c in CTRLS for _ in range(4)]
+    assert any([r.controller for r in make_schedule("P", CTRLS, 4, torch.Generator().manual_seed(k))[4:]] != blocked for k in range(3))
+
+
+def test_schedule_rejects_bad_input():
+    g = torch.Generator().manual_seed(0)
+    with pytest.raises(ValueError, match="test_runs"):
+        make_schedule("P", CTRLS, 0, g)
+    with pytest.raises(ValueError, match="controllers"):
+        make_schedule("P", ["a", "a"], 2, g)
+
+
+def test_sae_and_force_match_numpy_loops():
+    rng = np.random.default_rng(0)
+    p, r, u = rng.normal(size=(50, 2)), rng.normal(size=(50, 2)), rng.normal(size=(50, 2)) * 10
+    assert sae(p, r) == pytest.approx(sum(math.hypot(*(p[k] - r[k])) for k in range(50)), rel=1e-12)
+    assert max_force_norm(u) == pytest.approx(max(math.hypot(*u[k]) for k in range(50)), rel=1e-12)
+    with pytest.raises(ValueError, match="pos and pos_ref"):
+        sae(p, r[:-1])
+
+
+def _rows():
+    rows = []
+    vals = {"A": [1.0, 2.0, 3.0], "B": [10.0, 12.0, 14.0]}
+    for pid, v in vals.items():
+        for k, x in enumerate(v):
+            rows.append({"participant": pid, "controller": "pd", "phase": "test", "sae": x, "max_force": 5.0 + k, "failure": False})
+    rows.append({"participant": "B", "controller": "pd", "phase": "test", "sae": 0.01, "max_force": 50.0, "failure": True})
+    rows.append({"participant": "A", "controller": "pd", "phase": "train", "sae": 99.0, "max_force": 99.0, "failure": False})
+    return rows
+
+
+def test_summarise_intra_inter_std_and_failures():
+    s = summarise(_rows(), "pd", ["A", "B"])
+    ok = [1.0, 2.0, 3.0, 10.0, 12.0, 14.0]
+    assert s.sae_mean == pytest.approx(np.mean(ok))
+    assert s.sae_std == pytest.approx(np.std(ok, ddof=1))
+    assert s.failures == 1 and s.runs == 7
+    # failed run's force still counts; training runs never do
+    assert s.max_force_mean == pytest.approx(np.mean([5, 6, 7, 5, 6, 7, 50]))
+    assert s.intra_subject_std == pytest.approx(np.mean([np.std([1, 2, 3], ddof=1), np.std([10, 12, 14], ddof=1)]))
+    assert s.inter_subject_std == pytest.approx(np.std([2.0, 12.0], ddof=1))
+    assert s.per_participant_sae == {"A": 2.0, "B": 12.0}
+
+
+def test_gp_beats_fraction_and_tuning_cost():
+    g = summarise(_rows(), "pd", ["A", "B"])
+    b = summarise(_rows(), "pd", ["A", "B"])
+    b.per_participant_sae = {"A": 5.0, "B": 11.0}
+    assert gp_beats_fraction(g, b, ["A", "B"]) == 0.5
+    b.per_participant_sae = {"A": float("nan"), "B": 13.0}  # baseline all-failed -> GP wins
+    assert gp_beats_fraction(g, b, ["A", "B"]) == 1.0
+    assert tuning_cost(1.0, 2.0, 2.0, 4.0, False, weight=2.0) == pytest.approx(0.5 + 1.0)
+    assert tuning_cost(1.0, 2.0, 2.0, 4.0, True) == float("inf")
