@@ -1,1 +1,34 @@
-"""rehyb_torch.lagrangian"""
+"""rehyb_torch.lagrangian: physically consistent Lagrangian-Gaussian Process (paper 4).
+
+See ``docs/lagrangian.md``. Main entry point: :class:`LagrangianGP`.
+"""
+
+from rehyb_torch.lagrangian.experiment import make_paper_dataset, paper_true_arm, rk4, simulate, sinusoid_reference
+from rehyb_torch.lagrangian.model import HYPER_NAMES, LagrangianGP
+from rehyb_torch.lagrangian.operators import (
+    elastic_kernel,
+    gravity_kernel,
+    kinetic_kernel,
+    lagrangian_operator,
+    torque_kernel,
+)
+from rehyb_torch.lagrangian.priors import LagrangianPrior, TwoLinkPrior, ZeroPrior, christoffel_coriolis
+
+__all__ = [
+    "LagrangianGP",
+    "HYPER_NAMES",
+    "LagrangianPrior",
+    "TwoLinkPrior",
+    "ZeroPrior",
+    "christoffel_coriolis",
+    "kinetic_kernel",
+    "gravity_kernel",
+    "elastic_kernel",
+    "lagrangian_operator",
+    "torque_kernel",
+    "make_paper_dataset",
+    "paper_true_arm",
+    "rk4",
+    "simulate",
+    "sinusoid_reference",
+]

@@ -1,0 +1,99 @@
+"""Paper 4 Sec. VI setup: ground-truth two-link arm, training data, fixed-step simulation.
+
+Ground truth: :class:`rehyb_torch.dynamics.PlanarTwoLink` with unit *point* masses at the link tips
+and unit lengths, g = 10 m/s^2 along +x (q = 0 is the stable equilibrium). Sec. VI-A only states
+"unit masses and unit lengths", so point masses are the reading used here (documented in
+``docs/lagrangian.md``); the nominal model scales masses and lengths by ``1 + (-1)^n / 2``.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Callable
+
+import torch
+from torch import Tensor
+
+from rehyb_torch.dynamics import PlanarTwoLink, PlanarTwoLinkParams
+
+__all__ = [
+    "paper_true_arm",
+    "make_paper_dataset",
+    "rk4",
+    "simulate",
+    "sinusoid_reference",
+]
+
+
+def paper_true_arm() -> PlanarTwoLink:
+    """True system of Sec. VI-A (point masses m = l = 1, g = 10 along +x)."""
+    return PlanarTwoLink(PlanarTwoLinkParams.point_masses(m=1.0, l=1.0, g=10.0, gravity="x"))
+
+
+def make_paper_dataset(
+    generator: torch.Generator,
+    torque_noise_std: float = 0.1,
+    accel_noise_std: float = math.pi / 180.0,
+    per_axis: int = 5,
+    box: float = 1.0,
+    dtype: torch.dtype = torch.float64,
+) -> dict[str, Tensor]:
+    """25 pairs equally spaced on ``q in [-1, 1]^2``, ``qd_n = (-1)^n``, ``qdd = 1`` (Sec. VI-A).
+
+    The true acceleration is 1; the *measured* accelerations carry ``N(0, sigma_alpha^2)`` noise
+    (eq. (3a)) and the torques ``N(0, sigma_eps^2)`` noise (eq. (3b)); positions and velocities are
+    noise-free. Returns ``q, qd, qdd`` (measured), ``qdd_true``, ``tau`` (measured), ``tau_true``,
+    each ``[D, 2]`` with ``D = per_axis^2``.
+    """
+    if per_axis < 1:
+        raise ValueError(f"per_axis must be >= 1, got {per_axis}")
+    ax = torch.linspace(-box, box, per_axis, dtype=dtype)
+    q = torch.stack(torch.meshgrid(ax, ax, indexing="ij"), -1).reshape(-1, 2)
+    D = q.shape[0]
+    qd = torch.tensor([-1.0, 1.0], dtype=dtype).expand(D, 2).clone()  # (-1)^n for n = 1, 2
+    qdd_true = torch.ones(D, 2, dtype=dtype)
+    arm = paper_true_arm()
+    tau_true = arm.inverse_dynamics(q, qd, qdd_true)
+    tau = tau_true + torque_noise_std * torch.randn(D, 2, generator=generator, dtype=dtype)
+    qdd = qdd_true + accel_noise_std * torch.randn(D, 2, generator=generator, dtype=dtype)
+    return {"q": q, "qd": qd, "qdd": qdd, "qdd_true": qdd_true, "tau": tau, "tau_true": tau_true}
+
+
+def rk4(f: Callable[[float, Tensor], Tensor], x: Tensor, t: float, dt: float) -> Tensor:
+    """One classical Runge-Kutta step of ``xdot = f(t, x)``; ``x [..., n]``."""
+    k1 = f(t, x)
+    k2 = f(t + 0.5 * dt, x + 0.5 * dt * k1)
+    k3 = f(t + 0.5 * dt, x + 0.5 * dt * k2)
+    k4 = f(t + dt, x + dt * k3)
+    return x + dt / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+
+
+def simulate(
+    f: Callable[[float, Tensor], Tensor], x0: Tensor, t_end: float, dt: float, progress: bool = False, desc: str = "sim"
+) -> tuple[Tensor, Tensor]:
+    """Fixed-step RK4 integration from ``x0 [n]``: returns ``t [K+1]``, ``x [K+1, n]``."""
+    if dt <= 0 or t_end <= 0:
+        raise ValueError(f"dt and t_end must be positive, got dt={dt}, t_end={t_end}")
+    steps = int(round(t_end / dt))
+    xs = [x0]
+    x = x0
+    it = range(steps)
+    if progress:
+        from tqdm import tqdm
+
+        it = tqdm(it, desc=desc, leave=False)
+    for k in it:
+        x = rk4(f, x, k * dt, dt)
+        if not torch.isfinite(x).all():
+            raise ValueError(f"simulation diverged at t = {k * dt:.3f}")
+        xs.append(x)
+    t = torch.arange(steps + 1, dtype=x0.dtype) * dt
+    return t, torch.stack(xs)
+
+
+def sinusoid_reference(t: float | Tensor, amplitude: float = math.pi / 2, n: int = 2, dtype: torch.dtype = torch.float64):
+    """Fig. 1 reference ``q_d = a_d sin(t) 1`` and its derivatives: three ``[..., n]`` tensors."""
+    tt = torch.as_tensor(t, dtype=dtype)
+    one = torch.ones(*tt.shape, n, dtype=dtype)
+    s, c = torch.sin(tt).unsqueeze(-1), torch.cos(tt).unsqueeze(-1)
+    return amplitude * s * one, amplitude * c * one, -amplitude * s * one
