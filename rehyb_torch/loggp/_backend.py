@@ -1,0 +1,254 @@
+"""Per-leaf linear algebra for the LoG-GP, in two interchangeable backends.
+
+* :class:`NumpyBackend` (CPU): works on zero-copy numpy views of the module's torch buffers
+  (``tensor.numpy()`` shares memory) and calls BLAS ``?trsv``/``?trsm`` on sub-blocks of the
+  preallocated slots without copying (:mod:`rehyb_torch.loggp._blas`).
+* :class:`TorchBackend` (any device): the same operations with torch ops on the buffers.
+
+Both expose the same small API, so the model code in :mod:`rehyb_torch.loggp.model` is written
+once; tests check that both give the same results.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import scipy.linalg
+import torch
+
+from . import _blas
+
+__all__ = ["NumpyBackend", "TorchBackend", "BlasThreadLimit"]
+
+
+class NumpyBackend:
+    """numpy/BLAS backend on CPU views of the buffers."""
+
+    is_numpy = True
+    xp: Any = np
+
+    def __init__(self, arrays: dict[str, np.ndarray]) -> None:
+        self.a = arrays
+        L = arrays["L"]
+        self.double = L.dtype == np.float64
+        self.nb = L.shape[-1]
+        self.p = L.shape[1]
+        self.itemsize = L.itemsize
+        self.l_base = L.ctypes.data
+        self.slot_stride = self.p * self.nb * self.nb * self.itemsize
+        self.out_stride = self.nb * self.nb * self.itemsize
+        self.dtype = L.dtype
+        self.fast = _blas.AVAILABLE and L.flags["C_CONTIGUOUS"]
+
+    # ---- construction helpers -------------------------------------------------------------
+    def asarray(self, x: Any) -> np.ndarray:
+        return np.asarray(x, dtype=self.dtype)
+
+    def zeros(self, *shape: int) -> np.ndarray:
+        return np.zeros(shape, dtype=self.dtype)
+
+    def eye(self, n: int) -> np.ndarray:
+        return np.eye(n, dtype=self.dtype)
+
+    def copy(self, a: np.ndarray) -> np.ndarray:
+        return a.copy()
+
+    def clamp_min(self, a: np.ndarray, lo: float) -> np.ndarray:
+        return np.maximum(a, lo)
+
+    def colmax(self, a: np.ndarray) -> np.ndarray:
+        return a.max(0)
+
+    def clip(self, a: np.ndarray, lo: float, hi: float) -> np.ndarray:
+        return np.clip(a, lo, hi)
+
+    def colmin(self, a: np.ndarray) -> np.ndarray:
+        return a.min(0)
+
+    def add_diag_(self, a: np.ndarray, c: float) -> None:
+        a.flat[:: a.shape[0] + 1] += c
+
+    def all_finite(self, a: np.ndarray) -> bool:
+        return bool(np.isfinite(a).all())
+
+    def to_torch(self, a: np.ndarray) -> torch.Tensor:
+        return torch.from_numpy(np.ascontiguousarray(a))
+
+    # ---- triangular solves with the leading n x n block of slot (s, i) ----------------------
+    def solve(self, s: int, i: int, n: int, b: np.ndarray) -> np.ndarray:
+        """``L_{s,i}[:n,:n]^{-1} b`` for ``b`` ``[n]`` (returns a new array)."""
+        v = np.array(b, dtype=self.dtype, copy=True, order="C")
+        if n == 0:
+            return v
+        if self.fast:
+            _blas.trsv_lower(self.l_base + s * self.slot_stride + i * self.out_stride, self.nb, n, v, self.double)
+            return v
+        return scipy.linalg.solve_triangular(self.a["L"][s, i, :n, :n], v, lower=True, check_finite=False)
+
+    def solve_rows(self, s: int, i: int, n: int, B: np.ndarray) -> np.ndarray:
+        """``(L_{s,i}[:n,:n]^{-1} B^T)^T`` for ``B`` ``[m, n]`` (returns a new ``[m, n]`` array)."""
+        V = np.array(B, dtype=self.dtype, copy=True, order="C")
+        if n == 0 or V.shape[0] == 0:
+            return V
+        if self.fast:
+            _blas.trsm_lower(self.l_base + s * self.slot_stride + i * self.out_stride, self.nb, n, V, self.double)
+            return V
+        return scipy.linalg.solve_triangular(self.a["L"][s, i, :n, :n], V.T, lower=True, check_finite=False).T
+
+    def solve_t(self, s: int, i: int, n: int, b: np.ndarray) -> np.ndarray:
+        """``L_{s,i}[:n,:n]^{-T} b`` for ``b`` ``[n]`` (returns a new array)."""
+        v = np.array(b, dtype=self.dtype, copy=True, order="C")
+        if n == 0:
+            return v
+        if self.fast:
+            _blas.trsv_lower_t(self.l_base + s * self.slot_stride + i * self.out_stride, self.nb, n, v, self.double)
+            return v
+        return scipy.linalg.solve_triangular(self.a["L"][s, i, :n, :n], v, lower=True, trans="T", check_finite=False)
+
+    def chol_inverse_slot(self, s: int, i: int, n: int) -> np.ndarray:
+        """``(L L^T)^{-1}`` ``[n, n]`` from the factor stored in slot ``(s, i)`` (LAPACK ``potri``)."""
+        potri = scipy.linalg.lapack.dpotri if self.double else scipy.linalg.lapack.spotri
+        inv, info = potri(self.a["L"][s, i, :n, :n], lower=1)  # only the lower triangle is read
+        if info != 0:  # pragma: no cover - factor came from a successful potrf
+            raise np.linalg.LinAlgError(f"potri failed with info={info}")
+        t = np.tril(inv)
+        out = t + t.T
+        out.flat[:: n + 1] *= 0.5
+        return out
+
+    # ---- dense helpers (refactorisation / hyperparameter step) ------------------------------
+    def cholesky(self, K: np.ndarray) -> np.ndarray | None:
+        """Lower Cholesky factor of ``K`` ``[n, n]`` or None if not positive definite."""
+        potrf = scipy.linalg.lapack.dpotrf if self.double else scipy.linalg.lapack.spotrf
+        Lc, info = potrf(K, lower=1, clean=1)
+        if info != 0 or not np.isfinite(Lc.diagonal()).all():
+            return None
+        return Lc
+
+    def solve_lower_dense(self, Lc: np.ndarray, b: np.ndarray) -> np.ndarray:
+        return scipy.linalg.solve_triangular(Lc, b, lower=True, check_finite=False)
+
+    def solve_upper_t_dense(self, Lc: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """``L^{-T} b``."""
+        return scipy.linalg.solve_triangular(Lc, b, lower=True, trans="T", check_finite=False)
+
+
+class TorchBackend:
+    """Pure-torch backend (any device); same API as :class:`NumpyBackend`."""
+
+    is_numpy = False
+    xp: Any = torch
+
+    def __init__(self, arrays: dict[str, torch.Tensor]) -> None:
+        self.a = arrays
+        L = arrays["L"]
+        self.dtype = L.dtype
+        self.device = L.device
+        self.nb = L.shape[-1]
+        self.p = L.shape[1]
+
+    def asarray(self, x: Any) -> torch.Tensor:
+        return torch.as_tensor(x, dtype=self.dtype, device=self.device)
+
+    def zeros(self, *shape: int) -> torch.Tensor:
+        return torch.zeros(shape, dtype=self.dtype, device=self.device)
+
+    def eye(self, n: int) -> torch.Tensor:
+        return torch.eye(n, dtype=self.dtype, device=self.device)
+
+    def copy(self, a: torch.Tensor) -> torch.Tensor:
+        return a.clone()
+
+    def clamp_min(self, a: torch.Tensor, lo: float) -> torch.Tensor:
+        return torch.clamp_min(a, lo)
+
+    def colmax(self, a: torch.Tensor) -> torch.Tensor:
+        return a.max(0).values
+
+    def clip(self, a: torch.Tensor, lo: float, hi: float) -> torch.Tensor:
+        return torch.clamp(a, lo, hi)
+
+    def colmin(self, a: torch.Tensor) -> torch.Tensor:
+        return a.min(0).values
+
+    def add_diag_(self, a: torch.Tensor, c: float) -> None:
+        a.diagonal().add_(c)
+
+    def all_finite(self, a: torch.Tensor) -> bool:
+        return bool(torch.isfinite(a).all())
+
+    def to_torch(self, a: torch.Tensor) -> torch.Tensor:
+        return a
+
+    def solve(self, s: int, i: int, n: int, b: torch.Tensor) -> torch.Tensor:
+        if n == 0:
+            return b.clone()
+        return torch.linalg.solve_triangular(self.a["L"][s, i, :n, :n], b.reshape(n, 1), upper=False).reshape(n)
+
+    def solve_rows(self, s: int, i: int, n: int, B: torch.Tensor) -> torch.Tensor:
+        if n == 0 or B.shape[0] == 0:
+            return B.clone()
+        return torch.linalg.solve_triangular(self.a["L"][s, i, :n, :n], B.T, upper=False).T
+
+    def cholesky(self, K: torch.Tensor) -> torch.Tensor | None:
+        Lc, info = torch.linalg.cholesky_ex(K)
+        if int(info) != 0 or not bool(torch.isfinite(Lc).all()):
+            return None
+        return Lc
+
+    def solve_t(self, s: int, i: int, n: int, b: torch.Tensor) -> torch.Tensor:
+        if n == 0:
+            return b.clone()
+        return torch.linalg.solve_triangular(self.a["L"][s, i, :n, :n].T, b.reshape(n, 1), upper=True).reshape(n)
+
+    def chol_inverse_slot(self, s: int, i: int, n: int) -> torch.Tensor:
+        return torch.cholesky_inverse(torch.tril(self.a["L"][s, i, :n, :n]))
+
+    def solve_lower_dense(self, Lc: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+        return torch.linalg.solve_triangular(Lc, b.reshape(-1, 1), upper=False).reshape(-1)
+
+    def solve_upper_t_dense(self, Lc: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+        return torch.linalg.solve_triangular(Lc.T, b.reshape(-1, 1), upper=True).reshape(-1)
+
+
+class BlasThreadLimit:
+    """Context manager limiting the BLAS thread pools (numpy's and scipy's OpenBLAS) to one thread.
+
+    Small dense factorisations (N_bar ~ 100) are many times slower with a multithreaded BLAS on a
+    loaded machine (threads spin on shared cores); the LoG-GP wraps its O(N_bar^3) steps with this.
+    Uses ``threadpoolctl`` when installed (a no-op otherwise); about 10 us per use.
+    """
+
+    def __init__(self, threads: int | None = 1) -> None:
+        self.threads = threads
+        self._libs: list[Any] | None = None
+        self._old: list[int] = []
+
+    def _get_libs(self) -> list[Any]:
+        if self._libs is None:
+            try:
+                from threadpoolctl import ThreadpoolController
+
+                self._libs = [c for c in ThreadpoolController().lib_controllers if c.user_api == "blas"]
+            except Exception:  # pragma: no cover - threadpoolctl missing
+                self._libs = []
+        return self._libs
+
+    def __enter__(self) -> "BlasThreadLimit":
+        self._old = []
+        if self.threads is None:
+            return self
+        for lib in self._get_libs():
+            n = lib.get_num_threads()
+            self._old.append(n)
+            if n != self.threads:
+                lib.set_num_threads(self.threads)
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        if self.threads is None:
+            return
+        for lib, n in zip(self._get_libs(), self._old):
+            if n != self.threads:
+                lib.set_num_threads(n)

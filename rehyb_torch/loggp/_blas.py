@@ -1,0 +1,101 @@
+"""Zero-copy BLAS triangular solves on sub-blocks of preallocated leaf slots.
+
+scipy's f2py wrappers (``scipy.linalg.blas.dtrsv``) copy any matrix that is not contiguous with
+leading dimension equal to its size, so solving with the leading ``n x n`` block of a
+``[N_bar, N_bar]`` slot would cost an O(N_bar^2) copy per call.  The Fortran BLAS routines take a
+leading dimension ``lda`` and need no copy; scipy exports them as Cython capsules
+(``scipy.linalg.cython_blas.__pyx_capi__``), which we call through :mod:`ctypes`.
+
+Storage convention: a leaf's lower Cholesky factor ``L`` is stored row-major (C order) in a slot of
+shape ``[N_bar, N_bar]``.  Read column-major by Fortran, the same memory is ``U = L^T`` (upper) with
+``lda = N_bar``; hence ``L v = b`` is solved as ``U^T v = b`` (``uplo='U', trans='T'``).
+
+If the capsules are unavailable, :data:`AVAILABLE` is False and callers fall back to
+``scipy.linalg.solve_triangular`` on a (copied) sub-block.
+"""
+
+from __future__ import annotations
+
+import ctypes
+
+import numpy as np
+
+__all__ = ["AVAILABLE", "trsv_lower", "trsv_lower_t", "trsm_lower"]
+
+AVAILABLE = False
+_FN: dict[str, object] = {}
+
+try:  # pragma: no branch
+    from scipy.linalg import cython_blas as _cb
+
+    _get_ptr = ctypes.pythonapi.PyCapsule_GetPointer
+    _get_ptr.restype = ctypes.c_void_p
+    _get_ptr.argtypes = [ctypes.py_object, ctypes.c_char_p]
+    _get_name = ctypes.pythonapi.PyCapsule_GetName
+    _get_name.restype = ctypes.c_char_p
+    _get_name.argtypes = [ctypes.py_object]
+
+    def _bind(name: str, nargs: int) -> object:
+        cap = _cb.__pyx_capi__[name]  # type: ignore[attr-defined]
+        ptr = _get_ptr(cap, _get_name(cap))
+        return ctypes.CFUNCTYPE(None, *([ctypes.c_void_p] * nargs))(ptr)
+
+    for _name in ("dtrsv", "strsv"):
+        _FN[_name] = _bind(_name, 8)
+    for _name in ("dtrsm", "strsm"):
+        _FN[_name] = _bind(_name, 11)
+    AVAILABLE = True
+except Exception:  # pragma: no cover - exotic scipy builds
+    AVAILABLE = False
+
+_U = ctypes.c_char_p(b"U")
+_T = ctypes.c_char_p(b"T")
+_N = ctypes.c_char_p(b"N")
+_L = ctypes.c_char_p(b"L")
+_n = ctypes.c_int(0)
+_m = ctypes.c_int(0)
+_lda = ctypes.c_int(0)
+_ldb = ctypes.c_int(0)
+_one = ctypes.c_int(1)
+_alpha_d = ctypes.c_double(1.0)
+_alpha_s = ctypes.c_float(1.0)
+_pn = ctypes.byref(_n)
+_pm = ctypes.byref(_m)
+_plda = ctypes.byref(_lda)
+_pldb = ctypes.byref(_ldb)
+_pone = ctypes.byref(_one)
+
+
+def trsv_lower(l_ptr: int, lda: int, n: int, b: np.ndarray, double: bool = True) -> None:
+    """Solve ``L[:n, :n] v = b`` in place on the contiguous vector ``b`` ``[n]``.
+
+    ``l_ptr`` is the address of ``L[0, 0]`` of a row-major slot with row stride ``lda``.
+    """
+    _n.value = n
+    _lda.value = lda
+    (_FN["dtrsv"] if double else _FN["strsv"])(_U, _T, _N, _pn, l_ptr, _plda, b.ctypes.data, _pone)  # type: ignore[operator]
+
+
+def trsv_lower_t(l_ptr: int, lda: int, n: int, b: np.ndarray, double: bool = True) -> None:
+    """Solve ``L[:n, :n]^T v = b`` in place on the contiguous vector ``b`` ``[n]``."""
+    _n.value = n
+    _lda.value = lda
+    (_FN["dtrsv"] if double else _FN["strsv"])(_U, _N, _N, _pn, l_ptr, _plda, b.ctypes.data, _pone)  # type: ignore[operator]
+
+
+def trsm_lower(l_ptr: int, lda: int, n: int, b: np.ndarray, double: bool = True) -> None:
+    """Solve ``L[:n, :n] V = B^T`` in place on the C-contiguous ``b`` ``[m, n]`` (rows are RHS).
+
+    On return ``b`` holds ``V^T`` ``[m, n]``.
+    """
+    m = b.shape[0]
+    if m == 0 or n == 0:
+        return
+    _n.value = n
+    _m.value = m
+    _lda.value = lda
+    _ldb.value = n
+    alpha = ctypes.byref(_alpha_d if double else _alpha_s)
+    (_FN["dtrsm"] if double else _FN["strsm"])(  # type: ignore[operator]
+        _L, _U, _T, _N, _pn, _pm, alpha, l_ptr, _plda, b.ctypes.data, _pldb
+    )

@@ -1,0 +1,1143 @@
+"""Locally growing random trees of Gaussian processes (LoG-GP).
+
+Paper references are to ``../shared/papers/rehyb-d5.4-gp-system-identification.txt``:
+paper 1 Sec. III-B (tree construction steps 1)-5), routing eq. (6), online hyperparameters
+eqs. (7)-(8), mixture of experts eq. (9)) and paper 3 Sec. III-B/C (generalized product of experts
+eq. (8), error bound eqs. (10)-(12), restricted prediction eq. (13)).
+
+Design (see ``docs/loggp.md``):
+
+* **Shared tree, p targets.** One routing tree for all ``p`` outputs (one Bernoulli path per
+  sample), but every output has its own hyperparameters, Cholesky factor and ``L^{-1} y`` per
+  leaf, so a shared tree with ``p`` outputs is the same model as ``p`` LoG-GPs that happen to
+  share their random splits (paper 1 Sec. IV-A uses one LoG-GP per target; the tree only depends
+  on the inputs, so sharing it costs nothing in accuracy and saves ``p - 1`` traversals/splits).
+* **Preallocated slots.** Leaf data live in buffers ``X [S, N_bar, d]``, ``Y [S, N_bar, p]``,
+  ``L [S, p, N_bar, N_bar]`` (lower Cholesky factor of ``K + sigma_n^2 I``) and
+  ``z [S, p, N_bar] = L^{-1} y``; the tree in integer/float arrays (split dim, split value,
+  overlap width, children, parent, node -> slot).  On a split the left child reuses the parent's
+  slot and the right child takes a new one.  Capacity doubles when needed (amortised, memory is
+  proportional to the stored samples).
+* **Rank-one growth.** A new sample extends the leaf's factor by one row
+  ``[l^T, sqrt(c - l^T l)]`` with ``l = L^{-1} k(X, x)`` and ``z`` by one entry: O(n^2), no
+  refactorisation.  Predictions only need ``v = L^{-1} k(X, x)``: ``mu = v^T z``,
+  ``sigma^2 = k(x, x) - v^T v`` (eqs. (4)-(5) of paper 1) -- ``alpha`` is never formed.
+* **Hyperparameters** are per leaf and per output, stored as logarithms
+  ``theta~ = [log l_1..log l_d, log sigma_f, log sigma_n]``; children inherit the parent's values
+  (and RPROP step sizes) at a split and evolve independently afterwards.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Iterable, Literal, Sequence
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from ._backend import BlasThreadLimit, NumpyBackend, TorchBackend
+
+__all__ = ["LoGGP"]
+
+_SLOT_BUFFERS = ("X", "Y", "L", "z", "count", "log_ls", "log_sf", "log_sn", "rp_step", "rp_prev", "slot_node")
+_NODE_BUFFERS = ("split_dim", "split_val", "overlap", "child", "parent", "node_slot")
+_POOL = 1024
+
+# RPROP constants of the authors' Simulink block (see docs/loggp.md)
+_ETA_PLUS, _ETA_MINUS, _STEP_MIN, _STEP_MAX = 1.2, 0.5, 1e-6, 50.0
+
+
+def _as_float_tuple(v: Any, n: int, name: str) -> list[float]:
+    t = torch.as_tensor(v, dtype=torch.float64).reshape(-1)
+    if t.numel() == 1:
+        t = t.expand(n)
+    if t.numel() != n:
+        raise ValueError(f"{name} must be a scalar or have {n} entries, got shape {tuple(torch.as_tensor(v).shape)}")
+    if not bool(torch.isfinite(t).all()) or bool((t <= 0).any()):
+        raise ValueError(f"{name} must be finite and > 0, got {t.tolist()}")
+    return t.tolist()
+
+
+class LoGGP(nn.Module):
+    """Locally growing random tree of GPs with rank-one leaf updates (paper 1 Sec. III-B).
+
+    Args:
+        input_dim: d, input dimension.
+        output_dim: p, number of targets (shared tree, per-output leaf GPs).
+        n_bar: N_bar, maximum number of samples per leaf.
+        overlap_ratio: o_n / (extent of the leaf data along the split dimension), eq. (6).
+        max_leaves: cap on the number of leaves (None: unbounded).  When reached, a sample that
+            routes into a full leaf is discarded (counted in ``num_discarded``).
+        lengthscale: initial l_i, scalar, ``[d]`` or ``[p, d]``.
+        signal_std: initial sigma_f, scalar or ``[p]``.
+        noise_std: initial sigma_n, scalar or ``[p]``.
+        hyper_update: ``"rprop"`` (paper's choice), ``"sgd"`` (steepest ascent, eq. (8) with
+            psi = identity and step ``lr``) or None (fixed hyperparameters).
+        aggregation: ``"moe"`` (eq. (9)) or ``"gpoe"`` (paper 3 eq. (8)).
+        seed: seed of the explicit ``torch.Generator`` used for the Bernoulli routing draws.
+        dtype: floating dtype of all buffers (float64 recommended).
+        device: device of the buffers.
+        backend: ``"auto"`` (numpy/BLAS on CPU, torch elsewhere), ``"numpy"`` or ``"torch"``.
+        lr: step width Delta_t for ``hyper_update="sgd"``.
+        rprop_init_step: initial RPROP step (in log-hyperparameter space).
+        noise_min: lower bound on sigma_n during adaptation (keeps K + sigma_n^2 I well conditioned).
+        hyper_bounds: ``(lo, hi)`` bounds for lengthscales and sigma_f during adaptation.
+        initial_slots: initial slot capacity (grows by doubling).
+        blas_threads: BLAS threads during the O(N_bar^3) steps (split, hyperparameter step);
+            None leaves the process setting alone.  Default 1 (see ``BlasThreadLimit``).
+    """
+
+    def __init__(
+        self,
+        input_dim: int,
+        output_dim: int = 1,
+        n_bar: int = 100,
+        overlap_ratio: float = 0.01,
+        max_leaves: int | None = None,
+        lengthscale: float | Sequence[float] | Tensor = 1.0,
+        signal_std: float | Sequence[float] | Tensor = 1.0,
+        noise_std: float | Sequence[float] | Tensor = 0.1,
+        hyper_update: Literal["rprop", "sgd"] | None = None,
+        aggregation: Literal["moe", "gpoe"] = "moe",
+        seed: int = 0,
+        dtype: torch.dtype = torch.float64,
+        device: torch.device | str | None = None,
+        backend: Literal["auto", "numpy", "torch"] = "auto",
+        lr: float = 1e-3,
+        rprop_init_step: float = 0.1,
+        noise_min: float = 1e-3,
+        hyper_bounds: tuple[float, float] = (1e-3, 1e3),
+        initial_slots: int = 16,
+        blas_threads: int | None = 1,
+    ) -> None:
+        super().__init__()
+        if not isinstance(input_dim, int) or input_dim < 1:
+            raise ValueError(f"input_dim must be an int >= 1, got {input_dim!r}")
+        if not isinstance(output_dim, int) or output_dim < 1:
+            raise ValueError(f"output_dim must be an int >= 1, got {output_dim!r}")
+        if not isinstance(n_bar, int) or n_bar < 2:
+            raise ValueError(f"n_bar must be an int >= 2, got {n_bar!r}")
+        if not (math.isfinite(overlap_ratio) and overlap_ratio >= 0):
+            raise ValueError(f"overlap_ratio must be finite and >= 0, got {overlap_ratio!r}")
+        if max_leaves is not None and (not isinstance(max_leaves, int) or max_leaves < 1):
+            raise ValueError(f"max_leaves must be None or an int >= 1, got {max_leaves!r}")
+        if hyper_update not in (None, "rprop", "sgd"):
+            raise ValueError(f"hyper_update must be 'rprop', 'sgd' or None, got {hyper_update!r}")
+        if aggregation not in ("moe", "gpoe"):
+            raise ValueError(f"aggregation must be 'moe' or 'gpoe', got {aggregation!r}")
+        if dtype not in (torch.float64, torch.float32):
+            raise ValueError(f"dtype must be torch.float64 or torch.float32, got {dtype}")
+        if backend not in ("auto", "numpy", "torch"):
+            raise ValueError(f"backend must be 'auto', 'numpy' or 'torch', got {backend!r}")
+        if not (noise_min > 0 and hyper_bounds[0] > 0 and hyper_bounds[1] > hyper_bounds[0]):
+            raise ValueError(f"need noise_min > 0 and 0 < hyper_bounds[0] < hyper_bounds[1], got {noise_min}, {hyper_bounds}")
+        d, p = input_dim, output_dim
+        self.input_dim, self.output_dim, self.n_bar = d, p, n_bar
+        self.overlap_ratio = float(overlap_ratio)
+        self.max_leaves = max_leaves
+        self.hyper_update = hyper_update
+        self.aggregation = aggregation
+        self.backend_name = backend
+        self.lr = float(lr)
+        self.rprop_init_step = float(rprop_init_step)
+        self.noise_min = float(noise_min)
+        self.hyper_bounds = (float(hyper_bounds[0]), float(hyper_bounds[1]))
+        self.seed = int(seed)
+        self._blas = BlasThreadLimit(blas_threads)
+
+        ls = torch.as_tensor(lengthscale, dtype=torch.float64)
+        if ls.numel() == 1:
+            ls = ls.reshape(1, 1).expand(p, d)
+        elif ls.shape == (d,):
+            ls = ls.reshape(1, d).expand(p, d)
+        elif ls.shape != (p, d):
+            raise ValueError(f"lengthscale must be a scalar, [d]={d} or [p, d]=[{p}, {d}], got {tuple(ls.shape)}")
+        if not bool(torch.isfinite(ls).all()) or bool((ls <= 0).any()):
+            raise ValueError("lengthscale must be finite and > 0")
+        sf = torch.tensor(_as_float_tuple(signal_std, p, "signal_std"), dtype=torch.float64)
+        sn = torch.tensor(_as_float_tuple(noise_std, p, "noise_std"), dtype=torch.float64)
+        self.register_buffer("init_log_ls", ls.log().clone().to(dtype))
+        self.register_buffer("init_log_sf", sf.log().to(dtype))
+        self.register_buffer("init_log_sn", sn.log().to(dtype))
+
+        S = max(1, int(initial_slots) if max_leaves is None else min(int(initial_slots), max_leaves))
+        dev = torch.device(device) if device is not None else torch.device("cpu")
+        self._alloc(S, dtype, dev)
+        self.register_buffer("meta", torch.zeros(4, dtype=torch.int64, device=dev))  # n_nodes, n_slots, N, discarded
+        gen = torch.Generator(device="cpu")
+        gen.manual_seed(self.seed)
+        self._gen = gen
+        self.register_buffer("rng_state", gen.get_state().clone())
+        self.register_buffer("rng_pool", torch.rand(_POOL, generator=gen, dtype=torch.float64))
+        self.register_buffer("rng_idx", torch.zeros(1, dtype=torch.int64))
+        self._refresh()
+        # root node = leaf 0 in slot 0
+        a = self._a
+        a["meta"][0] = 1
+        a["meta"][1] = 1
+        self._init_slot(0, 0)
+        self.register_load_state_dict_post_hook(LoGGP._post_load)
+
+    # ------------------------------------------------------------------------------------------
+    # storage
+    # ------------------------------------------------------------------------------------------
+    def _slot_shapes(self, S: int) -> dict[str, tuple[tuple[int, ...], torch.dtype | None]]:
+        d, p, nb = self.input_dim, self.output_dim, self.n_bar
+        i64 = torch.int64
+        return {
+            "X": ((S, nb, d), None),
+            "Y": ((S, nb, p), None),
+            "L": ((S, p, nb, nb), None),
+            "z": ((S, p, nb), None),
+            "count": ((S,), i64),
+            "log_ls": ((S, p, d), None),
+            "log_sf": ((S, p), None),
+            "log_sn": ((S, p), None),
+            "rp_step": ((S, p, d + 2), None),
+            "rp_prev": ((S, p, d + 2), None),
+            "slot_node": ((S,), i64),
+            # derived (non-persistent) caches
+            "inv_ls": ((S, p, d), None),
+            "sf2": ((S, p), None),
+            "sn2": ((S, p), None),
+        }
+
+    def _node_shapes(self, S: int) -> dict[str, tuple[tuple[int, ...], torch.dtype | None]]:
+        Nn = 2 * S
+        i64 = torch.int64
+        return {
+            "split_dim": ((Nn,), i64),
+            "split_val": ((Nn,), None),
+            "overlap": ((Nn,), None),
+            "child": ((Nn, 2), i64),
+            "parent": ((Nn,), i64),
+            "node_slot": ((Nn,), i64),
+        }
+
+    def _alloc(self, S: int, dtype: torch.dtype, dev: torch.device) -> None:
+        for name, (shape, dt) in {**self._slot_shapes(S), **self._node_shapes(S)}.items():
+            fill = -1 if name in ("child", "parent", "node_slot", "slot_node") else 0
+            t = torch.full(shape, fill, dtype=dt or dtype, device=dev)
+            self.register_buffer(name, t, persistent=name not in ("inv_ls", "sf2", "sn2"))
+
+    @property
+    def capacity(self) -> int:
+        """Number of preallocated leaf slots S."""
+        return int(self.X.shape[0])
+
+    def _grow(self, new_S: int) -> None:
+        """Reallocate all slot/node buffers to capacity ``new_S`` (copying the used part)."""
+        old_S = self.capacity
+        shapes = {**self._slot_shapes(new_S), **self._node_shapes(new_S)}
+        for name, (shape, dt) in shapes.items():
+            old = getattr(self, name)
+            fill = -1 if name in ("child", "parent", "node_slot", "slot_node") else 0
+            t = torch.full(shape, fill, dtype=old.dtype, device=old.device)
+            n_old = old.shape[0]
+            t[:n_old].copy_(old)
+            self._buffers[name] = t
+            del old
+        del old_S
+        self._refresh()
+
+    def _refresh(self) -> None:
+        """(Re)create the backend views after allocation, ``.to()`` or loading."""
+        names = (*self._slot_shapes(1), *self._node_shapes(1), "meta", "rng_pool", "rng_idx")
+        use_numpy = self.X.device.type == "cpu" and self.backend_name in ("auto", "numpy")
+        if self.backend_name == "numpy" and self.X.device.type != "cpu":
+            raise ValueError("backend='numpy' needs the buffers on the CPU")
+        if use_numpy:
+            self._a = {n: getattr(self, n).numpy() for n in names}
+            self._be: NumpyBackend | TorchBackend = NumpyBackend(self._a)
+            # tree arrays read as numpy views (cheap scalar access)
+            self._t = self._a
+        else:
+            self._a = {n: getattr(self, n) for n in names}
+            self._be = TorchBackend(self._a)
+            self._t = self._a
+        self._xp = self._be.xp
+
+    def _apply(self, fn: Any, recurse: bool = True) -> "LoGGP":  # type: ignore[override]
+        super()._apply(fn, recurse)
+        if "X" in self._buffers:
+            self._refresh()
+        return self
+
+    def _sync_derived(self, s: int | slice) -> None:
+        a, xp = self._a, self._xp
+        a["inv_ls"][s] = xp.exp(-a["log_ls"][s])
+        a["sf2"][s] = xp.exp(2.0 * a["log_sf"][s])
+        a["sn2"][s] = xp.exp(2.0 * a["log_sn"][s])
+
+    def _init_slot(self, s: int, node: int) -> None:
+        a = self._a
+        a["count"][s] = 0
+        a["log_ls"][s] = self._be.asarray(self.init_log_ls.cpu().numpy() if self._be.is_numpy else self.init_log_ls)
+        a["log_sf"][s] = self._be.asarray(self.init_log_sf.cpu().numpy() if self._be.is_numpy else self.init_log_sf)
+        a["log_sn"][s] = self._be.asarray(self.init_log_sn.cpu().numpy() if self._be.is_numpy else self.init_log_sn)
+        a["rp_step"][s] = self.rprop_init_step
+        a["rp_prev"][s] = 0.0
+        a["slot_node"][s] = node
+        a["node_slot"][node] = s
+        a["child"][node] = -1
+        self._sync_derived(s)
+
+    # ------------------------------------------------------------------------------------------
+    # state dict
+    # ------------------------------------------------------------------------------------------
+    def _save_to_state_dict(self, destination: Any, prefix: str, keep_vars: bool) -> None:
+        self.rng_state.copy_(self._gen.get_state())
+        super()._save_to_state_dict(destination, prefix, keep_vars)
+
+    def _load_from_state_dict(self, state_dict: Any, prefix: str, *args: Any, **kwargs: Any) -> None:
+        key = prefix + "X"
+        if key in state_dict:
+            X = state_dict[key]
+            if tuple(X.shape[1:]) != (self.n_bar, self.input_dim) or tuple(state_dict[prefix + "Y"].shape[2:]) != (self.output_dim,):
+                raise ValueError(
+                    f"state_dict is for n_bar={X.shape[1]}, input_dim={X.shape[2]}, "
+                    f"output_dim={state_dict[prefix + 'Y'].shape[2]}; this model has n_bar={self.n_bar}, "
+                    f"input_dim={self.input_dim}, output_dim={self.output_dim}"
+                )
+            S = int(X.shape[0])
+            if S != self.capacity:
+                self._grow(S) if S > self.capacity else self._shrink(S)
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
+    def _shrink(self, S: int) -> None:
+        for name, (shape, _) in {**self._slot_shapes(S), **self._node_shapes(S)}.items():
+            old = getattr(self, name)
+            self._buffers[name] = torch.zeros(shape, dtype=old.dtype, device=old.device)
+        self._refresh()
+
+    @staticmethod
+    def _post_load(module: "LoGGP", incompatible: Any) -> None:
+        module._gen.set_state(module.rng_state.cpu().clone())
+        module._refresh()
+        module._sync_derived(slice(None))
+
+    # ------------------------------------------------------------------------------------------
+    # random numbers (explicit torch.Generator, pooled)
+    # ------------------------------------------------------------------------------------------
+    def _uniform(self) -> float:
+        a = self._a
+        i = int(a["rng_idx"][0])
+        if i >= _POOL:
+            self.rng_pool.copy_(torch.rand(_POOL, generator=self._gen, dtype=torch.float64))
+            i = 0
+        a["rng_idx"][0] = i + 1
+        return float(a["rng_pool"][i])
+
+    # ------------------------------------------------------------------------------------------
+    # counters
+    # ------------------------------------------------------------------------------------------
+    @property
+    def num_samples(self) -> int:
+        """Number of samples stored in the tree."""
+        return int(self._a["meta"][2])
+
+    @property
+    def num_discarded(self) -> int:
+        """Samples dropped because ``max_leaves`` was reached."""
+        return int(self._a["meta"][3])
+
+    @property
+    def num_leaves(self) -> int:
+        return (int(self._a["meta"][0]) + 1) // 2
+
+    def leaf_ids(self) -> list[int]:
+        """Ids (node indices) of all leaves, ascending."""
+        nn_ = int(self._a["meta"][0])
+        ch = self._t["child"][:nn_, 0]
+        return [int(i) for i in (ch < 0).nonzero()[0]] if self._be.is_numpy else (ch < 0).nonzero().reshape(-1).tolist()
+
+    # ------------------------------------------------------------------------------------------
+    # input validation
+    # ------------------------------------------------------------------------------------------
+    def _to_array(self, v: Any, name: str) -> Any:
+        if isinstance(v, Tensor):
+            if v.is_complex() or v.dtype == torch.bool:
+                raise ValueError(f"{name} must be a real floating tensor, got dtype {v.dtype}")
+            v = v.detach()
+            if self._be.is_numpy:
+                return v.to(device="cpu", dtype=self.X.dtype).numpy()
+            return v.to(device=self.X.device, dtype=self.X.dtype)
+        try:
+            arr = np.asarray(v, dtype=np.float64)
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"{name} must be numeric, got {type(v).__name__}") from e
+        return self._be.asarray(arr)
+
+    def _check_x(self, x: Any, name: str = "x") -> tuple[Any, bool]:
+        xa = self._to_array(x, name)
+        d = self.input_dim
+        single = xa.ndim == 1
+        if single:
+            xa = xa.reshape(1, -1)
+        if xa.ndim != 2 or xa.shape[1] != d:
+            raise ValueError(f"{name} must have shape [{d}] or [M, {d}], got {tuple(xa.shape) if not single else (xa.shape[1],)}")
+        if not self._be.all_finite(xa):
+            raise ValueError(f"{name} contains NaN or inf")
+        return xa, single
+
+    def _check_xy(self, x: Any, y: Any) -> tuple[Any, Any]:
+        xa, single = self._check_x(x, "x")
+        ya = self._to_array(y, "y")
+        B, p = xa.shape[0], self.output_dim
+        if single:
+            if ya.ndim == 0 and p == 1:
+                ya = ya.reshape(1)
+            if tuple(ya.shape) != (p,):
+                raise ValueError(f"y must have shape [{p}] for a single x, got {tuple(ya.shape)}")
+            ya = ya.reshape(1, p)
+        else:
+            if ya.ndim == 1 and p == 1 and ya.shape[0] == B:
+                ya = ya.reshape(B, 1)
+            if tuple(ya.shape) != (B, p):
+                raise ValueError(f"y must have shape [B, {p}] = [{B}, {p}] to match x, got {tuple(ya.shape)}")
+        if not self._be.all_finite(ya):
+            raise ValueError("y contains NaN or inf")
+        return xa, ya
+
+    # ------------------------------------------------------------------------------------------
+    # routing, eq. (6)
+    # ------------------------------------------------------------------------------------------
+    def _prob_right(self, node: int, xj: float) -> float:
+        """p_n(x) of eq. (6): continuous ramp clamp(0.5 + (x_j - s)/o, 0, 1) toward the right child."""
+        t = self._t
+        s = float(t["split_val"][node])
+        o = float(t["overlap"][node])
+        if o > 0.0:
+            v = 0.5 + (xj - s) / o
+            return 0.0 if v <= 0.0 else (1.0 if v >= 1.0 else v)
+        return 1.0 if xj > s else (0.0 if xj < s else 0.5)
+
+    def _route_from(self, node: int, x: Any) -> int:
+        """Step 1): descend by Bernoulli draws from p_n(x) until a leaf is reached."""
+        t = self._t
+        ch = t["child"]
+        while True:
+            left = int(ch[node, 0])
+            if left < 0:
+                return node
+            pr = self._prob_right(node, float(x[int(t["split_dim"][node])]))
+            if pr >= 1.0:
+                node = int(ch[node, 1])
+            elif pr <= 0.0:
+                node = left
+            else:
+                node = int(ch[node, 1]) if self._uniform() < pr else left
+
+    def _leaf_weights(self, x: Any, leaves: set[int] | None = None) -> list[tuple[int, float]]:
+        """Leaves with positive weight w_m(x) = product of p_n along the path (eq. (9))."""
+        t = self._t
+        ch = t["child"]
+        out: list[tuple[int, float]] = []
+        stack = [(0, 1.0)]
+        while stack:
+            node, w = stack.pop()
+            left = int(ch[node, 0])
+            if left < 0:
+                if leaves is None or node in leaves:
+                    out.append((node, w))
+                continue
+            pr = self._prob_right(node, float(x[int(t["split_dim"][node])]))
+            if pr < 1.0:
+                stack.append((left, w * (1.0 - pr)))
+            if pr > 0.0:
+                stack.append((int(ch[node, 1]), w * pr))
+        return out
+
+    def active_leaves(self, x: Any) -> list[int]:
+        """Set A_x = {l : omega_l(x) > 0} (paper 3 Sec. III-C, Algorithm 1 line 6), sorted ids.
+
+        Args:
+            x: ``[d]`` query point.
+        """
+        xa, single = self._check_x(x, "x")
+        if not single and xa.shape[0] != 1:
+            raise ValueError(f"x must have shape [{self.input_dim}], got {tuple(xa.shape)}")
+        return sorted(l for l, _ in self._leaf_weights(xa[0]))
+
+    def leaf_weights(self, x: Any) -> dict[int, float]:
+        """``{leaf_id: omega_l(x)}`` for the leaves with positive weight at ``x`` ``[d]``."""
+        xa, single = self._check_x(x, "x")
+        if not single and xa.shape[0] != 1:
+            raise ValueError(f"x must have shape [{self.input_dim}], got {tuple(xa.shape)}")
+        return dict(self._leaf_weights(xa[0]))
+
+    # ------------------------------------------------------------------------------------------
+    # kernel (eq. (2)) and leaf math
+    # ------------------------------------------------------------------------------------------
+    def _kvec(self, s: int, n: int, x: Any) -> Any:
+        """k(X_s, x) for all outputs: ``[p, n]``."""
+        a, xp = self._a, self._xp
+        diff = a["X"][s, :n] - x  # [n, d]
+        u = diff[None, :, :] * a["inv_ls"][s][:, None, :]  # [p, n, d]
+        return a["sf2"][s][:, None] * xp.exp(-0.5 * (u * u).sum(-1))
+
+    def _kmat(self, Xs: Any, inv_ls: Any, sf2: float) -> Any:
+        """Noise-free kernel matrix ``[n, n]`` of eq. (2) for one output."""
+        xp = self._xp
+        U = (Xs - Xs.mean(0)) * inv_ls
+        sq = (U * U).sum(1)
+        r2 = self._be.clamp_min(sq[:, None] + sq[None, :] - 2.0 * (U @ U.T), 0.0)
+        return sf2 * xp.exp(-0.5 * r2)
+
+    def _kcross(self, Xq: Any, Xs: Any, inv_ls: Any, sf2: float) -> Any:
+        """Cross kernel ``[m, n]`` (eq. (2))."""
+        xp = self._xp
+        c = Xs.mean(0)
+        Uq = (Xq - c) * inv_ls
+        Us = (Xs - c) * inv_ls
+        r2 = self._be.clamp_min((Uq * Uq).sum(1)[:, None] + (Us * Us).sum(1)[None, :] - 2.0 * (Uq @ Us.T), 0.0)
+        return sf2 * xp.exp(-0.5 * r2)
+
+    def _refactor(self, s: int) -> bool:
+        """Cholesky of slot ``s`` from scratch for every output (O(n^3)); False if not PD."""
+        a, be = self._a, self._be
+        n = int(a["count"][s])
+        if n == 0:
+            return True
+        Xs = a["X"][s, :n]
+        facs = []
+        for i in range(self.output_dim):
+            K = self._kmat(Xs, a["inv_ls"][s, i], float(a["sf2"][s, i]))
+            be.add_diag_(K, float(a["sn2"][s, i]))
+            Lc = be.cholesky(K)
+            if Lc is None:
+                return False
+            facs.append(Lc)
+        for i, Lc in enumerate(facs):
+            a["L"][s, i, :n, :n] = Lc
+            a["z"][s, i, :n] = be.solve(s, i, n, a["Y"][s, :n, i])
+        return True
+
+    def _add_to_slot(self, s: int, x: Any, y: Any) -> None:
+        """Step 5): rank-one extension of the leaf's Cholesky factor and of z = L^{-1} y."""
+        a, be = self._a, self._be
+        n = int(a["count"][s])
+        L, z = a["L"], a["z"]
+        sf2, sn2 = a["sf2"][s], a["sn2"][s]
+        if n == 0:
+            for i in range(self.output_dim):
+                dd = math.sqrt(float(sf2[i]) + float(sn2[i]))
+                L[s, i, 0, 0] = dd
+                z[s, i, 0] = y[i] / dd
+        else:
+            k = self._kvec(s, n, x)
+            for i in range(self.output_dim):
+                v = be.solve(s, i, n, k[i])
+                c = float(sf2[i]) + float(sn2[i])
+                d2 = c - float(v @ v)
+                dd = math.sqrt(d2 if d2 > 1e-12 * c else 1e-12 * c)
+                L[s, i, n, :n] = v
+                L[s, i, n, n] = dd
+                z[s, i, n] = (y[i] - v @ z[s, i, :n]) / dd
+        a["X"][s, n] = x
+        a["Y"][s, n] = y
+        a["count"][s] = n + 1
+
+    # ------------------------------------------------------------------------------------------
+    # splitting, steps 3)-4)
+    # ------------------------------------------------------------------------------------------
+    def _new_slot(self) -> int:
+        a = self._a
+        S = int(a["meta"][1])
+        if S >= self.capacity:
+            new_S = 2 * self.capacity
+            if self.max_leaves is not None:
+                new_S = min(new_S, self.max_leaves)
+            self._grow(new_S)
+            a = self._a
+        a["meta"][1] = S + 1
+        return S
+
+    def _split(self, leaf: int) -> bool:
+        """Split a full leaf along the dimension of largest spread at the data mean (step 3))."""
+        a, be = self._a, self._be
+        if self.max_leaves is not None and self.num_leaves >= self.max_leaves:
+            return False
+        s = int(a["node_slot"][leaf])
+        n = int(a["count"][s])
+        Xs = be.copy(a["X"][s, :n])
+        Ys = be.copy(a["Y"][s, :n])
+        ext = be.colmax(Xs) - be.colmin(Xs)
+        j = int(ext.argmax())
+        e = float(ext[j])
+        sv = float(Xs[:, j].mean())
+        o = self.overlap_ratio * e
+        # distribute the data by Bernoulli draws from eq. (6)
+        right = []
+        a["split_dim"][leaf] = j
+        a["split_val"][leaf] = sv
+        a["overlap"][leaf] = o
+        for r in range(n):
+            pr = self._prob_right(leaf, float(Xs[r, j]))
+            right.append(pr >= 1.0 or (pr > 0.0 and self._uniform() < pr))
+        s2 = self._new_slot()
+        a = self._a
+        nn_ = int(a["meta"][0])
+        if nn_ + 2 > a["child"].shape[0]:  # pragma: no cover - node capacity is 2 * slots
+            raise RuntimeError("node capacity exhausted")
+        lnode, rnode = nn_, nn_ + 1
+        a["meta"][0] = nn_ + 2
+        a["child"][leaf, 0] = lnode
+        a["child"][leaf, 1] = rnode
+        a["node_slot"][leaf] = -1
+        a["parent"][lnode] = leaf
+        a["parent"][rnode] = leaf
+        a["child"][lnode] = -1
+        a["child"][rnode] = -1
+        # hyperparameters and RPROP state inherited from the parent
+        for name in ("log_ls", "log_sf", "log_sn", "rp_step", "rp_prev", "inv_ls", "sf2", "sn2"):
+            a[name][s2] = a[name][s]
+        ri = [r for r in range(n) if right[r]]
+        li = [r for r in range(n) if not right[r]]
+        for slot, idx, node in ((s, li, lnode), (s2, ri, rnode)):
+            m = len(idx)
+            if m:
+                ii = np.asarray(idx) if be.is_numpy else torch.as_tensor(idx, device=Xs.device)
+                a["X"][slot, :m] = Xs[ii]
+                a["Y"][slot, :m] = Ys[ii]
+            a["count"][slot] = m
+            a["slot_node"][slot] = node
+            a["node_slot"][node] = slot
+            if not self._refactor(slot):  # pragma: no cover - principal submatrix of a PD matrix
+                raise RuntimeError("refactorisation of a child failed")
+        return True
+
+    # ------------------------------------------------------------------------------------------
+    # online hyperparameters, eqs. (7)-(8)
+    # ------------------------------------------------------------------------------------------
+    def _lml_grad(self, s: int, i: int) -> tuple[Any, Any]:
+        """Gradient of eq. (3) w.r.t. theta~ = [log l, log sigma_f, log sigma_n] via eq. (7).
+
+        Returns ``(grad [d + 2], Kf [n, n])``.
+        """
+        a, be, xp = self._a, self._be, self._xp
+        n = int(a["count"][s])
+        Xs = a["X"][s, :n]
+        inv_ls = a["inv_ls"][s, i]
+        sf2, sn2 = float(a["sf2"][s, i]), float(a["sn2"][s, i])
+        Kinv = be.chol_inverse_slot(s, i, n)
+        alpha = be.solve_t(s, i, n, a["z"][s, i, :n])
+        U = (Xs - Xs.mean(0)) * inv_ls
+        sq = (U * U).sum(1)
+        r2 = be.clamp_min(sq[:, None] + sq[None, :] - 2.0 * (U @ U.T), 0.0)
+        Kf = sf2 * xp.exp(-0.5 * r2)
+        W = alpha[:, None] * alpha[None, :] - Kinv  # alpha alpha^T - K~^{-1}
+        A = W * Kf
+        rs = A.sum(1)
+        g = be.zeros(self.input_dim + 2)
+        g[: self.input_dim] = (rs[:, None] * U * U).sum(0) - (U * (A @ U)).sum(0)
+        g[self.input_dim] = A.sum()
+        g[self.input_dim + 1] = sn2 * (W.diagonal().sum())
+        return g, Kf
+
+    def _hyper_step(self, s: int) -> bool:
+        """One RPROP (iRprop-) or steepest-ascent step of the leaf's LML per output, eq. (8).
+
+        The leaf is refactorised with the new hyperparameters; if that fails the old
+        hyperparameters and factor are kept.  Returns True if a step was accepted for all outputs.
+        """
+        a, be, xp = self._a, self._be, self._xp
+        n = int(a["count"][s])
+        if n < 2:
+            return False
+        d = self.input_dim
+        Xs = a["X"][s, :n]
+        lo, hi = math.log(self.hyper_bounds[0]), math.log(self.hyper_bounds[1])
+        lo_n = math.log(self.noise_min)
+        ok_all = True
+        for i in range(self.output_dim):
+            g, _ = self._lml_grad(s, i)
+            if not be.all_finite(g):
+                ok_all = False
+                continue
+            theta = be.zeros(d + 2)
+            theta[:d] = a["log_ls"][s, i]
+            theta[d] = a["log_sf"][s, i]
+            theta[d + 1] = a["log_sn"][s, i]
+            if self.hyper_update == "rprop":
+                prod = g * a["rp_prev"][s, i]
+                pos, neg = prod > 0, prod < 0
+                step = be.clip(a["rp_step"][s, i] * (1.0 + (_ETA_PLUS - 1.0) * pos - (1.0 - _ETA_MINUS) * neg), _STEP_MIN, _STEP_MAX)
+                g_eff = g * (~neg)  # iRprop-: no step (and no memory) after a sign change
+                new = theta + xp.sign(g_eff) * step
+            else:
+                g_eff = g
+                step = None
+                new = theta + self.lr * g
+            new[:d] = be.clip(new[:d], lo, hi)
+            new[d] = min(max(float(new[d]), lo), hi)
+            new[d + 1] = min(max(float(new[d + 1]), lo_n), hi)
+            inv_ls = xp.exp(-new[:d])
+            sf2 = math.exp(2.0 * float(new[d]))
+            sn2 = math.exp(2.0 * float(new[d + 1]))
+            K = self._kmat(Xs, inv_ls, sf2)
+            be.add_diag_(K, sn2)
+            Lc = be.cholesky(K)
+            if Lc is None:
+                ok_all = False
+                if step is not None:
+                    a["rp_step"][s, i] = be.clamp_min(a["rp_step"][s, i] * _ETA_MINUS, _STEP_MIN)
+                    a["rp_prev"][s, i] = 0.0
+                continue
+            a["L"][s, i, :n, :n] = Lc
+            a["z"][s, i, :n] = be.solve(s, i, n, a["Y"][s, :n, i])
+            a["log_ls"][s, i] = new[:d]
+            a["log_sf"][s, i] = new[d]
+            a["log_sn"][s, i] = new[d + 1]
+            a["inv_ls"][s, i] = inv_ls
+            a["sf2"][s, i] = sf2
+            a["sn2"][s, i] = sn2
+            if step is not None:
+                a["rp_step"][s, i] = step
+                a["rp_prev"][s, i] = g_eff
+        return ok_all
+
+    # ------------------------------------------------------------------------------------------
+    # public: update
+    # ------------------------------------------------------------------------------------------
+    def update(self, x: Any, y: Any) -> None:
+        """Add training pairs (steps 1)-5) of paper 1 Sec. III-B), one at a time in order.
+
+        Args:
+            x: ``[d]`` or ``[B, d]`` inputs.
+            y: ``[p]`` or ``[B, p]`` targets (``[B]`` allowed when p = 1).
+
+        Raises:
+            ValueError: wrong shape or NaN/inf; the model is left unchanged.
+        """
+        xa, ya = self._check_xy(x, y)
+        for b in range(xa.shape[0]):
+            self._update_one(xa[b], ya[b])
+
+    def _update_one(self, x: Any, y: Any) -> None:
+        a = self._a
+        leaf = self._route_from(0, x)
+        guard = 0
+        while int(a["count"][int(a["node_slot"][leaf])]) >= self.n_bar:
+            guard += 1
+            with self._blas:
+                ok = guard <= 64 and self._split(leaf)
+            if not ok:
+                a["meta"][3] += 1
+                return
+            a = self._a
+            leaf = self._route_from(leaf, x)
+        s = int(a["node_slot"][leaf])
+        self._add_to_slot(s, x, y)
+        if self.hyper_update is not None:
+            with self._blas:
+                self._hyper_step(s)
+        self._a["meta"][2] += 1
+
+    # ------------------------------------------------------------------------------------------
+    # public: prediction
+    # ------------------------------------------------------------------------------------------
+    def _leaf_predict_one(self, s: int, x: Any) -> tuple[list[float], list[float], list[float]]:
+        """Mean, latent variance and sigma_f^2 of every output of leaf slot ``s`` at ``x`` ``[d]``."""
+        a, be = self._a, self._be
+        n = int(a["count"][s])
+        sf2 = a["sf2"][s]
+        if n == 0:
+            return [0.0] * self.output_dim, [float(v) for v in sf2], [float(v) for v in sf2]
+        k = self._kvec(s, n, x)
+        mus, vs, fs = [], [], []
+        for i in range(self.output_dim):
+            v = be.solve(s, i, n, k[i])
+            f = float(sf2[i])
+            mus.append(float(v @ a["z"][s, i, :n]))
+            vs.append(max(f - float(v @ v), 0.0))
+            fs.append(f)
+        return mus, vs, fs
+
+    def _aggregate(self, ws: Sequence[float], mus: Sequence[Sequence[float]], vs: Sequence[Sequence[float]], fs: Sequence[Sequence[float]]) -> tuple[list[float], list[float]]:
+        p = self.output_dim
+        mean, var = [0.0] * p, [0.0] * p
+        if self.aggregation == "moe":
+            tw = sum(ws)
+            for i in range(p):
+                m = sum(w * mu[i] for w, mu in zip(ws, mus)) / tw
+                s2 = sum(w * (v[i] + mu[i] * mu[i]) for w, mu, v in zip(ws, mus, vs)) / tw
+                mean[i], var[i] = m, max(s2 - m * m, 0.0)
+        else:
+            for i in range(p):
+                prec = sum(w / max(v[i], 1e-14 * f[i]) for w, v, f in zip(ws, vs, fs))
+                num = sum(w * mu[i] / max(v[i], 1e-14 * f[i]) for w, mu, v, f in zip(ws, mus, vs, fs))
+                var[i] = 1.0 / prec
+                mean[i] = num / prec
+        return mean, var
+
+    def predict(self, x: Any, leaves: Iterable[int] | None = None, aggregation: str | None = None) -> tuple[Tensor, Tensor]:
+        """Aggregated posterior mean and variance (paper 1 eq. (9) / paper 3 eq. (8)).
+
+        Only leaves with omega_l(x) > 0 are evaluated.  With ``leaves`` given, the sum runs over
+        that subset only (paper 3 eq. (13)); MoE weights are renormalised over the subset.
+
+        Args:
+            x: ``[d]`` or ``[M, d]`` query points.
+            leaves: optional subset of leaf ids.
+            aggregation: override of the model's ``aggregation`` ("moe" or "gpoe").
+
+        Returns:
+            ``(mean, var)``, each ``[p]`` (single x) or ``[M, p]``; ``var`` is the latent
+            (noise-free) variance.  A query with no active leaf in ``leaves`` gets mean 0 and
+            variance = prior sigma_f^2 of the root's initial hyperparameters.
+        """
+        agg = aggregation or self.aggregation
+        if agg not in ("moe", "gpoe"):
+            raise ValueError(f"aggregation must be 'moe' or 'gpoe', got {agg!r}")
+        xa, single = self._check_x(x, "x")
+        sub = self._leaf_set(leaves)
+        saved, self.aggregation = self.aggregation, agg
+        try:
+            if xa.shape[0] <= 4:
+                rows = [self._predict_one(xa[r], sub) for r in range(xa.shape[0])]
+                mean = torch.tensor([r[0] for r in rows], dtype=self.X.dtype, device=self.X.device)
+                var = torch.tensor([r[1] for r in rows], dtype=self.X.dtype, device=self.X.device)
+            else:
+                mean, var = self._predict_batch(xa, sub)
+        finally:
+            self.aggregation = saved
+        if single:
+            return mean[0], var[0]
+        return mean, var
+
+    def _leaf_set(self, leaves: Iterable[int] | None) -> set[int] | None:
+        if leaves is None:
+            return None
+        sub = {int(l) for l in leaves}
+        valid = set(self.leaf_ids())
+        bad = sub - valid
+        if bad:
+            raise ValueError(f"leaves contains ids that are not leaves: {sorted(bad)[:10]}")
+        return sub
+
+    def _predict_one(self, x: Any, sub: set[int] | None) -> tuple[list[float], list[float]]:
+        lw = self._leaf_weights(x, sub)
+        if not lw:
+            f = [math.exp(2.0 * float(v)) for v in self.init_log_sf.tolist()]
+            return [0.0] * self.output_dim, f
+        ws, mus, vs, fs = [], [], [], []
+        nodeslot = self._t["node_slot"]
+        for leaf, w in lw:
+            m, v, f = self._leaf_predict_one(int(nodeslot[leaf]), x)
+            ws.append(w)
+            mus.append(m)
+            vs.append(v)
+            fs.append(f)
+        return self._aggregate(ws, mus, vs, fs)
+
+    def _route_batch(self, xq: np.ndarray, sub: set[int] | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """All (query, leaf, weight) triples with positive weight, vectorised over the queries."""
+        t = self._t
+        if self._be.is_numpy:
+            ch, sd, sv, ov = t["child"], t["split_dim"], t["split_val"], t["overlap"]
+        else:
+            ch, sd, sv, ov = (t[k].cpu().numpy() for k in ("child", "split_dim", "split_val", "overlap"))
+        M = xq.shape[0]
+        pts = np.arange(M)
+        nodes = np.zeros(M, dtype=np.int64)
+        w = np.ones(M)
+        done_p, done_n, done_w = [], [], []
+        while pts.size:
+            left = ch[nodes, 0]
+            leaf = left < 0
+            if leaf.any():
+                done_p.append(pts[leaf])
+                done_n.append(nodes[leaf])
+                done_w.append(w[leaf])
+            inner = ~leaf
+            pts, nodes, w, left = pts[inner], nodes[inner], w[inner], left[inner]
+            if not pts.size:
+                break
+            xj = xq[pts, sd[nodes]]
+            o = ov[nodes]
+            s = sv[nodes]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                ramp = np.clip(0.5 + (xj - s) / o, 0.0, 1.0)
+            pr = np.where(o > 0, ramp, np.where(xj > s, 1.0, np.where(xj < s, 0.0, 0.5)))
+            right = ch[nodes, 1]
+            gl, gr = pr < 1.0, pr > 0.0
+            pts = np.concatenate([pts[gl], pts[gr]])
+            nodes = np.concatenate([left[gl], right[gr]])
+            w = np.concatenate([w[gl] * (1.0 - pr[gl]), w[gr] * pr[gr]])
+        P = np.concatenate(done_p) if done_p else np.zeros(0, dtype=np.int64)
+        Nd = np.concatenate(done_n) if done_n else np.zeros(0, dtype=np.int64)
+        W = np.concatenate(done_w) if done_w else np.zeros(0)
+        if sub is not None:
+            keep = np.isin(Nd, np.fromiter(sub, dtype=np.int64, count=len(sub)))
+            P, Nd, W = P[keep], Nd[keep], W[keep]
+        return P, Nd, W
+
+    def _leaf_entries(self, xa: Any, sub: set[int] | None) -> tuple[np.ndarray, ...]:
+        """Route all queries and evaluate every (query, active leaf) pair.
+
+        Returns ``(P, Nd, W, mu_e [E, p], var_e [E, p], f_e [E, p])`` with one row per pair.
+        """
+        a, be = self._a, self._be
+        p = self.output_dim
+        xq = xa if be.is_numpy else xa.cpu().numpy()
+        P, Nd, W = self._route_batch(np.asarray(xq, dtype=np.float64), sub)
+        order = np.argsort(Nd, kind="stable")
+        P, Nd, W = P[order], Nd[order], W[order]
+        mu_e = np.zeros((P.size, p))
+        var_e = np.zeros((P.size, p))
+        f_e = np.zeros((P.size, p))
+        bounds = np.flatnonzero(np.diff(Nd)) + 1
+        starts = np.concatenate([[0], bounds]) if P.size else np.zeros(0, dtype=np.int64)
+        ends = np.concatenate([bounds, [P.size]]) if P.size else np.zeros(0, dtype=np.int64)
+        nodeslot = self._t["node_slot"]
+        for st, en in zip(starts.tolist(), ends.tolist()):
+            s = int(nodeslot[int(Nd[st])])
+            n = int(a["count"][s])
+            idx = P[st:en]
+            qi = xa[idx] if be.is_numpy else xa[torch.as_tensor(idx, device=xa.device)]
+            for i in range(p):
+                f = float(a["sf2"][s, i])
+                f_e[st:en, i] = f
+                if n == 0:
+                    var_e[st:en, i] = f
+                    continue
+                Kq = self._kcross(qi, a["X"][s, :n], a["inv_ls"][s, i], f)
+                V = be.solve_rows(s, i, n, Kq)
+                mu = V @ a["z"][s, i, :n]
+                vv = f - (V * V).sum(1)
+                if not be.is_numpy:
+                    mu, vv = mu.cpu().numpy(), vv.cpu().numpy()
+                mu_e[st:en, i] = mu
+                var_e[st:en, i] = np.maximum(vv, 0.0)
+        return P, Nd, W, mu_e, var_e, f_e
+
+    def _predict_batch(self, xa: Any, sub: set[int] | None) -> tuple[Tensor, Tensor]:
+        """Batched path: route all queries, then one [m, n] triangular solve per (leaf, output)."""
+        p = self.output_dim
+        M = xa.shape[0]
+        P, Nd, W, mu_e, var_e, f_e = self._leaf_entries(xa, sub)
+        mean = np.zeros((M, p))
+        var = np.zeros((M, p))
+        Wc = W[:, None]
+        if self.aggregation == "moe":
+            tw = np.zeros(M)
+            np.add.at(tw, P, W)
+            np.add.at(mean, P, Wc * mu_e)
+            np.add.at(var, P, Wc * (var_e + mu_e * mu_e))
+            has = tw > 0
+            mean[has] /= tw[has, None]
+            var[has] = np.maximum(var[has] / tw[has, None] - mean[has] ** 2, 0.0)
+        else:
+            prec = np.zeros((M, p))
+            ve = np.maximum(var_e, 1e-14 * f_e)
+            np.add.at(prec, P, Wc / ve)
+            np.add.at(mean, P, Wc * mu_e / ve)
+            has = prec[:, 0] > 0
+            mean[has] /= prec[has]
+            var[has] = 1.0 / prec[has]
+        tw_any = np.zeros(M)
+        np.add.at(tw_any, P, W)
+        none = tw_any <= 0
+        if none.any():
+            mean[none] = 0.0
+            var[none] = np.exp(2.0 * self.init_log_sf.cpu().numpy())[None, :]
+        dt, dev = self.X.dtype, self.X.device
+        return torch.as_tensor(mean, dtype=dt, device=dev), torch.as_tensor(var, dtype=dt, device=dev)
+
+    def forward(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        """Alias of :meth:`predict`."""
+        return self.predict(x)
+
+    # ------------------------------------------------------------------------------------------
+    # public: error bound, paper 3 eqs. (10)-(12)
+    # ------------------------------------------------------------------------------------------
+    def beta(self, lower: Any, upper: Any, delta: float = 0.01, tau: float = 1e-4) -> float:
+        """beta(delta, rho) of paper 3 eq. (11) with rho = tau on the box [lower, upper]."""
+        lo = np.asarray(self._to_array(lower, "lower") if not isinstance(lower, Tensor) else lower.detach().cpu().numpy(), dtype=np.float64)
+        hi = np.asarray(self._to_array(upper, "upper") if not isinstance(upper, Tensor) else upper.detach().cpu().numpy(), dtype=np.float64)
+        d = self.input_dim
+        if lo.shape != (d,) or hi.shape != (d,):
+            raise ValueError(f"lower and upper must have shape [{d}], got {lo.shape} and {hi.shape}")
+        if not (np.isfinite(lo).all() and np.isfinite(hi).all()) or not (hi > lo).all():
+            raise ValueError("lower and upper must be finite with upper > lower elementwise")
+        if not (0.0 < delta < 1.0):
+            raise ValueError(f"delta must be in (0, 1), got {delta}")
+        if not tau > 0:
+            raise ValueError(f"tau must be > 0, got {tau}")
+        r = float((hi - lo).max())  # max ||x - x'||_inf over the box
+        nl = self.num_leaves
+        return 2.0 * (0.5 * d * math.log(d) + math.log(nl) + d * math.log(r)) - 2.0 * (math.log(delta) + d * math.log(2.0 * tau))
+
+    def _leaf_lipschitz(self, s: int, tau: float) -> tuple[np.ndarray, np.ndarray]:
+        """Per-output Lipschitz constant of mu_l and modulus of continuity of sigma_l at tau.
+
+        For the SE kernel, L_k = sigma_f^2 exp(-1/2) / min_i l_i; L_mu = L_k sqrt(n) ||alpha||
+        and omega_sigma(tau) = sqrt(2 tau L_k (1 + n ||K~^{-1}|| max k)), with
+        ||K~^{-1}|| <= 1/sigma_n^2 and max k = sigma_f^2 (Lederer et al. 2019, the bound behind
+        paper 3 Lemma 1).
+        """
+        a, be = self._a, self._be
+        n = int(a["count"][s])
+        p = self.output_dim
+        Lmu, ws = np.zeros(p), np.zeros(p)
+        for i in range(p):
+            sf2, sn2 = float(a["sf2"][s, i]), float(a["sn2"][s, i])
+            Lk = sf2 * math.exp(-0.5) * float(a["inv_ls"][s, i].max())
+            if n:
+                alpha = be.solve_t(s, i, n, a["z"][s, i, :n])
+                Lmu[i] = Lk * math.sqrt(n) * float((alpha * alpha).sum()) ** 0.5
+            ws[i] = math.sqrt(2.0 * tau * Lk * (1.0 + n * sf2 / sn2))
+        return Lmu, ws
+
+    def error_bound(
+        self,
+        x: Any,
+        lower: Any,
+        upper: Any,
+        delta: float = 0.01,
+        tau: float = 1e-4,
+        lipschitz_f: float | None = None,
+        leaves: Iterable[int] | None = None,
+    ) -> Tensor:
+        """Probabilistic uniform error bound eta(x) of paper 3 eqs. (10)-(12).
+
+        eta = sqrt(beta) sum_l c_l sigma_l + sum_l c_l (L_mu_l tau + sqrt(beta) omega_sigma_l(tau))
+        + L_f tau, with c_l = omega_l sigma~^2 / sigma_l^2 (gPoE, eq. (10)) or the normalised MoE
+        weight omega_l / sum omega (MoE: |f - sum w mu_l| <= sum w |f - mu_l|).  rho = tau.
+
+        Args:
+            x: ``[d]`` or ``[M, d]``.
+            lower, upper: ``[d]`` corners of the compact domain Omega.
+            delta: confidence, bound holds with probability >= 1 - delta.
+            tau: grid constant rho = tau of the covering argument.
+            lipschitz_f: L_f of the unknown function; None uses the heuristic
+                max over active leaves of sigma_f ||1/l|| sqrt(2 log(2 d / delta)).
+            leaves: optional subset of leaves (eq. (13)).
+
+        Returns:
+            ``[p]`` or ``[M, p]``.
+        """
+        beta = self.beta(lower, upper, delta, tau)
+        sb = math.sqrt(max(beta, 0.0))
+        xa, single = self._check_x(x, "x")
+        sub = self._leaf_set(leaves)
+        M, p = xa.shape[0], self.output_dim
+        P, Nd, W, mu_e, var_e, f_e = self._leaf_entries(xa, sub)
+        nodeslot = self._t["node_slot"]
+        cache: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        Lmu_e = np.zeros((P.size, p))
+        ws_e = np.zeros((P.size, p))
+        lf_e = np.zeros((P.size, p))
+        a = self._a
+        for r, leaf in enumerate(Nd.tolist()):
+            if leaf not in cache:
+                s = int(nodeslot[leaf])
+                Lmu, wsig = self._leaf_lipschitz(s, tau)
+                inv = np.asarray(a["inv_ls"][s] if self._be.is_numpy else a["inv_ls"][s].cpu().numpy())
+                sf = np.sqrt(np.asarray(a["sf2"][s] if self._be.is_numpy else a["sf2"][s].cpu().numpy()))
+                lf = sf * np.sqrt((inv * inv).sum(-1)) * math.sqrt(2.0 * math.log(2.0 * self.input_dim / delta))
+                cache[leaf] = (Lmu, wsig, lf)
+            Lmu_e[r], ws_e[r], lf_e[r] = cache[leaf]
+        ve = np.maximum(var_e, 1e-14 * f_e)
+        Wc = W[:, None]
+        if self.aggregation == "gpoe":
+            prec = np.zeros((M, p))
+            np.add.at(prec, P, Wc / ve)
+            c = Wc / ve / np.maximum(prec[P], 1e-300)
+        else:
+            tw = np.zeros(M)
+            np.add.at(tw, P, W)
+            c = Wc / np.maximum(tw[P], 1e-300)[:, None]
+        eta = np.zeros((M, p))
+        np.add.at(eta, P, c * (sb * np.sqrt(ve) + Lmu_e * tau + sb * ws_e))
+        if lipschitz_f is None:
+            lf = np.zeros((M, p))
+            np.maximum.at(lf, P, lf_e)
+        else:
+            if not (math.isfinite(lipschitz_f) and lipschitz_f >= 0):
+                raise ValueError(f"lipschitz_f must be finite and >= 0, got {lipschitz_f}")
+            lf = np.full((M, p), float(lipschitz_f))
+        eta += lf * tau
+        out = torch.as_tensor(eta, dtype=self.X.dtype, device=self.X.device)
+        return out[0] if single else out
+
+    # ------------------------------------------------------------------------------------------
+    # public: leaf export / import (networked scheme, paper 3 Sec. III-D)
+    # ------------------------------------------------------------------------------------------
+    def _check_leaf(self, leaf_id: int) -> int:
+        nn_ = int(self._a["meta"][0])
+        if not isinstance(leaf_id, (int, np.integer)) or not (0 <= int(leaf_id) < nn_) or int(self._t["child"][int(leaf_id), 0]) >= 0:
+            raise ValueError(f"leaf_id must be the id of a leaf (see leaf_ids()), got {leaf_id!r}")
+        return int(self._t["node_slot"][int(leaf_id)])
+
+    def export_leaf(self, leaf_id: int) -> dict[str, Tensor]:
+        """Copy of one leaf's data and state.
+
+        Returns:
+            ``{"X": [n, d], "Y": [n, p], "log_lengthscale": [p, d], "log_signal_std": [p],
+            "log_noise_std": [p], "L": [p, n, n] (lower), "z": [p, n], "rprop_step": [p, d + 2],
+            "rprop_prev": [p, d + 2]}`` (tensors on the model's device and dtype).
+        """
+        s = self._check_leaf(leaf_id)
+        n = int(self._a["count"][s])
+        return {
+            "X": self.X[s, :n].clone(),
+            "Y": self.Y[s, :n].clone(),
+            "log_lengthscale": self.log_ls[s].clone(),
+            "log_signal_std": self.log_sf[s].clone(),
+            "log_noise_std": self.log_sn[s].clone(),
+            "L": torch.tril(self.L[s, :, :n, :n]).clone(),
+            "z": self.z[s, :, :n].clone(),
+            "rprop_step": self.rp_step[s].clone(),
+            "rprop_prev": self.rp_prev[s].clone(),
+        }
+
+    def import_leaf(self, leaf_id: int, data: dict[str, Tensor]) -> None:
+        """Replace the data (and optionally hyperparameters) of leaf ``leaf_id``.
+
+        ``data`` needs ``"X" [n, d]`` and ``"Y" [n, p]`` with n <= n_bar; ``"log_lengthscale"``,
+        ``"log_signal_std"``, ``"log_noise_std"``, ``"rprop_step"``, ``"rprop_prev"`` are optional
+        (default: keep the leaf's).  The factor is recomputed from X, Y (``"L"``/``"z"`` in
+        ``data`` are ignored), so an import can never install an inconsistent factor.  On any
+        error the leaf is unchanged.
+        """
+        s = self._check_leaf(leaf_id)
+        if not isinstance(data, dict) or "X" not in data or "Y" not in data:
+            raise ValueError("data must be a dict with at least 'X' [n, d] and 'Y' [n, p]")
+        d, p = self.input_dim, self.output_dim
+        X = torch.as_tensor(data["X"], dtype=self.X.dtype, device=self.X.device)
+        Y = torch.as_tensor(data["Y"], dtype=self.X.dtype, device=self.X.device)
+        if X.ndim != 2 or X.shape[1] != d or X.shape[0] > self.n_bar:
+            raise ValueError(f"data['X'] must have shape [n, {d}] with n <= n_bar={self.n_bar}, got {tuple(X.shape)}")
+        n = X.shape[0]
+        if tuple(Y.shape) != (n, p):
+            raise ValueError(f"data['Y'] must have shape [{n}, {p}], got {tuple(Y.shape)}")
+        shapes = {"log_lengthscale": (p, d), "log_signal_std": (p,), "log_noise_std": (p,), "rprop_step": (p, d + 2), "rprop_prev": (p, d + 2)}
+        extra = {}
+        for k, shp in shapes.items():
+            if k in data:
+                t = torch.as_tensor(data[k], dtype=self.X.dtype, device=self.X.device)
+                if tuple(t.shape) != shp:
+                    raise ValueError(f"data[{k!r}] must have shape {list(shp)}, got {tuple(t.shape)}")
+                extra[k] = t
+        for k, t in (("X", X), ("Y", Y), *extra.items()):
+            if not bool(torch.isfinite(t).all()):
+                raise ValueError(f"data[{k!r}] contains NaN or inf")
+        names = {"log_lengthscale": "log_ls", "log_signal_std": "log_sf", "log_noise_std": "log_sn", "rprop_step": "rp_step", "rprop_prev": "rp_prev"}
+        backup = {k: getattr(self, k)[s].clone() for k in ("X", "Y", "L", "z", "count", "log_ls", "log_sf", "log_sn", "rp_step", "rp_prev", "inv_ls", "sf2", "sn2")}
+        with torch.no_grad():
+            self.X[s, :n] = X
+            self.Y[s, :n] = Y
+            self.count[s] = n
+            for k, t in extra.items():
+                getattr(self, names[k])[s] = t
+        self._sync_derived(s)
+        if not self._refactor(s):
+            with torch.no_grad():
+                for k, t in backup.items():
+                    getattr(self, k)[s] = t
+            raise ValueError("imported leaf data give a kernel matrix that is not positive definite")
+        old_n = int(backup["count"])
+        self._a["meta"][2] += n - old_n
