@@ -1,0 +1,264 @@
+"""Closed-loop experiment of paper 3 Sec. V: feedback-linearising control (19) with a networked LoG-GP.
+
+The plant is simulated directly with MuJoCo at 1 kHz (``mj_step`` with the control torque in
+``qfrc_applied``), bypassing the gym wrapper for speed. Per step:
+
+    x = [q, qd];  M = M(q) (known input gain g = M^{-1}, Assumption 3)
+    u = M (qdd_ref - mu(x) + nu),   nu = -k_c (lambda e_q + e_qd)             (eq. (19))
+    qdd = f(x) + M^{-1} u,          f(x) = M^{-1} (qfrc_passive - qfrc_bias)  (unknown part)
+
+Every ``tau = 10 ms`` a training pair ``(x_n, y_n = qdd - M^{-1} u + eps)``, ``eps ~ N(0, sigma_y^2)``
+(Assumption 2), is offered to the learner; with state noise the learner and the feedback law see
+``x + N(0, sigma_x^2)``. The mean ``mu`` is the local prediction of eq. (13).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+import numpy as np
+import torch
+
+from rehyb_torch.networked.bounds import TrackingErrorBound
+from rehyb_torch.networked.scheme import NetworkConfig, NetworkedLoGGP
+from rehyb_torch.networked.tree import GPHyper
+
+__all__ = [
+    "TABLE_I",
+    "PAPER_T_S",
+    "MujocoPlant",
+    "RunResult",
+    "feedback_linearising_control",
+    "estimate_lipschitz_f",
+    "reference_lipschitz",
+    "make_model",
+    "run_closed_loop",
+]
+
+#: Table I of paper 3: bandwidth B [samples/s], delay T_d [s], state-noise std sigma_x [rad].
+TABLE_I: dict[str, dict[str, float]] = {
+    "low_bandwidth": {"bandwidth": 1500.0, "delay": 0.1, "state_noise": 0.0},
+    "medium_bandwidth": {"bandwidth": 3000.0, "delay": 0.1, "state_noise": 0.0},
+    "high_bandwidth": {"bandwidth": 10000.0, "delay": 0.1, "state_noise": 0.0},
+    "large_delay": {"bandwidth": 10000.0, "delay": 1.0, "state_noise": 0.0},
+    "state_noise": {"bandwidth": 1500.0, "delay": 0.1, "state_noise": 1e-4},
+}
+#: T_s [s] reported in Table I (``None``: learning never stopped).
+PAPER_T_S: dict[str, float | None] = {
+    "low_bandwidth": 44.67,
+    "medium_bandwidth": 60.04,
+    "high_bandwidth": None,
+    "large_delay": 30.81,
+    "state_noise": 43.13,
+}
+
+
+class MujocoPlant:
+    """A MuJoCo model driven by joint torques (``qfrc_applied``), contacts/limits as in the XML.
+
+    ``state() -> (q [n], qd [n])``, ``mass_and_f() -> (M [n, n], f [n])`` at the current state,
+    ``step(u [n]) -> qdd [n]`` (one ``mj_step``; returns the acceleration used in the step).
+    """
+
+    def __init__(self, xml_path: str, q0: np.ndarray | None = None, qd0: np.ndarray | None = None) -> None:
+        import mujoco
+
+        self._mj = mujoco
+        self.model = mujoco.MjModel.from_xml_path(xml_path)
+        self.data = mujoco.MjData(self.model)
+        self.n = self.model.nv
+        if self.model.nq != self.model.nv:
+            raise ValueError("only hinge/slide joints (nq == nv) are supported")
+        if q0 is not None:
+            self.data.qpos[:] = q0
+        if qd0 is not None:
+            self.data.qvel[:] = qd0
+        self.data.ctrl[:] = 0.0
+        self.dt = float(self.model.opt.timestep)
+        self._M = np.zeros((self.n, self.n))
+
+    def state(self) -> tuple[np.ndarray, np.ndarray]:
+        return self.data.qpos.copy(), self.data.qvel.copy()
+
+    def mass_and_f(self) -> tuple[np.ndarray, np.ndarray]:
+        mj = self._mj
+        self.data.qfrc_applied[:] = 0.0
+        mj.mj_forward(self.model, self.data)
+        mj.mj_fullM(self.model, self._M, self.data.qM)
+        M = self._M.copy()
+        f = np.linalg.solve(M, self.data.qfrc_passive - self.data.qfrc_bias)
+        return M, f
+
+    def f_at(self, q: np.ndarray, qd: np.ndarray) -> np.ndarray:
+        """f(x) at an arbitrary state (restores the simulation state)."""
+        qs, vs = self.data.qpos.copy(), self.data.qvel.copy()
+        self.data.qpos[:] = q
+        self.data.qvel[:] = qd
+        _, f = self.mass_and_f()
+        self.data.qpos[:] = qs
+        self.data.qvel[:] = vs
+        self._mj.mj_forward(self.model, self.data)
+        return f
+
+    def step(self, u: np.ndarray) -> np.ndarray:
+        self.data.qfrc_applied[:] = u
+        self._mj.mj_step(self.model, self.data)
+        return self.data.qacc.copy()
+
+
+def feedback_linearising_control(M: np.ndarray, mu: np.ndarray, q: np.ndarray, qd: np.ndarray, q_ref: np.ndarray,
+                                 qd_ref: np.ndarray, qdd_ref: np.ndarray, k_c: float, lam: float) -> np.ndarray:
+    """eq. (19) per joint: ``u = M (qdd_ref - mu + nu)``, ``nu = -k_c (lambda (q - q_ref) + (qd - qd_ref))``."""
+    nu = -k_c * (lam * (q - q_ref) + (qd - qd_ref))
+    return M @ (qdd_ref - mu + nu)
+
+
+def reference_lipschitz(reference: Any, t0: float, t1: float, n: int = 2000) -> float:
+    """L_xref = max ||d/dt [q_ref, qd_ref]|| = max ||[qd_ref, qdd_ref]|| on a grid over [t0, t1] (eq. (14))."""
+    _, qd, qdd = reference.sample(np.linspace(t0, t1, n))
+    return float(np.max(np.linalg.norm(np.concatenate([qd, qdd], 1), axis=1)))
+
+
+def estimate_lipschitz_f(plant: MujocoPlant, reference: Any, t0: float, t1: float, n_points: int = 60,
+                         radius: float = 0.1, seed: int = 0, h: float = 1e-6) -> float:
+    """Estimate L_f (Assumption 4): largest spectral norm of the finite-difference Jacobian of f
+    at ``n_points`` states within ``radius`` of the reference (an estimate, not a certificate)."""
+    rng = np.random.default_rng(seed)
+    ts = rng.uniform(t0, t1, n_points)
+    q_r, qd_r, _ = reference.sample(ts)
+    n = plant.n
+    best = 0.0
+    for i in range(n_points):
+        x = np.concatenate([q_r[i], qd_r[i]]) + rng.uniform(-radius, radius, 2 * n)
+        J = np.zeros((n, 2 * n))
+        for k in range(2 * n):
+            e = np.zeros(2 * n)
+            e[k] = h
+            fp = plant.f_at((x + e)[:n], (x + e)[n:])
+            fm = plant.f_at((x - e)[:n], (x - e)[n:])
+            J[:, k] = (fp - fm) / (2 * h)
+        best = max(best, float(np.linalg.norm(J, 2)))
+    return best
+
+
+def make_model(n_joints: int, config: NetworkConfig, reference: Any, lengthscales: tuple[float, ...],
+               bound: TrackingErrorBound | None, L_ref: float, dtype: torch.dtype = torch.float64) -> NetworkedLoGGP:
+    """A :class:`NetworkedLoGGP` for ``x = [q, qd]`` planning along ``reference`` (sigma_f = 1)."""
+    hyp = GPHyper(lengthscale=lengthscales, signal_std=1.0, noise_std=0.05)
+
+    def xref(ts: torch.Tensor) -> torch.Tensor:
+        q, qd, _ = reference.sample(ts.detach().cpu().numpy())
+        return torch.as_tensor(np.concatenate([q, qd], 1), dtype=dtype)
+
+    return NetworkedLoGGP(hyp, n_joints, config, reference=xref, bound=bound, L_ref=L_ref, dtype=dtype)
+
+
+@dataclass
+class RunResult:
+    """Time series (``t``, tracking error ``err`` = ||q - q_ref|| [rad], local memory ``mem``) and summary."""
+
+    name: str
+    t: np.ndarray
+    err: np.ndarray
+    mem: np.ndarray
+    summary: dict[str, Any] = field(default_factory=dict)
+
+
+def run_closed_loop(name: str, plant: MujocoPlant, reference: Any, model: NetworkedLoGGP | None, horizon: float,
+                    k_c: float = 400.0, lam: float = 1.0, tau: float = 0.01, noise_y: float = 0.05,
+                    state_noise: float = 0.0, seed: int = 0, record_every: int = 10,
+                    check_invariants: bool = False, check_agreement_every: int = 0,
+                    progress: Callable[[int], None] | None = None) -> RunResult:
+    """Simulate ``horizon`` seconds at the plant's timestep (1 kHz) with control law (19).
+
+    ``model=None`` is the no-learning baseline (mu = 0). ``check_invariants`` verifies at every
+    step that the local memory is within M_bar and that every accepted sample id is in exactly one
+    place (raises AssertionError otherwise); ``check_agreement_every = k > 0`` compares the local
+    prediction (13) with the full-tree prediction (8) numerically every ``k`` steps.
+    """
+    gen = torch.Generator().manual_seed(seed)
+    dt = plant.dt
+    n_steps = int(round(horizon / dt))
+    every = max(1, int(round(tau / dt)))
+    n = plant.n
+    ts, errs, mems = [], [], []
+    max_mem = 0
+    agree_num = agree_den = 0
+    pred_s: list[float] = []
+    for k in range(n_steps):
+        t = k * dt
+        q, qd = plant.state()
+        q_ref, qd_ref, qdd_ref = reference(t)
+        if state_noise > 0:
+            nz = state_noise * torch.randn(2 * n, generator=gen, dtype=torch.float64).numpy()
+            qm, qdm = q + nz[:n], qd + nz[n:]
+        else:
+            qm, qdm = q, qd
+        x = torch.from_numpy(np.concatenate([qm, qdm]))
+        M, _ = plant.mass_and_f()
+        if model is not None:
+            model.tick(t)
+            t0 = time.perf_counter()
+            mu_t, _ = model.predict(x)
+            pred_s.append(time.perf_counter() - t0)
+            mu = mu_t.numpy()
+            if check_agreement_every and k % check_agreement_every == 0:
+                full, _ = model.predict_full(x)
+                agree_den += 1
+                agree_num += int(torch.allclose(mu_t, full, rtol=0, atol=1e-10))
+        else:
+            mu = np.zeros(n)
+        u = feedback_linearising_control(M, mu, qm, qdm, q_ref, qd_ref, qdd_ref, k_c, lam)
+        qdd = plant.step(u)
+        if not np.all(np.isfinite(plant.data.qpos)):
+            raise FloatingPointError(f"{name}: simulation diverged at t={t:.3f} s")
+        if model is not None and k % every == 0:
+            y = qdd - np.linalg.solve(M, u) + noise_y * torch.randn(n, generator=gen, dtype=torch.float64).numpy()
+            model.observe(x, torch.from_numpy(y), t)
+        if model is not None:
+            max_mem = max(max_mem, model.local.used)
+            if check_invariants:
+                assert model.local.used <= model.cfg.m_bar, f"memory {model.local.used} > M_bar at t={t}"
+                loc = model.sample_locations()
+                allids = loc["local"] + loc["remote"] + loc["transit"]
+                assert len(allids) == model.n_samples and len(set(allids)) == model.n_samples, "lost or duplicated sample"
+        if k % record_every == 0:
+            ts.append(t)
+            errs.append(float(np.linalg.norm(q - q_ref)))
+            mems.append(model.local.used if model is not None else 0)
+        if progress is not None:
+            progress(1)
+    summary: dict[str, Any] = {"name": name, "horizon_s": horizon}
+    e = np.asarray(errs)
+    tt = np.asarray(ts)
+    last = tt >= max(0.0, horizon - 6.0)
+    summary["err_last_period_mean"] = float(e[last].mean())
+    summary["err_mean"] = float(e.mean())
+    if model is not None:
+        locs = model.sample_locations()
+        allids = locs["local"] + locs["remote"] + locs["transit"]
+        summary.update(
+            T_s=model.stop_time,
+            stop_reason=model.stop_reason,
+            n_samples=model.n_samples,
+            lost_samples=model.n_samples - len(set(allids)),
+            duplicated_samples=len(allids) - len(set(allids)),
+            max_local_samples=max_max(max_mem, mems),
+            m_bar=model.cfg.m_bar,
+            interval_s=model.interval,
+            update_ms_mean=model.update_ms_mean(),
+            predict_ms_mean=1e3 * float(np.mean(pred_s)) if pred_s else float("nan"),
+            agree_fraction=1.0 - model.stats.misses / max(1, model.stats.predictions),
+            agree_numeric=(agree_num / agree_den) if agree_den else None,
+            late_downloads=model.stats.late_downloads,
+            download_shortfall=model.stats.download_shortfall,
+            n_leaves=len(model.tree.leaf_ids()),
+        )
+    return RunResult(name, tt, e, np.asarray(mems), summary)
+
+
+def max_max(a: int, b: list[int]) -> int:
+    return int(max([a, *b]))
