@@ -1,0 +1,248 @@
+"""Shared MuJoCo base class of the rehyb environments.
+
+Spaces (``d`` = number of joints, ``D = 5 d + 1``):
+
+* **Observation** ``Box(-inf, inf, (D,))``: ``[q (d), qd (d), q_ref (d), qd_ref (d), qdd_ref (d), t (1)]``
+  in physical units (m or rad, per second, per second squared, seconds), ``float64`` by default
+  (``obs_dtype=np.float32`` available for RL libraries).
+* **Action** ``Box(-u_max, u_max, (d,), float32)``: joint forces [N] / torques [N m]. A finite action
+  outside the box is clipped to it (``info["action_clipped"] = True``); NaN/inf or a wrong shape
+  raises ``ValueError`` and leaves the simulation untouched.
+* **Reward** ``r = reward_tracking + reward_effort + reward_failure`` with
+  ``reward_tracking = -||q - q_ref|| / error_scale``, ``reward_effort = -effort_weight ||u / u_max||^2``
+  and ``reward_failure = -failure_penalty`` on the step that hits a safety limit (else 0).
+* **Termination**: ``terminated`` when a joint leaves its safety limit (``info["failure"] = True``,
+  paper 1's safety shutdown) or the state becomes non-finite; ``truncated`` at the end of the
+  reference. ``step`` after either raises ``RuntimeError`` until ``reset``.
+
+The human interaction ``f_i`` (:mod:`rehyb_envs.patients`) and the action are held constant over
+one control interval (zero-order hold) while MuJoCo integrates ``n_substeps`` device steps;
+``info["qdd"]`` is the mean acceleration over that interval ``(qd_{k+1} - qd_k) / dt``, i.e. what a
+device obtains by numerical differentiation (paper 1 Assumption 2). It pairs with the *previous*
+observation's ``q, qd`` and the action just applied, so ``u - u_hat(q_k, qd_k, qdd)`` is the
+learning label of paper 1 eq. (12); ``info["human_force"]`` is the true ``f_i`` (for validation
+only, never for control).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from typing import Any
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+from gymnasium import spaces
+
+from rehyb_envs.patients import Participant, no_participant
+from rehyb_envs.references import Reference
+from rehyb_torch.dynamics import ChainDynamics
+
+__all__ = ["RehybMujocoEnv", "ASSETS"]
+
+ASSETS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "assets")
+
+
+class RehybMujocoEnv(gym.Env):
+    """MuJoCo simulation of a device + human with a reference trajectory (see module docstring).
+
+    Subclasses call ``super().__init__`` with the model file and their reference and implement
+    :meth:`_draw` for ``render_mode="rgb_array"``.
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 30}
+
+    def __init__(self, xml_file: str, reference: Reference, participant: Participant | None,
+                 control_rate: float, u_max: np.ndarray, safety_limits: np.ndarray | None,
+                 error_scale: float, effort_weight: float = 0.01, failure_penalty: float = 100.0,
+                 init_noise: float = 0.0, obs_dtype: Any = np.float64, render_mode: str | None = None,
+                 init_kwargs: dict | None = None) -> None:
+        super().__init__()
+        self._init_kwargs = dict(init_kwargs or {})
+        self.xml_path = xml_file if os.path.isabs(xml_file) else os.path.join(ASSETS, xml_file)
+        self.model = mujoco.MjModel.from_xml_path(self.xml_path)
+        self.data = mujoco.MjData(self.model)
+        self.dof = int(self.model.nv)
+        if reference.dof != self.dof:
+            raise ValueError(f"reference must have dof {self.dof}, got {reference.dof}")
+        self.reference = reference
+        self.participant = participant if participant is not None else no_participant(self.dof)
+        if self.participant.dof != self.dof:
+            raise ValueError(f"participant must have dof {self.dof}, got {self.participant.dof}")
+        if not (control_rate > 0 and math.isfinite(control_rate)):
+            raise ValueError(f"control_rate must be a positive finite rate in Hz, got {control_rate}")
+        sim_dt = float(self.model.opt.timestep)
+        n_sub = 1.0 / (control_rate * sim_dt)
+        if n_sub < 1 - 1e-9 or abs(n_sub - round(n_sub)) > 1e-6:
+            raise ValueError(f"control_rate must divide the simulation rate {1 / sim_dt:g} Hz into an integer "
+                             f"number of substeps, got {control_rate}")
+        self.n_substeps = int(round(n_sub))
+        self.control_rate = float(control_rate)
+        self.dt = self.n_substeps * sim_dt
+        self.u_max = np.broadcast_to(np.asarray(u_max, dtype=np.float64), (self.dof,)).copy()
+        self.safety_limits = None if safety_limits is None else np.broadcast_to(
+            np.asarray(safety_limits, dtype=np.float64), (self.dof,)).copy()
+        self.error_scale, self.effort_weight, self.failure_penalty = float(error_scale), float(effort_weight), float(failure_penalty)
+        self.init_noise = float(init_noise)
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        self.render_mode = render_mode
+        self.obs_dtype = np.dtype(obs_dtype)
+        if self.obs_dtype not in (np.float32, np.float64):
+            raise ValueError(f"obs_dtype must be float32 or float64, got {self.obs_dtype}")
+        self.action_space = spaces.Box(-self.u_max.astype(np.float32), self.u_max.astype(np.float32), dtype=np.float32)
+        self.observation_space = spaces.Box(-np.inf, np.inf, shape=(5 * self.dof + 1,), dtype=self.obs_dtype)
+        self.dynamics = ChainDynamics.from_xml_path(self.xml_path)
+        self._t = 0.0
+        self._k = 0
+        self._n_steps = int(math.floor(self.reference.duration / self.dt + 1e-9))
+        self._ref_tab: np.ndarray | None = None  # [n_steps + 1, 3, d], filled on first reset
+        self._done = True
+        self._human = self.participant.initial_state()
+        self._last_u = np.zeros(self.dof)
+        self._ref = self.reference(0.0)
+        self._fig = None
+
+    # ------------------------------------------------------------------ helpers
+    @property
+    def time(self) -> float:
+        """Time since reset [s]."""
+        return self._t
+
+    def _obs(self) -> np.ndarray:
+        q_ref, qd_ref, qdd_ref = self._ref
+        return np.concatenate([self.data.qpos, self.data.qvel, q_ref, qd_ref, qdd_ref, [self._t]]).astype(self.obs_dtype)
+
+    def _info(self, u: np.ndarray, qdd: np.ndarray, f_i: np.ndarray, clipped: bool, failure: bool,
+              rt: float, re: float, rf: float) -> dict[str, Any]:
+        q_ref, qd_ref, qdd_ref = self._ref
+        e = self.data.qpos - q_ref
+        return {
+            "tracking_error": math.sqrt(float(e @ e)),
+            "control_norm": math.sqrt(float(u @ u)),
+            "participant_id": self.participant.participant_id,
+            "failure": bool(failure),
+            "q_ref": q_ref.copy(), "qd_ref": qd_ref.copy(), "qdd_ref": qdd_ref.copy(),
+            "qdd": qdd, "u": u, "human_force": f_i, "action_clipped": bool(clipped), "time": self._t,
+            "reward_tracking": rt, "reward_effort": re, "reward_failure": rf,
+        }
+
+    # ------------------------------------------------------------------ gymnasium API
+    def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
+        """Start a run at ``q_ref(0)`` (+ optional Gaussian ``init_noise``) at rest.
+
+        ``options`` may give ``"q0"`` / ``"qd0"`` (``[d]`` arrays) to override the start state.
+        """
+        super().reset(seed=seed)
+        mujoco.mj_resetData(self.model, self.data)
+        if self._ref_tab is None:
+            self._ref_tab = self.reference.table(self.dt, self._n_steps + 1)
+        self._t, self._k = 0.0, 0
+        self._ref = tuple(self._ref_tab[0])
+        q0 = self._ref[0].copy()
+        if self.init_noise > 0:
+            q0 = q0 + self.init_noise * self.np_random.standard_normal(self.dof)
+        qd0 = np.zeros(self.dof)
+        options = options or {}
+        for key, default in (("q0", q0), ("qd0", qd0)):
+            if key in options:
+                v = np.asarray(options[key], dtype=np.float64)
+                if v.shape != (self.dof,) or not np.all(np.isfinite(v)):
+                    raise ValueError(f"options[{key!r}] must be a finite array of shape [{self.dof}]")
+                default[:] = v
+        self.data.qpos[:] = q0
+        self.data.qvel[:] = qd0
+        mujoco.mj_forward(self.model, self.data)
+        self._human = self.participant.initial_state()
+        self._last_u = np.zeros(self.dof)
+        self._done = False
+        z = np.zeros(self.dof)
+        return self._obs(), self._info(z, z.copy(), z.copy(), False, False, 0.0, 0.0, 0.0)
+
+    def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict]:
+        if self._done:
+            raise RuntimeError("step() called after the episode terminated or was truncated; call reset() first")
+        u = np.asarray(action, dtype=np.float64)
+        if u.shape != (self.dof,):
+            raise ValueError(f"action must have shape ({self.dof},), got {u.shape}")
+        if not math.isfinite(u.sum()):  # NaN or +-inf anywhere makes the sum non-finite
+            raise ValueError("action must be finite (got NaN or inf); the simulation state is unchanged")
+        uc = np.minimum(np.maximum(u, -self.u_max), self.u_max)
+        clipped = not np.array_equal(uc, u)
+        d = self.data
+        q_ref, qd_ref, _ = self._ref
+        qd_prev = d.qvel.copy()
+        f_i = self.participant.interaction(d.qpos, d.qvel, q_ref, qd_ref, self._t, self.dt, self._human, self.np_random)
+        d.ctrl[:] = uc
+        d.qfrc_applied[:] = -f_i
+        mujoco.mj_step(self.model, d, nstep=self.n_substeps)
+        self._k += 1
+        self._t = self._k * self.dt
+        self._last_u = uc
+        qdd = (d.qvel - qd_prev) / self.dt
+        self._ref = tuple(self._ref_tab[self._k])  # type: ignore[index]
+        finite = math.isfinite(d.qpos.sum() + d.qvel.sum())
+        failure = not finite or (self.safety_limits is not None and bool((np.abs(d.qpos) >= self.safety_limits).any()))
+        truncated = (not failure) and self._k >= self._n_steps
+        e = d.qpos - self._ref[0]
+        rt = -math.sqrt(float(e @ e)) / self.error_scale if finite else -1e3
+        un = uc / self.u_max
+        re = -self.effort_weight * float(un @ un)
+        rf = -self.failure_penalty if failure else 0.0
+        self._done = failure or truncated
+        info = self._info(uc, qdd, f_i, clipped, failure, rt, re, rf)
+        return self._obs(), float(rt + re + rf), bool(failure), bool(truncated), info
+
+    # ------------------------------------------------------------------ rendering (matplotlib, headless)
+    def render(self) -> np.ndarray | None:
+        """``rgb_array``: a ``[H, W, 3] uint8`` matplotlib drawing (no OpenGL needed)."""
+        if self.render_mode is None:
+            return None
+        import matplotlib
+
+        matplotlib.use("Agg", force=False)
+        from matplotlib.backends.backend_agg import FigureCanvasAgg
+        from matplotlib.figure import Figure
+
+        if self._fig is None:
+            self._fig = Figure(figsize=(4, 4), dpi=80)
+            FigureCanvasAgg(self._fig)
+        fig = self._fig
+        fig.clear()
+        ax = fig.add_subplot(111)
+        self._draw(ax)
+        ax.set_title(f"{type(self).__name__}  t = {self._t:.2f} s", fontsize=9)
+        fig.canvas.draw()
+        return np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
+
+    def _draw(self, ax: Any) -> None:  # pragma: no cover - overridden
+        raise NotImplementedError
+
+    def close(self) -> None:
+        self._fig = None
+
+    # ------------------------------------------------------------------ pickling
+    def __getstate__(self) -> dict:
+        return {
+            "cls_kwargs": self._init_kwargs, "qpos": self.data.qpos.copy(), "qvel": self.data.qvel.copy(),
+            "time": self.data.time, "t": self._t, "k": self._k, "done": self._done, "human": self._human.copy(),
+            "rng": None if self._np_random is None else self._np_random.bit_generator.state,
+            "last_u": self._last_u.copy(),
+        }
+
+    def __setstate__(self, state: dict) -> None:
+        self.__init__(**state["cls_kwargs"])  # type: ignore[misc]
+        self.data.qpos[:] = state["qpos"]
+        self.data.qvel[:] = state["qvel"]
+        self.data.time = state["time"]
+        mujoco.mj_forward(self.model, self.data)
+        self._t, self._done, self._human, self._last_u = state["t"], state["done"], state["human"], state["last_u"]
+        self._k = state["k"]
+        self._ref_tab = self.reference.table(self.dt, self._n_steps + 1)
+        self._ref = tuple(self._ref_tab[self._k])
+        if state["rng"] is not None:
+            rng = np.random.Generator(np.random.PCG64())
+            rng.bit_generator.state = state["rng"]
+            self._np_random = rng
+

@@ -1,0 +1,235 @@
+"""Model-based tracking controllers of paper 1 (eqs. (13)-(15)) and paper 3 (eq. (19)).
+
+* :class:`CTCPD` -- ``u = u_CTC + u_PD + mu(x)`` (paper 1 eq. (13)) with the computed torque
+  ``u_CTC = H(q) qdd_ref + C(q, qd) qd_ref + g(q)`` (eq. (14)), the PD term
+  ``u_PD = -K_p e - K_d e_dot``, ``e = q - q_ref`` (eq. (15)), and an optional learned feedforward
+  ``mu(x)`` from any object with ``predict(x) -> mean`` or ``-> (mean, var)``.
+* :class:`FeedbackLinearization` -- paper 3 eq. (19) for Euler-Lagrange systems in the
+  multi-input canonical form ``qdd = f(x) + G(q) u`` with ``G = H^{-1}``:
+  ``u = H(q) (-mu(x) + nu + qdd_ref)``, ``nu = -k_c (lambda e + e_dot)``, where ``mu`` is the model
+  of the drift ``f``; with ``nominal=True`` ``mu = -H^{-1}(C qd + g) + mu_learned(x)``.
+* :func:`saturate` -- actuator saturation ``clip(u, -u_max, u_max)``.
+
+Both controllers are ``nn.Module`` s operating on batched torch tensors ``[..., d]``, and they are
+usable as policies on the rehyb environments through :meth:`act` (one observation, numpy in and
+out) or ``predict(obs)`` (stable-baselines3 style). For chains with constant inertia (the
+manipulandum: ``C = 0``, constant ``H`` and ``g``) and no learned feedforward, :meth:`CTCPD.act`
+takes a numpy fast path with the same arithmetic (tested to agree with the torch path).
+"""
+
+from __future__ import annotations
+
+from typing import Any, Protocol
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+__all__ = ["Dynamics", "CTCPD", "FeedbackLinearization", "saturate", "split_observation", "default_features"]
+
+
+class Dynamics(Protocol):
+    """What the controllers need: ``inertia(q)``, ``coriolis(q, qd)``, ``gravity(q)`` (batched torch)."""
+
+    def inertia(self, q: Tensor) -> Tensor: ...
+    def coriolis(self, q: Tensor, qd: Tensor) -> Tensor: ...
+    def gravity(self, q: Tensor) -> Tensor: ...
+
+
+def saturate(u: Tensor, u_max: Tensor | float | None) -> Tensor:
+    """Actuator saturation ``clip(u, -u_max, u_max)`` element-wise (``None``: no limit)."""
+    if u_max is None:
+        return u
+    um = torch.as_tensor(u_max, dtype=u.dtype, device=u.device)
+    return torch.maximum(torch.minimum(u, um), -um)
+
+
+def split_observation(obs: np.ndarray | Tensor, dof: int) -> tuple[Any, Any, Any, Any, Any, Any]:
+    """Split an env observation ``[..., 5 d + 1]`` into ``q, qd, q_ref, qd_ref, qdd_ref, t``."""
+    if obs.shape[-1] != 5 * dof + 1:
+        raise ValueError(f"obs must have shape [..., {5 * dof + 1}] for dof={dof}, got {tuple(obs.shape)}")
+    return tuple(obs[..., i * dof:(i + 1) * dof] for i in range(5)) + (obs[..., 5 * dof:],)  # type: ignore[return-value]
+
+
+def default_features(q: Tensor, qd: Tensor, qdd: Tensor, t: Tensor | None = None) -> Tensor:
+    """Model input ``x = [q, qd, qdd(, t)]`` of paper 1 eq. (1): ``[..., 3 d (+1)]``.
+
+    At control time the measured acceleration of the current instant is not available; the
+    controllers pass ``qdd_ref`` (document your choice when you train a model on other features).
+    """
+    parts = [q, qd, qdd] + ([t] if t is not None else [])
+    return torch.cat(parts, dim=-1)
+
+
+def _predict_mean(model: Any, x: Tensor) -> Tensor:
+    out = model.predict(x)
+    return out[0] if isinstance(out, tuple) else out
+
+
+def _gain(name: str, value: Tensor | float | np.ndarray, dof: int) -> Tensor:
+    g = torch.as_tensor(np.asarray(value, dtype=np.float64) if not isinstance(value, Tensor) else value,
+                        dtype=torch.float64)
+    if g.dim() == 0:
+        g = g * torch.ones(dof, dtype=torch.float64)
+    if g.shape == (dof,):
+        g = torch.diag(g)
+    if g.shape != (dof, dof):
+        raise ValueError(f"{name} must be a scalar, [d] or [d, d] with d={dof}, got {tuple(g.shape)}")
+    if not torch.isfinite(g).all():
+        raise ValueError(f"{name} must be finite")
+    return g
+
+
+class _PolicyMixin:
+    dof: int
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        """One env observation ``[5 d + 1]`` -> action ``[d]`` (float64 numpy)."""
+        obs = np.asarray(obs, dtype=np.float64)
+        split = split_observation(obs, self.dof)
+        with torch.no_grad():
+            u = self(*(torch.from_numpy(np.ascontiguousarray(a)) for a in split[:5]), t=torch.from_numpy(split[5]))
+        return u.cpu().numpy().astype(np.float64)
+
+    def predict(self, obs: np.ndarray, state: Any = None, episode_start: Any = None,
+                deterministic: bool = True) -> tuple[np.ndarray, Any]:
+        """stable-baselines3 style: ``obs [5 d + 1]`` or ``[n_envs, 5 d + 1]`` -> ``(action, None)``."""
+        obs = np.asarray(obs, dtype=np.float64)
+        if obs.ndim == 1:
+            return self.act(obs).astype(np.float32), state
+        return np.stack([self.act(o) for o in obs]).astype(np.float32), state
+
+
+class CTCPD(_PolicyMixin, nn.Module):
+    """``u = H qdd_ref + C qd_ref + g - K_p e - K_d e_dot + mu(x)`` (paper 1 eqs. (13)-(15)), saturated.
+
+    Args:
+        dynamics: the device model (``ChainDynamics`` / ``PlanarTwoLink`` or any :class:`Dynamics`).
+        kp, kd: gains, scalar (``K = k I``), diagonal ``[d]`` or full ``[d, d]`` (paper 1 Table I:
+            :data:`rehyb_torch.control.GAINS_TABLE_I`).
+        feedforward: ``None`` or any object with ``predict(x [M, p]) -> mean [M, d]`` (or
+            ``(mean, var)``), e.g. a LoG-GP per paper 1 eq. (13).
+        u_max: actuator limit (scalar or ``[d]``) or ``None``.
+        dof: number of joints (read from ``dynamics.dof`` when present).
+        features: ``x = features(q, qd, qdd_ref, t)`` for the feedforward (default
+            :func:`default_features` without ``t``); ignored when ``x_feat`` is passed.
+    """
+
+    def __init__(self, dynamics: Any, kp: Any, kd: Any, feedforward: Any = None, u_max: Any = None,
+                 dof: int | None = None, features: Any = None) -> None:
+        super().__init__()
+        self.dynamics = dynamics
+        self.dof = int(dof if dof is not None else getattr(dynamics, "dof", 2))
+        if feedforward is not None and not callable(getattr(feedforward, "predict", None)):
+            raise ValueError("feedforward must be None or an object with a predict(x) method")
+        self.register_buffer("Kp", _gain("kp", kp, self.dof))
+        self.register_buffer("Kd", _gain("kd", kd, self.dof))
+        self.register_buffer("u_max", None if u_max is None else torch.as_tensor(
+            np.broadcast_to(np.asarray(u_max, dtype=np.float64), (self.dof,)).copy()))
+        if self.u_max is not None and not bool((self.u_max > 0).all()):
+            raise ValueError("u_max must be positive")
+        self.feedforward = feedforward
+        self.features = features
+        self._fast: tuple[np.ndarray, ...] | None = None
+        const = getattr(dynamics, "constant_terms", None)
+        if callable(const):
+            terms = const()
+            if terms is not None:
+                self._fast = terms
+
+    def forward(self, q: Tensor, qd: Tensor, q_ref: Tensor, qd_ref: Tensor, qdd_ref: Tensor,
+                x_feat: Tensor | None = None, t: Tensor | None = None) -> Tensor:
+        """Control input ``[..., d]`` for states and references ``[..., d]`` (eq. (13))."""
+        for name, v in (("q", q), ("qd", qd), ("q_ref", q_ref), ("qd_ref", qd_ref), ("qdd_ref", qdd_ref)):
+            if v.shape[-1:] != (self.dof,):
+                raise ValueError(f"{name} must have shape [..., {self.dof}], got {tuple(v.shape)}")
+        dt = self.Kp.dtype
+        q, qd, q_ref, qd_ref, qdd_ref = (v.to(dt) for v in (q, qd, q_ref, qd_ref, qdd_ref))
+        H = self.dynamics.inertia(q)
+        u = (H @ qdd_ref.unsqueeze(-1)).squeeze(-1) + (self.dynamics.coriolis(q, qd) @ qd_ref.unsqueeze(-1)).squeeze(-1)
+        u = u + self.dynamics.gravity(q)  # eq. (14)
+        e, ed = q - q_ref, qd - qd_ref
+        u = u - e @ self.Kp.T - ed @ self.Kd.T  # eq. (15)
+        if self.feedforward is not None:  # eq. (13)
+            if x_feat is None:
+                x_feat = self.features(q, qd, qdd_ref, t) if self.features is not None else default_features(q, qd, qdd_ref)
+            squeeze = x_feat.dim() == 1
+            mu = _predict_mean(self.feedforward, x_feat.unsqueeze(0) if squeeze else x_feat)
+            mu = mu.to(u.dtype).reshape(u.shape)
+            u = u + mu
+        return saturate(u, self.u_max)
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        """Policy interface; numpy fast path for constant-inertia chains without feedforward."""
+        if self._fast is None or self.feedforward is not None:
+            return super().act(obs)
+        d = self.dof
+        if obs.shape != (5 * d + 1,):
+            raise ValueError(f"obs must have shape ({5 * d + 1},), got {obs.shape}")
+        H, g = self._fast
+        if not hasattr(self, "_np_gains"):
+            self._np_gains = (self.Kp.cpu().numpy(), self.Kd.cpu().numpy(),
+                              None if self.u_max is None else self.u_max.cpu().numpy())
+        Kp, Kd, um = self._np_gains
+        q, qd, q_ref, qd_ref, qdd_ref = obs[:d], obs[d:2 * d], obs[2 * d:3 * d], obs[3 * d:4 * d], obs[4 * d:5 * d]
+        u = H @ qdd_ref + g - Kp @ (q - q_ref) - Kd @ (qd - qd_ref)
+        if um is not None:
+            u = np.minimum(np.maximum(u, -um), um)
+        return u
+
+
+class FeedbackLinearization(_PolicyMixin, nn.Module):
+    """Paper 3 eq. (19) for Euler-Lagrange systems: ``u = H(q) (-mu(x) + nu + qdd_ref)``.
+
+    ``nu = -k_c (lambda e + e_dot)`` with ``e = q - q_ref`` (the canonical form of each joint has
+    ``d_x = 2``, so the Hurwitz polynomial is ``s + lambda``; paper 3 Sec. V uses ``k_c = 400``,
+    ``lambda = 1``).
+
+    Args:
+        dynamics: the nominal model providing ``H`` (and ``C``, ``g`` when ``nominal=True``).
+        kc: control gain ``k_c > 0``. lam: ``lambda > 0`` (scalar or ``[d]``).
+        model: ``None`` or an object with ``predict(x) -> mean [M, d]``: the learned drift (or
+            residual drift when ``nominal=True``) ``mu(x)`` [rad/s^2].
+        nominal: include the known drift ``-H^{-1}(C qd + g)`` in ``mu``.
+        u_max: actuator limit or ``None``.
+    """
+
+    def __init__(self, dynamics: Any, kc: float = 400.0, lam: Any = 1.0, model: Any = None, nominal: bool = True,
+                 u_max: Any = None, dof: int | None = None, features: Any = None) -> None:
+        super().__init__()
+        if not (kc > 0):
+            raise ValueError(f"kc must be > 0, got {kc}")
+        self.dynamics = dynamics
+        self.dof = int(dof if dof is not None else getattr(dynamics, "dof", 2))
+        lam_t = torch.as_tensor(np.broadcast_to(np.asarray(lam, dtype=np.float64), (self.dof,)).copy())
+        if not bool((lam_t > 0).all()):
+            raise ValueError("lam must be > 0 (Hurwitz polynomial s + lambda)")
+        if model is not None and not callable(getattr(model, "predict", None)):
+            raise ValueError("model must be None or an object with a predict(x) method")
+        self.register_buffer("kc", torch.tensor(float(kc), dtype=torch.float64))
+        self.register_buffer("lam", lam_t)
+        self.register_buffer("u_max", None if u_max is None else torch.as_tensor(
+            np.broadcast_to(np.asarray(u_max, dtype=np.float64), (self.dof,)).copy()))
+        self.model, self.nominal, self.features = model, bool(nominal), features
+
+    def forward(self, q: Tensor, qd: Tensor, q_ref: Tensor, qd_ref: Tensor, qdd_ref: Tensor,
+                x_feat: Tensor | None = None, t: Tensor | None = None) -> Tensor:
+        """Control input ``[..., d]`` (eq. (19))."""
+        for name, v in (("q", q), ("qd", qd), ("q_ref", q_ref), ("qd_ref", qd_ref), ("qdd_ref", qdd_ref)):
+            if v.shape[-1:] != (self.dof,):
+                raise ValueError(f"{name} must have shape [..., {self.dof}], got {tuple(v.shape)}")
+        dt = self.kc.dtype
+        q, qd, q_ref, qd_ref, qdd_ref = (v.to(dt) for v in (q, qd, q_ref, qd_ref, qdd_ref))
+        nu = -self.kc * (self.lam * (q - q_ref) + (qd - qd_ref))
+        H = self.dynamics.inertia(q)
+        a = nu + qdd_ref
+        if self.model is not None:
+            if x_feat is None:
+                x_feat = self.features(q, qd, qdd_ref, t) if self.features is not None else torch.cat([q, qd], -1)
+            squeeze = x_feat.dim() == 1
+            mu = _predict_mean(self.model, x_feat.unsqueeze(0) if squeeze else x_feat).to(dt).reshape(a.shape)
+            a = a - mu
+        u = (H @ a.unsqueeze(-1)).squeeze(-1)
+        if self.nominal:  # -H mu_nominal = C qd + g
+            u = u + (self.dynamics.coriolis(q, qd) @ qd.unsqueeze(-1)).squeeze(-1) + self.dynamics.gravity(q)
+        return saturate(u, self.u_max)
