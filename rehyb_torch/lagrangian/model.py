@@ -586,10 +586,18 @@ class LagrangianGP(nn.Module):
             ],
             1,
         )  # [D, 3, N, N]
-        fast = {"W": W, "a": a, "lam_qd": lamT * Qd, "lam_a": lamT * a, "lamT": lamT}
+        # eq. (27) is linear in d_i = q_i - q: N_1i = e_i (F_i0 + sum_c d_ic F_i,c+1) with
+        # F_i0 = S o (dx qdd^T), F_i,c+1 = -2 (Lambda qd_i)_c S o (dx qd^T) + (Lambda dx_i)_c S o (qd qd^T)
+        lam_qd, lam_a = lamT * Qd, lamT * a
+        F = torch.cat(
+            [W[:, :1], -2.0 * lam_qd[:, :, None, None] * W[:, 1:2] + lam_a[:, :, None, None] * W[:, 2:3]], 1
+        )  # [D, N + 1, N, N]
+        Fs = 0.5 * (F + F.transpose(-1, -2))
+        fast = {"W": W, "a": a, "lam_qd": lam_qd, "lam_a": lam_a, "lamT": lamT, "Fs": Fs, "Fs1": Fs[:, 1:].contiguous()}
         if self.gravity_on:
             lamG = self.lam_G
             fast.update(lamG=lamG, lam_aG=lamG * a, sG2=self.sigma_G2, a0=self.alpha[0], ag=self.alpha[1:m0])
+            fast["lamG_ag"] = lamG * self.alpha[1:m0]
         self._fast = fast
 
     def _fast_inertia(self, q: Tensor, with_grad: bool) -> tuple[Tensor, Tensor | None]:
@@ -641,6 +649,38 @@ class LagrangianGP(nn.Module):
         g = torch.einsum("bd,bdn->bn", kG * u, lamG * d) + torch.einsum("bd,dn->bn", kG, f["lam_aG"])
         g = g + k0.unsqueeze(-1) * (-(lamG * q) * wv.unsqueeze(-1) + lamG * f["ag"])
         return V, g
+
+    def _fast_tau(self, q: Tensor, qd: Tensor, qdd: Tensor) -> Tensor:
+        """Single-pass eq. (42) correction ``L_{q,qd} (T_hat - m_T) - grad (V_hat - m_G)``, ``[B, N]``.
+
+        Uses the symmetric basis tensor ``Fs`` (eqs. (26)-(27), precomputed): with ``f_i = [1, d_i]``,
+        ``Delta M = sum_ik e_i f_ik Fs_ik`` and ``dDelta M/dq_c = sum_ik 2 e_i (Lambda d_i)_c f_ik Fs_ik
+        - sum_i e_i Fs_i,c+1``; the torque is ``Delta M qdd + Mdot qd - 1/2 grad_q(qd^T Delta M qd)``.
+        """
+        f = self._fast
+        assert f is not None
+        d = self.Q - q.unsqueeze(1)  # [B, D, N]
+        Ld = d * f["lamT"]
+        e = torch.exp(-(d * Ld).sum(-1))  # [B, D]
+        w = torch.cat([e.unsqueeze(-1), e.unsqueeze(-1) * d], -1)  # e_i f_ik, [B, D, N+1]
+        Fqd = torch.einsum("dkxy,by->bdkx", f["Fs"], qd)  # Fs_ik qd, [B, D, N+1, N]
+        Fqdd = torch.einsum("dkxy,by->bdkx", f["Fs"], qdd)
+        qFq = torch.einsum("bdkx,bx->bdk", Fqd, qd)  # qd^T Fs_ik qd
+        Ldq = (Ld * qd.unsqueeze(1)).sum(-1)  # sum_c (Lambda d_i)_c qd_c, [B, D]
+        # Delta M qdd + sum_c qd_c dM_c qd - 1/2 [qd^T dM_a qd]_a
+        t = torch.einsum("bdk,bdkx->bx", w, Fqdd + 2.0 * Ldq[..., None, None] * Fqd)
+        t = t - torch.einsum("bd,bdkx,bk->bx", e, Fqd[:, :, 1:], qd)
+        t = t - torch.einsum("bdk,bdn->bn", w * qFq, Ld) + 0.5 * torch.einsum("bd,bdn->bn", e, qFq[:, :, 1:])
+        if self.gravity_on:
+            lamG = f["lamG"]
+            LGd = d * lamG
+            kG = f["sG2"] * torch.exp(-0.5 * (d * LGd).sum(-1))  # [B, D]
+            u = -(d * f["lam_aG"]).sum(-1)
+            k0 = f["sG2"] * torch.exp(-0.5 * (q * q * lamG).sum(-1))  # [B]
+            wv = f["a0"] + (q * f["lamG_ag"]).sum(-1)
+            t = t + torch.einsum("bd,bdn->bn", kG * u, LGd) + kG @ f["lam_aG"]
+            t = t + k0.unsqueeze(-1) * (f["lamG_ag"] - (lamG * q) * wv.unsqueeze(-1))
+        return t
 
     def _use_fast(self, method: Method) -> bool:
         if method not in ("analytic", "autograd"):
@@ -804,8 +844,7 @@ class LagrangianGP(nn.Module):
         qf, lead = self._flat(q, n)
         qdf, qddf = qd.reshape(-1, n), qdd.reshape(-1, n)
         if self._use_fast(method) and not return_cov:
-            M, c, g = self.dynamics_terms(qf, qdf)
-            tau = (M @ qddf.unsqueeze(-1)).squeeze(-1) + c + g
+            tau = self.prior.inverse_dynamics(qf, qdf, qddf) + self._fast_tau(qf, qdf, qddf)
             return tau.reshape(*lead, n)
         h = self._hyper()
         Z = torch.cat([qf, qdf], -1)

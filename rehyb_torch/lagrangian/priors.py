@@ -139,4 +139,15 @@ class TwoLinkPrior(LagrangianPrior):
         return self._arm.coriolis(q, qd)
 
     def inverse_dynamics(self, q: Tensor, qd: Tensor, qdd: Tensor) -> Tensor:
-        return self._arm.inverse_dynamics(q, qd, qdd)
+        """Closed form ``M_0 qdd + C_0 qd + g_0`` with few tensor ops (1 kHz loops), ``[..., 2]``."""
+        p = self._arm.p
+        s2, c2 = torch.sin(q[..., 1]), torch.cos(q[..., 1])
+        s1, s12 = torch.sin(q[..., 0]), torch.sin(q[..., 0] + q[..., 1])
+        a, b = p.m2 * p.l1 * p.lc2, p.m2 * p.lc2**2 + p.I2
+        m11 = p.m1 * p.lc1**2 + p.m2 * p.l1**2 + p.I1 + b + 2 * a * c2
+        m12 = b + a * c2
+        x1, x2, v1, v2 = qdd[..., 0], qdd[..., 1], qd[..., 0], qd[..., 1]
+        h = -a * s2
+        t1 = m11 * x1 + m12 * x2 + h * (v2 * v2 + 2 * v1 * v2) + p.g * ((p.m1 * p.lc1 + p.m2 * p.l1) * s1 + p.m2 * p.lc2 * s12)
+        t2 = m12 * x1 + b * x2 - h * v1 * v1 + p.g * p.m2 * p.lc2 * s12
+        return torch.stack([t1, t2], -1)
