@@ -60,9 +60,13 @@ class GPHyper:
 
     def kernel(self, X1: Tensor, X2: Tensor) -> Tensor:
         """k(x, x') = sigma_f^2 exp(-sum_i (x_i - x'_i)^2 / (2 l_i^2)): ``[n, d], [m, d] -> [n, m]``."""
-        ls = torch.tensor(self.lengthscale, dtype=X1.dtype, device=X1.device)
-        a = X1 / ls
-        b = X2 / ls
+        key = (X1.dtype, X1.device)
+        cache = self.__dict__.setdefault("_inv_ls", {})
+        inv = cache.get(key)
+        if inv is None:
+            inv = cache[key] = 1.0 / torch.tensor(self.lengthscale, dtype=X1.dtype, device=X1.device)
+        a = X1 * inv
+        b = X2 * inv
         d2 = (a.unsqueeze(-2) - b.unsqueeze(-3)).pow(2).sum(-1)
         return (self.signal_std**2) * torch.exp(-0.5 * d2)
 

@@ -1,0 +1,176 @@
+"""Leaf GP maths (eqs. (6)-(7)), routing weights and aggregation (eqs. (8), (13)) against numpy oracles."""
+
+from __future__ import annotations
+
+import io
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from rehyb_torch.networked import GPHyper, LeafGP, NetworkConfig, NetworkedLoGGP, TreeStructure, aggregate, aggregate_batch
+
+HYP = GPHyper((0.7, 1.3, 2.0), signal_std=1.2, noise_std=0.1)
+
+
+def np_gp(X, Y, Xs, ls, sf, sn):
+    """Closed-form GP posterior in numpy (independent oracle), eqs. (6)-(7)."""
+    def k(A, B):
+        d = (A[:, None, :] - B[None, :, :]) / ls
+        return sf**2 * np.exp(-0.5 * (d**2).sum(-1))
+    K = k(X, X) + sn**2 * np.eye(len(X))
+    ks = k(X, Xs)
+    mean = ks.T @ np.linalg.solve(K, Y)
+    var = sf**2 - np.einsum("nm,nm->m", ks, np.linalg.solve(K, ks))
+    return mean, var
+
+
+def test_leaf_rank_one_matches_numpy_and_refactor():
+    g = torch.Generator().manual_seed(0)
+    X = torch.rand(40, 3, generator=g, dtype=torch.float64) * 3
+    Y = torch.stack([torch.sin(X[:, 0]) + X[:, 1], torch.cos(X[:, 2])], -1)
+    leaf = LeafGP.empty(50, 3, 2)
+    for i in range(40):
+        leaf.add(X[i], Y[i], i, HYP)
+    Xs = torch.rand(7, 3, generator=g, dtype=torch.float64) * 3
+    mean, var = leaf.predict(Xs, HYP)
+    m_np, v_np = np_gp(X.numpy(), Y.numpy(), Xs.numpy(), np.array(HYP.lengthscale), 1.2, 0.1)
+    np.testing.assert_allclose(mean.numpy(), m_np, rtol=1e-8, atol=1e-10)
+    np.testing.assert_allclose(var.numpy(), v_np, rtol=1e-7, atol=1e-10)
+    ref = leaf.clone()
+    ref.refactor(HYP)
+    np.testing.assert_allclose(ref.L.numpy(), leaf.L.numpy(), atol=1e-10)
+    # alpha and the mean-Lipschitz bound ||alpha||_1 L_k
+    K = np.exp(-0.5 * (((X.numpy()[:, None] - X.numpy()[None]) / np.array(HYP.lengthscale)) ** 2).sum(-1)) * 1.44
+    alpha = np.linalg.solve(K + 0.01 * np.eye(40), Y.numpy())
+    np.testing.assert_allclose(leaf.alpha().numpy(), alpha, rtol=1e-7, atol=1e-9)
+    # finite-difference gradient of mu never exceeds the bound
+    lip = leaf.mean_lipschitz(HYP)
+    x0 = Xs[:1].clone().requires_grad_(True)
+    grad = torch.autograd.functional.jacobian(lambda z: leaf.predict(z, HYP)[0][0], x0)
+    assert float(grad[0].norm(dim=-1).max()) <= float(lip.max()) + 1e-9
+
+
+def test_routing_weights_and_aggregation_match_numpy():
+    g = torch.Generator().manual_seed(1)
+    hyp = GPHyper((1.0, 1.0), 1.0, 0.05)
+    m = NetworkedLoGGP(hyp, 1, NetworkConfig(m_bar=math.inf, n_bar=20, overlap_ratio=0.3, seed=3))
+    X = torch.rand(200, 2, generator=g, dtype=torch.float64) * 4
+    Y = torch.sin(X[:, :1]) * torch.cos(X[:, 1:])
+    for i in range(200):
+        m.observe(X[i], Y[i], 0.01 * i)
+    tree = m.tree
+    leaves = m.local.resident
+    assert sum(l.n for l in leaves.values()) == 200 and len(leaves) >= 8
+    ids = sorted(int(i) for l in leaves.values() for i in l.ids[: l.n])
+    assert ids == list(range(200))
+    Xs = torch.rand(50, 2, generator=g, dtype=torch.float64) * 4
+    leaf_ids, W = tree.weights_batch(Xs)
+    np.testing.assert_allclose(W.sum(-1).numpy(), 1.0, atol=1e-12)
+    n_overlap = 0
+    for r in range(50):
+        # weights: product of clamp(0.5 + (x_j - s)/o, 0, 1) along the path, computed here by hand
+        w_hand = {}
+        for lid in tree.leaf_ids():
+            w, child = 1.0, lid
+            while tree.parent[child] >= 0:
+                par = tree.parent[child]
+                pr = min(1.0, max(0.0, 0.5 + (float(Xs[r, tree.dim[par]]) - tree.val[par]) / tree.ovl[par]))
+                w *= pr if tree.right[par] == child else 1.0 - pr
+                child = par
+            if w > 0:
+                w_hand[lid] = w
+        w_tree = tree.weights(Xs[r].tolist())
+        assert w_tree.keys() == w_hand.keys()
+        n_overlap += len(w_hand) > 1
+        for k in w_hand:
+            assert abs(w_tree[k] - w_hand[k]) < 1e-12
+        # eq. (8) in numpy from per-leaf numpy GPs
+        num, prec = 0.0, 0.0
+        for lid, w in w_hand.items():
+            L = leaves[lid]
+            mu, var = np_gp(L.X[: L.n].numpy(), L.Y[: L.n].numpy(), Xs[r : r + 1].numpy(), np.ones(2), 1.0, 0.05)
+            num += w / var[0] * mu[0, 0]
+            prec += w / var[0]
+        mean, s2, missing = aggregate(Xs[r], w_tree, leaves, hyp)
+        assert not missing
+        assert abs(float(mean[0]) - num / prec) < 1e-8 and abs(float(s2) - 1 / prec) < 1e-10
+        mb, s2b, _, _ = aggregate_batch(Xs[r : r + 1], tree, leaves, hyp, 1)
+        assert abs(float(mb[0, 0]) - num / prec) < 1e-8 and abs(float(s2b[0]) - 1 / prec) < 1e-10
+    assert n_overlap > 0  # the overlap regions were exercised
+    # eq. (13): dropping a leaf changes exactly the predictions where it is active
+    drop = leaf_ids[0]
+    sub = {k: v for k, v in leaves.items() if k != drop}
+    for r in range(50):
+        w = tree.weights(Xs[r].tolist())
+        m_full, _, _ = aggregate(Xs[r], w, leaves, hyp)
+        m_sub, _, miss = aggregate(Xs[r], w, sub, hyp)
+        assert (drop in w) == (miss == [drop])
+        if drop not in w:
+            assert torch.equal(m_full, m_sub)
+
+
+def test_split_keeps_every_sample_once():
+    g = torch.Generator().manual_seed(2)
+    tree = TreeStructure(overlap_ratio=0.05)
+    leaf = LeafGP.empty(30, 3, 1)
+    X = torch.rand(30, 3, generator=g, dtype=torch.float64) * torch.tensor([1.0, 5.0, 2.0], dtype=torch.float64)
+    for i in range(30):
+        leaf.add(X[i], X[i, :1], 100 + i, HYP)
+    lid, rid, lleaf, rleaf = tree.split(0, leaf, HYP, g)
+    assert tree.dim[0] == 1  # widest dimension
+    assert abs(tree.val[0] - float(X[:, 1].mean())) < 1e-12
+    got = sorted(int(i) for l in (lleaf, rleaf) for i in l.ids[: l.n])
+    assert got == list(range(100, 130)) and lleaf.n > 0 and rleaf.n > 0
+    # children are exact GPs of their data
+    m, v = lleaf.predict(X[:3], HYP)
+    m_np, v_np = np_gp(lleaf.X[: lleaf.n].numpy(), lleaf.Y[: lleaf.n].numpy(), X[:3].numpy(), np.array(HYP.lengthscale), 1.2, 0.1)
+    np.testing.assert_allclose(m.numpy(), m_np, rtol=1e-8, atol=1e-10)
+
+
+def test_state_dict_round_trip_and_bad_input():
+    hyp = GPHyper((1.0, 2.0), 1.0, 0.05)
+    cfg = NetworkConfig(m_bar=math.inf, n_bar=15, seed=0)
+    m = NetworkedLoGGP(hyp, 2, cfg)
+    g = torch.Generator().manual_seed(4)
+    X = torch.rand(60, 2, generator=g, dtype=torch.float64)
+    for i in range(60):
+        m.observe(X[i], torch.stack([X[i, 0] ** 2, X[i, 1]]), 0.01 * i)
+    buf = io.BytesIO()
+    torch.save(m.state_dict(), buf)
+    buf.seek(0)
+    sd = torch.load(buf, weights_only=True)
+    m2 = NetworkedLoGGP(hyp, 2, cfg)
+    m2.load_state_dict(sd)
+    xq = torch.tensor([0.3, 0.6], dtype=torch.float64)
+    a, va = m.predict(xq)
+    b, vb = m2.predict(xq)
+    torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12)
+    torch.testing.assert_close(va, vb, rtol=1e-10, atol=1e-12)
+    assert m2.n_samples == 60
+    # bad input: ValueError naming the argument, nothing learned is lost
+    for bad_x, bad_y, name in [
+        (torch.tensor([float("nan"), 0.0], dtype=torch.float64), torch.zeros(2, dtype=torch.float64), "x"),
+        (xq, torch.tensor([0.0, float("inf")], dtype=torch.float64), "y"),
+        (torch.zeros(3, dtype=torch.float64), torch.zeros(2, dtype=torch.float64), "x"),
+        (xq, torch.zeros(1, dtype=torch.float64), "y"),
+    ]:
+        with pytest.raises(ValueError, match=name):
+            m.observe(bad_x, bad_y, 1.0)
+    assert m.n_samples == 60
+    torch.testing.assert_close(m.predict(xq)[0], a, rtol=0, atol=0)
+    with pytest.raises(ValueError, match="lengthscale"):
+        GPHyper((1.0, -1.0))
+    with pytest.raises(ValueError, match="m_bar"):
+        NetworkConfig(m_bar=50, n_bar=100)
+
+
+def test_float32_and_dtype_agnostic_predict():
+    hyp = GPHyper((1.0,), 1.0, 0.1)
+    m = NetworkedLoGGP(hyp, 1, NetworkConfig(m_bar=math.inf, n_bar=10), dtype=torch.float32)
+    for i in range(25):
+        x = torch.tensor([i / 25.0])
+        m.observe(x, torch.sin(x), 0.01 * i)
+    mean, var = m.predict(torch.tensor([0.5]))
+    assert mean.dtype == torch.float32 and abs(float(mean[0]) - math.sin(0.5)) < 0.05
