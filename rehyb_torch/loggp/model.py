@@ -84,6 +84,9 @@ class LoGGP(nn.Module):
         noise_min: lower bound on sigma_n during adaptation (keeps K + sigma_n^2 I well conditioned).
         hyper_bounds: ``(lo, hi)`` bounds for lengthscales and sigma_f during adaptation.
         initial_slots: initial slot capacity (grows by doubling).
+        split_metric: how "largest spread" is measured when choosing the split dimension:
+            ``"lengthscale"`` (extent divided by the leaf's length scale, i.e. in the kernel's
+            own metric; default) or ``"raw"`` (extent in input units, as in the authors' code).
         blas_threads: BLAS threads during the O(N_bar^3) steps (split, hyperparameter step);
             None leaves the process setting alone.  Default 1 (see ``BlasThreadLimit``).
     """
@@ -110,6 +113,7 @@ class LoGGP(nn.Module):
         hyper_bounds: tuple[float, float] = (1e-3, 1e3),
         initial_slots: int = 16,
         blas_threads: int | None = 1,
+        split_metric: Literal["lengthscale", "raw"] = "lengthscale",
     ) -> None:
         super().__init__()
         if not isinstance(input_dim, int) or input_dim < 1:
@@ -145,6 +149,9 @@ class LoGGP(nn.Module):
         self.hyper_bounds = (float(hyper_bounds[0]), float(hyper_bounds[1]))
         self.seed = int(seed)
         self._blas = BlasThreadLimit(blas_threads)
+        if split_metric not in ("lengthscale", "raw"):
+            raise ValueError(f"split_metric must be 'lengthscale' or 'raw', got {split_metric!r}")
+        self.split_metric = split_metric
 
         ls = torch.as_tensor(lengthscale, dtype=torch.float64)
         if ls.numel() == 1:
@@ -564,7 +571,11 @@ class LoGGP(nn.Module):
         Xs = be.copy(a["X"][s, :n])
         Ys = be.copy(a["Y"][s, :n])
         ext = be.colmax(Xs) - be.colmin(Xs)
-        j = int(ext.argmax())
+        if self.split_metric == "lengthscale":
+            # spread in units of the leaf's (output-averaged) length scales
+            j = int((ext * a["inv_ls"][s].mean(0)).argmax())
+        else:
+            j = int(ext.argmax())
         e = float(ext[j])
         sv = float(Xs[:, j].mean())
         o = self.overlap_ratio * e
