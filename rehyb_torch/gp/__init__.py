@@ -5,10 +5,12 @@ likelihood (eq. (3)) with its analytic gradient (eq. (7)), hyperparameter fittin
 RPROP), and the uniform error bound of paper 3 eqs. (9)-(12). See ``docs/gp.md``.
 """
 
+from .bounds import UniformErrorBound, sample_lipschitz_bound
 from .exact import ExactGP, MeanFunction
 from .kernels import SEARDKernel, StationaryKernel
 from .numerics import CholeskyError, psd_cholesky
 from .objective import lml_from_factor, lml_gradient_terms
+from .optim import FitResult, RPROPState, fit_hyperparameters, rprop_step
 
 __all__ = [
     "SEARDKernel",
@@ -19,4 +21,10 @@ __all__ = [
     "CholeskyError",
     "lml_from_factor",
     "lml_gradient_terms",
+    "fit_hyperparameters",
+    "FitResult",
+    "rprop_step",
+    "RPROPState",
+    "UniformErrorBound",
+    "sample_lipschitz_bound",
 ]

@@ -1,0 +1,228 @@
+"""Probabilistic uniform error bound of an exact GP (paper 3 eqs. (9)-(12) with ``|L| = 1``).
+
+Following Lederer, Umlauft & Hirche (2019), "Uniform error bounds for Gaussian process regression
+with application to safe control" (Theorems 3.1 and 3.2), specialised to one GP (a LoG-GP with a
+single leaf, ``omega_l = 1``, ``tilde sigma = sigma_l``), for every output separately::
+
+    P( |f(x) - mu(x)| <= eta(x)  for all x in Omega ) >= 1 - delta                         (9)
+    eta(x)  = sqrt(beta) sigma(x) + gamma                                                   (10)
+    beta    = 2 log( d^{d/2} r_inf^d ) - 2 log( delta_beta 2^d tau^d )                      (11)
+            = 2 log( M(tau) / delta_beta ),  M(tau) = (sqrt(d) r_inf / (2 tau))^d
+    gamma   = (L_mu + L_f) tau + sqrt(beta) omega_sigma(tau)                                (12)
+
+with ``Omega = [lower, upper]`` (a box), ``r_inf = max_i (upper_i - lower_i)`` (edge of the
+enclosing cube, as in eq. (11)) and ``tau`` the grid constant of the covering of ``Omega``.
+The constants (each documented at :class:`UniformErrorBound`) are
+
+* ``L_k = sigma_f^2 exp(-1/2) / l_min`` - Lipschitz constant of the SE-ARD kernel
+  (:meth:`SEARDKernel.lipschitz_constant`);
+* ``L_mu = L_k sqrt(N) ||(K + sigma_on^2 I)^{-1} (y - m(X))||_2`` - posterior mean (Lederer Thm 3.1);
+* ``omega_sigma(tau) = sqrt(2 tau L_k (1 + N ||(K + sigma_on^2 I)^{-1}||_2 max_{x,x'} k(x, x')))``
+  - modulus of continuity of the posterior std (Lederer Thm 3.1); ``||.||_2`` is the spectral norm,
+  ``1 / lambda_min(K + sigma_on^2 I)`` (eq. (12) writes it as ``L_sigma tau``);
+* ``L_f`` - Lipschitz constant of the sample function ``f - m``: given by the user, or the
+  high-probability bound of Lederer Thm 3.2 for a GP sample (probability ``1 - delta_lipschitz``)::
+
+      L_f = || ( sqrt(2 log(2 d / delta_L)) s_i + 12 sqrt(6 d) max(s_i, sqrt(r L_i)) )_{i=1..d} ||_2
+
+  with ``s_i = max_x sqrt(k^{d_i}(x, x)) = sigma_f / l_i``, ``L_i`` the Lipschitz constant of the
+  derivative kernel ``k^{d_i} = d^2 k / dx_i dx'_i`` (:meth:`SEARDKernel.derivative_kernel_bounds`)
+  and ``r = ||upper - lower||_2`` the diameter of ``Omega``.
+
+When ``L_f`` is derived from Thm 3.2 the failure probability is split, ``delta_beta + delta_L =
+delta`` (half each by default), so the returned bound holds with probability ``>= 1 - delta`` for
+each output. With a prior mean ``m``, ``f - mu = (f - m) - (mu - m)`` so the bound concerns the GP
+part only and needs no Lipschitz constant of ``m``.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+import torch
+from torch import Tensor, nn
+
+from .exact import ExactGP
+from .kernels import SEARDKernel
+
+__all__ = ["UniformErrorBound", "sample_lipschitz_bound"]
+
+
+def sample_lipschitz_bound(kernel: SEARDKernel, diameter: float, delta_lipschitz: float, input_dim: int) -> Tensor:
+    """Lederer et al. 2019 Thm 3.2: ``L_f`` of a GP sample with probability ``>= 1 - delta_lipschitz``.
+
+    Args:
+        kernel: SE-ARD kernel (its ``derivative_kernel_bounds`` are used).
+        diameter: ``r = max_{x, x' in Omega} ||x - x'||_2``.
+        delta_lipschitz: failure probability in ``(0, 1)``.
+        input_dim: ``d``.
+
+    Returns:
+        ``[*batch]`` Lipschitz constants.
+    """
+    s, lip = kernel.derivative_kernel_bounds()
+    d = input_dim
+    a = math.sqrt(2.0 * math.log(2.0 * d / delta_lipschitz)) * s
+    b = 12.0 * math.sqrt(6.0 * d) * torch.maximum(s, torch.sqrt(diameter * lip))
+    return torch.linalg.vector_norm(a + b, dim=-1)
+
+
+class UniformErrorBound(nn.Module):
+    """Uniform error bound ``eta(x) = sqrt(beta) sigma(x) + gamma`` for an :class:`ExactGP` (eqs. (9)-(12)).
+
+    Args:
+        gp: a GP with data and an :class:`SEARDKernel` (hyperparameters assumed to be those of
+            the prior that generated ``f``).
+        lower, upper: ``[d]`` box ``Omega`` (``lower < upper``), the set on which the bound holds.
+        delta: total failure probability in ``(0, 1)``.
+        tau: grid constant ``tau > 0`` (scalar or ``[p]``); ``None`` picks, per output, the value of
+            ``r_inf * 10^-k`` (``k = 1..14``) minimising ``sqrt(beta) sigma_on + gamma``.
+        lipschitz_f: known Lipschitz constant of ``f - m`` (scalar or ``[p]``); ``None`` uses
+            :func:`sample_lipschitz_bound` with ``delta_lipschitz``.
+        delta_lipschitz: share of ``delta`` spent on ``L_f`` (default ``delta / 2``; only when
+            ``lipschitz_f`` is None).
+
+    Attributes (all ``[p]``, refreshed automatically when the GP's data or hyperparameters change):
+        ``beta``, ``gamma``, ``tau``, ``L_k``, ``L_mu``, ``omega_sigma``, ``L_f``, ``delta_beta``.
+
+    Calling the module: ``eta = bound(Xs [M, d]) -> [M, p]``; :meth:`predict` returns
+    ``(mean, var, eta)``.
+    """
+
+    def __init__(
+        self,
+        gp: ExactGP,
+        lower: Tensor | Sequence[float],
+        upper: Tensor | Sequence[float],
+        delta: float = 0.01,
+        tau: float | Tensor | None = None,
+        lipschitz_f: float | Tensor | None = None,
+        delta_lipschitz: float | None = None,
+    ) -> None:
+        super().__init__()
+        if not isinstance(gp, ExactGP):
+            raise ValueError(f"gp must be an ExactGP, got {type(gp).__name__}")
+        if not isinstance(gp.kernel, SEARDKernel):
+            raise ValueError(f"UniformErrorBound needs an SEARDKernel (its Lipschitz constants), got {type(gp.kernel).__name__}")
+        d = gp.input_dim
+        lo = torch.as_tensor(lower, dtype=torch.float64).detach().cpu()
+        hi = torch.as_tensor(upper, dtype=torch.float64).detach().cpu()
+        if lo.shape != (d,) or hi.shape != (d,):
+            raise ValueError(f"lower and upper must have shape [{d}], got {tuple(lo.shape)} and {tuple(hi.shape)}")
+        if not (torch.isfinite(lo).all() and torch.isfinite(hi).all()) or not bool((hi > lo).all()):
+            raise ValueError("lower and upper must be finite with lower < upper in every dimension")
+        if not (0.0 < float(delta) < 1.0):
+            raise ValueError(f"delta must lie in (0, 1), got {delta}")
+        if lipschitz_f is None:
+            dl = float(delta) / 2.0 if delta_lipschitz is None else float(delta_lipschitz)
+            if not (0.0 < dl < float(delta)):
+                raise ValueError(f"delta_lipschitz must lie in (0, delta={delta}), got {dl}")
+        else:
+            lf = torch.as_tensor(lipschitz_f, dtype=torch.float64)
+            if not torch.isfinite(lf).all() or bool((lf < 0).any()):
+                raise ValueError(f"lipschitz_f must be finite and >= 0, got {lipschitz_f}")
+            dl = 0.0
+        if tau is not None:
+            t = torch.as_tensor(tau, dtype=torch.float64)
+            if not torch.isfinite(t).all() or not bool((t > 0).all()):
+                raise ValueError(f"tau must be finite and > 0, got {tau}")
+        self.gp = gp
+        self.delta = float(delta)
+        self.delta_lipschitz = dl
+        self._tau_arg = tau
+        self._lf_arg = lipschitz_f
+        self.register_buffer("lower", lo.to(gp.dtype))
+        self.register_buffer("upper", hi.to(gp.dtype))
+        self._for_cache: object | None = None
+        self._consts: dict[str, Tensor] = {}
+        self._compute()
+
+    # ------------------------------------------------------------------ constants
+    def _beta(self, tau: Tensor, delta_beta: float) -> Tensor:
+        d = self.gp.input_dim
+        r_inf = float((self.upper - self.lower).max())
+        log_cover = d * torch.log(math.sqrt(d) * r_inf / (2.0 * tau)).clamp_min(0.0)  # M(tau) >= 1
+        return 2.0 * log_cover - 2.0 * math.log(delta_beta)
+
+    def _compute(self) -> None:
+        gp = self.gp
+        cache = gp._ensure_cache()
+        p, n = gp.output_dim, gp.num_data
+        with torch.no_grad():
+            kern: SEARDKernel = gp.kernel  # type: ignore[assignment]
+            L_k = kern.lipschitz_constant().to(torch.float64).expand(p)
+            max_k = kern.max_variance().to(torch.float64).expand(p)
+            alpha = cache["alpha"].to(torch.float64)  # [p, N]
+            L_mu = L_k * math.sqrt(n) * torch.linalg.vector_norm(alpha, dim=-1)
+            # lambda_min(K + sigma_on^2 I) >= sigma_on^2 since K is PSD; the eigenvalue itself is
+            # tighter and affordable for moderate N.
+            noise_var = (2.0 * gp.raw_log_noise_std.detach()).exp().to(torch.float64)
+            if n <= 2000:
+                Lc = cache["L"].to(torch.float64)
+                lam_min = torch.maximum(torch.linalg.eigvalsh(Lc @ Lc.transpose(-1, -2))[..., 0], noise_var)
+            else:
+                lam_min = noise_var
+            inv_norm = 1.0 / lam_min
+            diameter = float(torch.linalg.vector_norm(self.upper - self.lower))
+            if self._lf_arg is None:
+                L_f = sample_lipschitz_bound(kern, diameter, self.delta_lipschitz, gp.input_dim).to(torch.float64).expand(p)
+            else:
+                L_f = torch.as_tensor(self._lf_arg, dtype=torch.float64).expand(p)
+            delta_beta = self.delta - self.delta_lipschitz
+
+            def gamma_of(tau: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+                beta = self._beta(tau, delta_beta)
+                omega = torch.sqrt(2.0 * tau * L_k * (1.0 + n * inv_norm * max_k))
+                return beta, (L_mu + L_f) * tau + beta.sqrt() * omega, omega
+
+            if self._tau_arg is None:
+                r_inf = float((self.upper - self.lower).max())
+                cands = r_inf * torch.logspace(-1, -14, 14, dtype=torch.float64)  # [C]
+                betas, gammas, _ = gamma_of(cands[:, None].expand(-1, p))
+                score = betas.sqrt() * noise_var.sqrt() + gammas  # [C, p]
+                tau = cands[score.argmin(0)]
+            else:
+                tau = torch.as_tensor(self._tau_arg, dtype=torch.float64).expand(p).clone()
+            beta, gamma, omega = gamma_of(tau)
+        self._consts = {
+            "beta": beta, "gamma": gamma, "tau": tau, "L_k": L_k, "L_mu": L_mu, "omega_sigma": omega,
+            "L_f": L_f, "delta_beta": torch.full((p,), delta_beta, dtype=torch.float64),
+            "inv_gram_norm": inv_norm,
+        }
+        self._for_cache = cache
+
+    def constants(self) -> dict[str, Tensor]:
+        """All constants of eqs. (11)-(12), each ``[p]`` float64 (recomputed if the GP changed)."""
+        if self.gp._ensure_cache() is not self._for_cache:
+            self._compute()
+        return dict(self._consts)
+
+    def __getattr__(self, name: str):  # beta, gamma, tau, L_k, ... as attributes
+        if name in ("beta", "gamma", "tau", "L_k", "L_mu", "omega_sigma", "L_f", "delta_beta"):
+            return self.constants()[name]
+        return super().__getattr__(name)
+
+    # ------------------------------------------------------------------ evaluation
+    def _check_inside(self, Xs: Tensor) -> Tensor:
+        if not isinstance(Xs, Tensor) or Xs.dim() != 2 or Xs.shape[1] != self.gp.input_dim:
+            raise ValueError(f"Xs must have shape [M, {self.gp.input_dim}], got {tuple(getattr(Xs, 'shape', ()))}")
+        if not torch.isfinite(Xs).all():
+            raise ValueError("Xs contains NaN or inf values")
+        X = Xs.to(self.gp.dtype)
+        tol = 1e-12 * float((self.upper - self.lower).abs().max())
+        if bool(((X < self.lower - tol) | (X > self.upper + tol)).any()):
+            raise ValueError("Xs lies outside the box [lower, upper] on which the bound was derived")
+        return X
+
+    def predict(self, Xs: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """Posterior ``mean [M, p]``, latent ``var [M, p]`` and bound ``eta [M, p]`` (eq. (10))."""
+        X = self._check_inside(Xs)
+        c = self.constants()
+        mean, var = self.gp.predict(X)
+        eta = c["beta"].sqrt().to(var.dtype) * var.sqrt() + c["gamma"].to(var.dtype)
+        return mean, var, eta
+
+    def forward(self, Xs: Tensor) -> Tensor:
+        """``eta(x) = sqrt(beta) sigma(x) + gamma`` for ``Xs [M, d]`` inside the box; returns ``[M, p]``."""
+        return self.predict(Xs)[2]
