@@ -204,7 +204,7 @@ class LoGGP(nn.Module):
             "rp_step": ((S, p, d + 2), None),
             "rp_prev": ((S, p, d + 2), None),
             "slot_node": ((S,), i64),
-            # derived (non-persistent) caches
+            # derived caches
             "inv_ls": ((S, p, d), None),
             "sf2": ((S, p), None),
             "sn2": ((S, p), None),
@@ -226,7 +226,9 @@ class LoGGP(nn.Module):
         for name, (shape, dt) in {**self._slot_shapes(S), **self._node_shapes(S)}.items():
             fill = -1 if name in ("child", "parent", "node_slot", "slot_node") else 0
             t = torch.full(shape, fill, dtype=dt or dtype, device=dev)
-            self.register_buffer(name, t, persistent=name not in ("inv_ls", "sf2", "sn2"))
+            # the derived caches (1/l, sigma_f^2, sigma_n^2) are saved too, so a loaded model
+            # reproduces predictions bit for bit
+            self.register_buffer(name, t)
 
     @property
     def capacity(self) -> int:
@@ -322,7 +324,6 @@ class LoGGP(nn.Module):
     def _post_load(module: "LoGGP", incompatible: Any) -> None:
         module._gen.set_state(module.rng_state.cpu().clone())
         module._refresh()
-        module._sync_derived(slice(None))
 
     # ------------------------------------------------------------------------------------------
     # random numbers (explicit torch.Generator, pooled)
@@ -577,7 +578,10 @@ class LoGGP(nn.Module):
         else:
             j = int(ext.argmax())
         e = float(ext[j])
-        sv = float(Xs[:, j].mean())
+        # zero spread (duplicates / constant dims): split exactly at the common value, o = 0, so
+        # eq. (6) gives p = 1/2 to every sample (a fair random halving); the float mean of equal
+        # numbers can differ from them in the last bit and would send everything to one side
+        sv = float(Xs[0, j]) if e == 0.0 else min(max(float(Xs[:, j].mean()), float(Xs[:, j].min())), float(Xs[:, j].max()))
         o = self.overlap_ratio * e
         # distribute the data by Bernoulli draws from eq. (6)
         right = []
@@ -674,7 +678,8 @@ class LoGGP(nn.Module):
             if self.hyper_update == "rprop":
                 prod = g * a["rp_prev"][s, i]
                 pos, neg = prod > 0, prod < 0
-                step = be.clip(a["rp_step"][s, i] * (1.0 + (_ETA_PLUS - 1.0) * pos - (1.0 - _ETA_MINUS) * neg), _STEP_MIN, _STEP_MAX)
+                step = a["rp_step"][s, i]
+                step = be.clip(xp.where(pos, step * _ETA_PLUS, xp.where(neg, step * _ETA_MINUS, step)), _STEP_MIN, _STEP_MAX)
                 g_eff = g * (~neg)  # iRprop-: no step (and no memory) after a sign change
                 new = theta + xp.sign(g_eff) * step
             else:
