@@ -1,1 +1,33 @@
-"""rehyb_torch.fes"""
+"""rehyb_torch.fes: learning the patient's FES stimulation map online under fatigue (issue 9).
+
+* :class:`ElbowDynamics` -- known 1-DoF elbow inverse dynamics (paper eq. (11));
+* :class:`RecruitmentCurveMap` -- session-start recruitment-curve calibration (fixed baseline);
+* :class:`OnlineStimulationMap` -- LoG-GP residual on the calibration prior, learned every tick,
+  with inverse and uniform error bound (paper 1 Sec. III-B, paper 3 eqs. (9)-(12));
+* :class:`MapController` -- CTC + PD (paper eqs. (14)-(15)) through a stimulation map, with
+  bounds, rate limit and the error-bound fallback; :class:`PIDStimController` -- model-free PID;
+* :func:`run_session`, :func:`session_metrics` -- therapy-session harness (no gymnasium import).
+
+See ``docs/fes.md``.
+"""
+
+from rehyb_torch.fes.calibration import RecruitmentCurveMap, staircase_levels
+from rehyb_torch.fes.controller import MapController, PIDStimController, StimulationSafety, parse_observation
+from rehyb_torch.fes.elbow import ElbowDynamics
+from rehyb_torch.fes.session import run_calibration, run_session, session_metrics, window_rmse
+from rehyb_torch.fes.stim_map import OnlineStimulationMap
+
+__all__ = [
+    "ElbowDynamics",
+    "RecruitmentCurveMap",
+    "staircase_levels",
+    "OnlineStimulationMap",
+    "MapController",
+    "PIDStimController",
+    "StimulationSafety",
+    "parse_observation",
+    "run_calibration",
+    "run_session",
+    "session_metrics",
+    "window_rmse",
+]
