@@ -12,15 +12,18 @@ Physical model
 
 Spaces
 ------
-* Action ``Box([0], [stim_max])`` float64: the pulse amplitude [mA] (fixed pulse width and
-  frequency ``muscle.freq``). Values outside the bounds are **clipped** (reported in
-  ``info["action_clipped"]``); NaN/inf or a wrong shape raise ``ValueError``; the state is unchanged.
-* Observation ``Box`` float64, 7 entries:
+* Action ``Box([0], [stim_max], (1,), float32)``: the pulse amplitude [mA] (fixed pulse width and
+  frequency ``muscle.freq``). A finite value outside the bounds is **clipped** (reported in
+  ``info["action_clipped"]``); NaN/inf or a shape other than ``(1,)`` raise ``ValueError`` and
+  leave the simulation untouched.
+* Observation ``Box`` (``obs_dtype``, float64 default), 7 entries, the layout of
+  :mod:`rehyb_envs.base` plus the last stimulation:
   ``[q, qd, q_ref, qd_ref, qdd_ref, t, stim_prev]`` (rad, rad/s, rad, rad/s, rad/s^2, s, mA).
   ``q`` and ``qd`` carry seeded Gaussian sensor noise (``obs_noise``); ``stim_prev`` is the
   stimulation that was applied over the last control interval (known to the stimulator).
   There is no fatigue, activation or muscle state in it: only what a clinician could measure.
-* Reward: ``-(q - q_ref)^2 - effort_weight (stim / stim_max)^2`` (Python ``float``).
+* Reward: ``reward_tracking + reward_effort`` with ``reward_tracking = -|q - q_ref| / error_scale``
+  and ``reward_effort = -effort_weight (stim / stim_max)^2`` (Python ``float``).
 * Episode: the therapy session of ``session_duration`` seconds; it ends by truncation. There is
   no failure mode (the joint limit is anatomical and soft), ``terminated`` is always False.
   Calling ``step`` after truncation raises ``RuntimeError`` (call ``reset``).
@@ -30,9 +33,11 @@ Reference: elbow flexion-extension ``q_ref(t) = ref_center - ref_amplitude cos(2
 
 ``info`` keys: ``tracking_error`` (|q - q_ref|, noise free), ``control_norm`` (|stim|),
 ``participant_id``, ``failure`` (False), ``q_ref``, ``qd_ref``, ``qdd_ref`` (at the new
-observation time), ``qdd`` (measured angular acceleration, seeded noise ``qdd_noise``),
-``reward_tracking``, ``reward_effort``, ``stimulation`` (applied, after clipping),
-``action_clipped``, ``time``.
+observation time), ``qdd`` (the measured angular acceleration *at the new observation's state*,
+e.g. from a forearm IMU, with seeded noise ``qdd_noise``; unlike :mod:`rehyb_envs.base` it pairs
+with the new, not the previous, observation), ``u`` (applied action array), ``stimulation``
+(applied, after clipping), ``action_clipped``, ``time``, ``reward_tracking``, ``reward_effort``,
+``reward_failure`` (0).
 
 Evaluation-only oracles (never use them in a controller): :meth:`FESElbowEnv.true_map` (the hidden
 steady-state stimulation-to-torque map at the current fitness) and :meth:`FESElbowEnv.muscle_state`.
@@ -71,6 +76,8 @@ class FESElbowEnv(gym.Env):
         obs_noise: standard deviations of the angle [rad] and velocity [rad/s] sensor noise.
         qdd_noise: standard deviation of the measured angular acceleration [rad/s^2].
         effort_weight: weight of the normalised stimulation in the reward.
+        error_scale: tracking-error normaliser of the reward [rad].
+        obs_dtype: ``np.float64`` (default) or ``np.float32`` (for RL libraries).
         render_mode: ``None`` or ``"rgb_array"`` (matplotlib drawing, headless).
     """
 
@@ -89,6 +96,8 @@ class FESElbowEnv(gym.Env):
         obs_noise: tuple[float, float] = (0.002, 0.01),
         qdd_noise: float = 0.1,
         effort_weight: float = 0.01,
+        error_scale: float = 0.1,
+        obs_dtype: Any = np.float64,
         render_mode: str | None = None,
     ) -> None:
         super().__init__()
@@ -118,6 +127,10 @@ class FESElbowEnv(gym.Env):
             raise ValueError(f"obs_noise must be two finite stds >= 0 (angle, velocity), got {obs_noise}")
         if not (math.isfinite(qdd_noise) and qdd_noise >= 0.0):
             raise ValueError(f"qdd_noise must be a finite std >= 0, got {qdd_noise}")
+        if not (math.isfinite(error_scale) and error_scale > 0.0):
+            raise ValueError(f"error_scale must be a positive finite number [rad], got {error_scale}")
+        if np.dtype(obs_dtype) not in (np.dtype(np.float64), np.dtype(np.float32)):
+            raise ValueError(f"obs_dtype must be np.float64 or np.float32, got {obs_dtype}")
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
 
@@ -136,13 +149,15 @@ class FESElbowEnv(gym.Env):
         self.obs_noise = (float(obs_noise[0]), float(obs_noise[1]))
         self.qdd_noise = float(qdd_noise)
         self.effort_weight = float(effort_weight)
+        self.error_scale = float(error_scale)
+        self.obs_dtype = np.dtype(obs_dtype)
         self.render_mode = render_mode
         self._q_range = (float(lo), float(hi))
 
-        self.action_space = spaces.Box(0.0, self.stim_max, shape=(1,), dtype=np.float64)
+        self.action_space = spaces.Box(0.0, self.stim_max, shape=(1,), dtype=np.float32)
         big = np.array([4.0, 50.0, 4.0, 50.0, 500.0, self.session_duration + 1.0, self.stim_max])
         low = np.array([-1.5, -50.0, -1.5, -50.0, -500.0, 0.0, 0.0])
-        self.observation_space = spaces.Box(low, big, dtype=np.float64)
+        self.observation_space = spaces.Box(low.astype(self.obs_dtype), big.astype(self.obs_dtype), dtype=self.obs_dtype)
 
         self._dynamics: Any = None
         self._steps = 0
@@ -186,13 +201,18 @@ class FESElbowEnv(gym.Env):
         return asdict(self.muscle_params)
 
     # ------------------------------------------------------------------ gymnasium API
+    @property
+    def time(self) -> float:
+        """Time since reset [s] (control ticks x dt)."""
+        return self._steps * self.dt
+
     def _observe(self) -> np.ndarray:
-        t = float(self.data.time)
+        t = self.time
         q_ref, qd_ref, qdd_ref = self.reference(t)
         q = float(self.data.qpos[0]) + self.obs_noise[0] * float(self.np_random.standard_normal())
         qd = float(self.data.qvel[0]) + self.obs_noise[1] * float(self.np_random.standard_normal())
         obs = np.array([q, qd, q_ref, qd_ref, qdd_ref, t, self._stim], dtype=np.float64)
-        return np.clip(obs, self.observation_space.low, self.observation_space.high)
+        return np.clip(obs, self.observation_space.low, self.observation_space.high).astype(self.obs_dtype)
 
     def _measured_qdd(self) -> float:
         # acceleration at the current state under the current muscle torque
@@ -216,7 +236,7 @@ class FESElbowEnv(gym.Env):
         return obs, self._info(obs, qdd, 0.0, False)
 
     def _info(self, obs: np.ndarray, qdd: float, stim: float, clipped: bool) -> dict[str, Any]:
-        t = float(self.data.time)
+        t = self.time
         q_ref, qd_ref, qdd_ref = (float(v) for v in self.reference(t))
         err = float(self.data.qpos[0]) - q_ref
         return {
@@ -228,8 +248,10 @@ class FESElbowEnv(gym.Env):
             "qd_ref": qd_ref,
             "qdd_ref": qdd_ref,
             "qdd": qdd,
-            "reward_tracking": -(err**2),
+            "reward_tracking": -abs(err) / self.error_scale,
             "reward_effort": -self.effort_weight * (stim / self.stim_max) ** 2,
+            "reward_failure": 0.0,
+            "u": np.array([stim]),
             "stimulation": stim,
             "action_clipped": clipped,
             "time": t,
@@ -240,7 +262,7 @@ class FESElbowEnv(gym.Env):
         if self._done:
             raise RuntimeError("FESElbowEnv.step called after the session ended (or before reset): call reset()")
         a = np.asarray(action, dtype=np.float64)
-        if a.size != 1 or a.ndim > 1:
+        if a.shape != (1,):
             raise ValueError(f"action must have shape (1,) (stimulation in mA), got shape {a.shape}")
         stim = float(a.reshape(()))
         if not math.isfinite(stim):
@@ -285,7 +307,7 @@ class FESElbowEnv(gym.Env):
         ax.set_aspect("equal")
         ax.axis("off")
         q = float(self.data.qpos[0])
-        q_ref = float(self.reference(float(self.data.time))[0])
+        q_ref = float(self.reference(self.time)[0])
         L = 0.2555
         ax.plot([0.0, 0.0], [0.0, 0.3255], lw=8, color="0.5", solid_capstyle="round")
         ax.plot([0.0, L * math.sin(q_ref)], [0.0, -L * math.cos(q_ref)], "--", lw=2, color="tab:green")
@@ -294,7 +316,7 @@ class FESElbowEnv(gym.Env):
         frac = self._stim / self.stim_max
         ax.add_patch(matplotlib.patches.Rectangle((-0.3, -0.3), 0.05, 0.6 * frac, color="tab:orange"))
         ax.add_patch(matplotlib.patches.Rectangle((-0.3, -0.3), 0.05, 0.6, fill=False, ec="k"))
-        ax.text(-0.3, 0.33, f"t={self.data.time:5.1f}s  I={self._stim:4.1f}mA", fontsize=7)
+        ax.text(-0.3, 0.33, f"t={self.time:5.1f}s  I={self._stim:4.1f}mA", fontsize=7)
         fig.canvas.draw()
         buf = np.asarray(fig.canvas.buffer_rgba())
         return np.ascontiguousarray(buf[..., :3])

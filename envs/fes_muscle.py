@@ -152,7 +152,7 @@ class FESMuscle:
     def step(self, I: float, dt: float) -> None:
         """Advance activation (exact first-order lag) and fitness by ``dt`` seconds."""
         p = self.p
-        u = float(recruitment(I, p))
+        u = min(max((float(I) - p.I_thr) / (p.I_sat - p.I_thr), 0.0), 1.0) * p.freq_factor
         a0 = self.a
         a1 = u + (a0 - u) * math.exp(-dt / p.T_a)
         am = 0.5 * (a0 + a1)
@@ -178,8 +178,24 @@ class FESMuscle:
         return -p.k_p * (np.asarray(q, dtype=np.float64) - p.q_rest) - p.b_p * np.asarray(qd, dtype=np.float64)
 
     def torque(self, q: float, qd: float) -> float:
-        """Current total joint torque from the muscle state: a mu tau_max f_l f_v + passive [N m]."""
-        return float(self.a * self.mu * self.active_multiplier(q, qd) + self.passive_torque(q, qd))
+        """Current total joint torque from the muscle state: a mu tau_max f_l f_v + passive [N m].
+
+        Scalar fast path of ``a mu active_multiplier(q, qd) + passive_torque(q, qd)`` (the env calls
+        it every 1 ms step).
+        """
+        p = self.p
+        passive = -p.k_p * (q - p.q_rest) - p.b_p * qd
+        if self.a == 0.0:
+            return passive
+        l = 1.0 - p.k_l * (q - p.q_opt)
+        fl = 0.0
+        for b1, b2, b3, b4 in zip(_B1.tolist(), _B2.tolist(), _B3.tolist(), _B4.tolist()):
+            w = b3 + b4 * l
+            fl += b1 * math.exp(-0.5 * (l - b2) ** 2 / (w * w))
+        d1, d2, d3, d4 = _D
+        z = d2 * (-p.k_l * qd / p.v_max) + d3
+        fv = max(d1 * math.log(z + math.sqrt(z * z + 1.0)) + d4, 0.0)
+        return self.a * self.mu * p.tau_max * fl * fv + passive
 
     def static_map(
         self, q: np.ndarray | float, qd: np.ndarray | float, I: np.ndarray | float, mu: float | None = None
