@@ -36,6 +36,9 @@ __all__ = [
     "reference_lipschitz",
     "make_model",
     "run_closed_loop",
+    "ExperimentSetup",
+    "exo_setup",
+    "run_setting",
 ]
 
 #: Table I of paper 3: bandwidth B [samples/s], delay T_d [s], state-noise std sigma_x [rad].
@@ -145,15 +148,17 @@ def estimate_lipschitz_f(plant: MujocoPlant, reference: Any, t0: float, t1: floa
 
 
 def make_model(n_joints: int, config: NetworkConfig, reference: Any, lengthscales: tuple[float, ...],
-               bound: TrackingErrorBound | None, L_ref: float, dtype: torch.dtype = torch.float64) -> NetworkedLoGGP:
+               bound: TrackingErrorBound | None, L_ref: float, dtype: torch.dtype = torch.float64,
+               lipschitz_mu: str = "empirical", noise_std: float = 0.05) -> NetworkedLoGGP:
     """A :class:`NetworkedLoGGP` for ``x = [q, qd]`` planning along ``reference`` (sigma_f = 1)."""
-    hyp = GPHyper(lengthscale=lengthscales, signal_std=1.0, noise_std=0.05)
+    hyp = GPHyper(lengthscale=lengthscales, signal_std=1.0, noise_std=noise_std)
 
     def xref(ts: torch.Tensor) -> torch.Tensor:
         q, qd, _ = reference.sample(ts.detach().cpu().numpy())
         return torch.as_tensor(np.concatenate([q, qd], 1), dtype=dtype)
 
-    return NetworkedLoGGP(hyp, n_joints, config, reference=xref, bound=bound, L_ref=L_ref, dtype=dtype)
+    return NetworkedLoGGP(hyp, n_joints, config, reference=xref, bound=bound, L_ref=L_ref, dtype=dtype,
+                          lipschitz_mu=lipschitz_mu)
 
 
 @dataclass
@@ -176,7 +181,8 @@ def run_closed_loop(name: str, plant: MujocoPlant, reference: Any, model: Networ
 
     ``model=None`` is the no-learning baseline (mu = 0). ``check_invariants`` verifies at every
     step that the local memory is within M_bar and that every accepted sample id is in exactly one
-    place (raises AssertionError otherwise); ``check_agreement_every = k > 0`` compares the local
+    place (raises AssertionError otherwise; the id check runs after every step in which data moved,
+    which is equivalent since nothing moves otherwise); ``check_agreement_every = k > 0`` compares the local
     prediction (13) with the full-tree prediction (8) numerically every ``k`` steps.
     """
     gen = torch.Generator().manual_seed(seed)
@@ -187,6 +193,7 @@ def run_closed_loop(name: str, plant: MujocoPlant, reference: Any, model: Networ
     ts, errs, mems = [], [], []
     max_mem = 0
     agree_num = agree_den = 0
+    last_events = -1
     pred_s: list[float] = []
     for k in range(n_steps):
         t = k * dt
@@ -222,6 +229,8 @@ def run_closed_loop(name: str, plant: MujocoPlant, reference: Any, model: Networ
             max_mem = max(max_mem, model.local.used)
             if check_invariants:
                 assert model.local.used <= model.cfg.m_bar, f"memory {model.local.used} > M_bar at t={t}"
+            if check_invariants and model.events != last_events:  # data only moves at events
+                last_events = model.events
                 loc = model.sample_locations()
                 allids = loc["local"] + loc["remote"] + loc["transit"]
                 assert len(allids) == model.n_samples and len(set(allids)) == model.n_samples, "lost or duplicated sample"
@@ -262,3 +271,68 @@ def run_closed_loop(name: str, plant: MujocoPlant, reference: Any, model: Networ
 
 def max_max(a: int, b: list[int]) -> int:
     return int(max([a, *b]))
+
+
+@dataclass
+class ExperimentSetup:
+    """Everything shared by the settings of one experiment (exo plant, reference, constants)."""
+
+    xml_path: str
+    reference: Any
+    n_joints: int
+    lengthscales: tuple[float, ...]
+    L_f: float
+    L_ref: float
+    k_c: float = 400.0
+    lam: float = 1.0
+
+
+def exo_setup(horizon: float, ls_angle: float = 1.0, ls_velocity: float = 3.0, lf_points: int = 40, seed: int = 0) -> ExperimentSetup:
+    """The 4-DoF human-exoskeleton arm and hand-ellipse reference of issue 4 (``rehyb/ExoArm4-v0``).
+
+    Length scales 1 (angles) / 3 (velocities), paper 3 Sec. V; L_f estimated by finite
+    differences near the reference (:func:`estimate_lipschitz_f`); L_xref on a grid.
+    """
+    import os
+
+    from rehyb_envs.base import ASSETS
+    from rehyb_envs.exo_arm import ellipse_reference
+
+    reps = int(math.ceil(horizon / 6.0)) + 1
+    ref = ellipse_reference(period=6.0, repetitions=reps)
+    xml = os.path.join(ASSETS, "exo_arm.xml")
+    q0, qd0, _ = ref(0.0)
+    plant = MujocoPlant(xml, q0, qd0)
+    L_f = estimate_lipschitz_f(plant, ref, 2.0, 8.0, n_points=lf_points, seed=seed)
+    L_ref = reference_lipschitz(ref, 0.0, 8.0)
+    n = plant.n
+    return ExperimentSetup(xml, ref, n, (ls_angle,) * n + (ls_velocity,) * n, L_f, L_ref)
+
+
+def run_setting(setup: ExperimentSetup, name: str, horizon: float, m_bar: float = 4000, n_s: int = 1000,
+                n_bar: int = 100, lipschitz_mu: str = "empirical", seed: int = 0,
+                progress: Callable[[int], None] | None = None, **run_kw: Any) -> tuple[RunResult, NetworkedLoGGP | None]:
+    """One row of the experiment: a Table I setting, ``"unconstrained"`` (M_bar = inf) or ``"no_learning"``."""
+    q0, qd0, _ = setup.reference(0.0)
+    plant = MujocoPlant(setup.xml_path, q0, qd0)
+    state_noise = 0.0
+    model = None
+    if name != "no_learning":
+        if name == "unconstrained":
+            cfg = NetworkConfig(m_bar=math.inf, n_bar=n_bar, n_s=n_s, seed=seed)
+        elif name in TABLE_I:
+            s = TABLE_I[name]
+            state_noise = s["state_noise"]
+            cfg = NetworkConfig(m_bar=m_bar, bandwidth=s["bandwidth"], delay=s["delay"], n_bar=n_bar, n_s=n_s, seed=seed)
+        else:
+            raise ValueError(f"name must be one of {sorted(TABLE_I)} + ['unconstrained', 'no_learning'], got {name!r}")
+        bound = TrackingErrorBound.for_joints(setup.n_joints, setup.k_c, setup.lam, L_f=setup.L_f)
+        model = make_model(setup.n_joints, cfg, setup.reference, setup.lengthscales, bound, setup.L_ref,
+                           lipschitz_mu=lipschitz_mu)
+    res = run_closed_loop(name, plant, setup.reference, model, horizon, k_c=setup.k_c, lam=setup.lam,
+                          state_noise=state_noise, seed=seed, progress=progress, **run_kw)
+    if model is not None:
+        res.summary["theorem3"] = model.stats.theorem3
+        res.summary["intervals"] = model.stats.intervals
+    res.summary["T_s_paper"] = PAPER_T_S.get(name)
+    return res, model

@@ -73,7 +73,7 @@ class NetworkConfig:
     ``period`` T_p of the reference [s] (Theorem 2); ``interval`` Delta_T (default: Lemma 2 bound
     rounded up to divide T_p); ``n_s`` samples per ball; ``dt`` Delta_t of Algorithm 1; ``zeta`` of
     eq. (14); ``m_growth`` m-bar of eq. (16) (default ceil(T_p / tau)); ``stop_rule``
-    ``"theorem2"`` or ``"none"``; ``delta``, ``rho`` and ``domain_width`` of eqs. (10)-(12).
+    ``"theorem2"`` or ``"none"``; ``delta``, the grid ``rho_grid`` and ``domain_width`` of eqs. (10)-(12).
     """
 
     m_bar: float = 4000
@@ -90,7 +90,7 @@ class NetworkConfig:
     m_growth: int | None = None
     stop_rule: str = "theorem2"
     delta: float = 0.01
-    rho: float = 1e-8
+    rho_grid: tuple[float, ...] = tuple(10.0**-k for k in range(2, 15))
     domain_width: float = 10.0
     jitter_std: float = 0.0
     seed: int = 0
@@ -169,6 +169,9 @@ class _Stats:
     download_shortfall: int = 0
     misses: int = 0
     predictions: int = 0
+    theorem3: list[dict[str, float]] = field(default_factory=list)
+    uploaded_samples: int = 0
+    downloaded_samples: int = 0
 
 
 class NetworkedLoGGP(nn.Module):
@@ -182,6 +185,9 @@ class NetworkedLoGGP(nn.Module):
         bound: :class:`TrackingErrorBound` giving theta = c * ||eta(x_ref)||, eq. (22). If ``None``,
             ``theta_const`` is used as theta.
         L_ref: Lipschitz constant of x_ref (eq. (14)).
+        theta_const: theta used when ``bound`` is None.
+        lipschitz_mu: how L_mu of condition (21) is obtained, see :meth:`mean_lipschitz`
+            (``"fixed"`` keeps ``bound.L_mu``).
         links: optional ``(uplink, downlink)`` :class:`Transport` pair; default two
             :class:`SimulatedLink` with the config's B and T_d.
 
@@ -199,6 +205,7 @@ class NetworkedLoGGP(nn.Module):
         bound: TrackingErrorBound | None = None,
         L_ref: float = 0.0,
         theta_const: float = math.inf,
+        lipschitz_mu: str = "empirical",
         links: tuple[Transport, Transport] | None = None,
         dtype: torch.dtype = torch.float64,
     ) -> None:
@@ -215,6 +222,9 @@ class NetworkedLoGGP(nn.Module):
         self.bound = bound
         self.L_ref = float(L_ref)
         self.theta_const = float(theta_const)
+        if lipschitz_mu not in ("bound", "empirical", "fixed"):
+            raise ValueError(f"lipschitz_mu must be 'bound', 'empirical' or 'fixed', got {lipschitz_mu!r}")
+        self.lipschitz_mu = lipschitz_mu
         self.dtype = dtype
         self.register_buffer("_device_probe", torch.zeros((), dtype=dtype))
         self.tree = TreeStructure(overlap_ratio=config.overlap_ratio)
@@ -246,6 +256,7 @@ class NetworkedLoGGP(nn.Module):
         self._staged: list[Message] = []  # delivered downloads waiting for their interval
         self.stats = _Stats()
         self.last_missing: list[int] = []
+        self.events = 0  # bumped whenever stored data changes place (observe, boundary, delivery)
 
     # ------------------------------------------------------------------ prediction
     def _check_x(self, x: Tensor, name: str = "x") -> Tensor:
@@ -288,34 +299,97 @@ class NetworkedLoGGP(nn.Module):
         return mean, var
 
     def eta(self, X: Tensor, leaves: dict[int, LeafGP] | None = None, L_f: Tensor | float = 0.0) -> Tensor:
-        """Error bound eqs. (10)-(12) per output at ``X [m, d]`` -> ``[m, p]`` (full tree by default)."""
+        """Error bound eqs. (10)-(12) per output at ``X [m, d]`` -> ``[m, p]`` (full tree by default).
+
+        ``eta = sqrt(beta) sum_l omega_l s~^2 / s_l + gamma`` with
+        ``gamma = sum_l omega_l s~^2 / s_l^2 (L_mu_l rho + sqrt(beta) w_sigma_l(rho)) + L_f rho``;
+        ``L_mu_l = ||alpha_l||_1 L_k`` and the modulus of continuity of the posterior std
+        ``w_sigma_l(rho) = sqrt(2 rho L_k (1 + n_l sigma_f^2 / sigma_y^2))`` (Lederer et al. 2019, the
+        paper's ref. [9]). Lemma 1 holds for every rho; over the grid ``cfg.rho_grid`` each bound is
+        taken with ``delta / len(grid)`` (union bound), so their pointwise minimum holds with
+        probability ``1 - delta``.
+        """
         leaves = self.all_leaves() if leaves is None else leaves
-        mean, s2, sd, _ = aggregate_batch(X.to(self.dtype), self.tree, leaves, self.hyp, self.p)
-        beta = beta_eq11(self.d, len(self.tree.leaf_ids()), self.cfg.domain_width, self.cfg.delta, self.cfg.rho)
-        ids, W = self.tree.weights_batch(X.to(self.dtype))
+        Xd = X.to(self.dtype)
+        _, s2, sd, _ = aggregate_batch(Xd, self.tree, leaves, self.hyp, self.p)
+        rhos = torch.tensor(self.cfg.rho_grid, dtype=self.dtype)  # [G]
+        G = rhos.shape[0]
+        n_leaves = len(self.tree.leaf_ids())
+        beta = torch.tensor(
+            [beta_eq11(self.d, n_leaves, self.cfg.domain_width, self.cfg.delta / G, float(r)) for r in rhos], dtype=self.dtype
+        )  # [G]
+        sb = beta.sqrt()
+        ids, W = self.tree.weights_batch(Xd)
         Lk = self.hyp.kernel_lipschitz
-        gamma = torch.zeros(X.shape[0], self.p, dtype=self.dtype)
+        lip_term = torch.zeros(X.shape[0], self.p, dtype=self.dtype)  # sum_l frac_l L_mu_l
+        sig_term = torch.zeros(X.shape[0], dtype=self.dtype)  # sum_l frac_l sqrt(2 L_k (1 + n s_f^2 / s_y^2))
         for c, lid in enumerate(ids):
             leaf = leaves.get(lid)
-            if leaf is None or leaf.n == 0:
-                continue
             w = W[:, c]
-            _, var_l = leaf.predict(X.to(self.dtype), self.hyp)
-            frac = (w * s2 / var_l).unsqueeze(-1)
-            mod_sigma = math.sqrt(2 * self.cfg.rho * Lk * (1 + leaf.n * self.hyp.signal_std**2 / self.hyp.noise_std**2))
-            gamma += frac * (leaf.mean_lipschitz(self.hyp) * self.cfg.rho + math.sqrt(beta) * mod_sigma)
+            if leaf is None or leaf.n == 0 or not bool((w > 0).any()):
+                continue
+            _, var_l = leaf.predict(Xd, self.hyp)
+            frac = w * s2 / var_l
+            lip_term += frac.unsqueeze(-1) * leaf.mean_lipschitz(self.hyp)
+            sig_term += frac * math.sqrt(2 * Lk * (1 + leaf.n * self.hyp.signal_std**2 / self.hyp.noise_std**2))
         L_f_t = torch.as_tensor(L_f, dtype=self.dtype)
-        return math.sqrt(beta) * sd.unsqueeze(-1) + gamma + L_f_t * self.cfg.rho
+        # [G, m, p]
+        eta = (
+            sb.view(G, 1, 1) * sd.view(1, -1, 1)
+            + lip_term.unsqueeze(0) * rhos.view(G, 1, 1)
+            + (sb * rhos.sqrt()).view(G, 1, 1) * sig_term.view(1, -1, 1)
+            + L_f_t * rhos.view(G, 1, 1)
+        )
+        return eta.min(0).values
+
+    def mean_lipschitz(self, X: Tensor) -> float:
+        """L_mu-tilde for condition (21).
+
+        ``lipschitz_mu="bound"``: max over leaves of ``||(||alpha_l,i||_1 L_k)_i||_2`` (a certificate
+        for each mu_l, as in the paper's proof). ``"empirical"``: the largest spectral norm of the
+        Jacobian of the leaf means mu_l active at the points ``X [m, d]`` (autograd; an estimate of
+        the same per-leaf constants, evaluated where they matter -- along the reference).
+        """
+        leaves = self.all_leaves()
+        if self.lipschitz_mu == "bound":
+            vals = [float(l.mean_lipschitz(self.hyp).norm()) for l in leaves.values() if l.n > 0]
+            return max(vals) if vals else 0.0
+        ids, W = self.tree.weights_batch(X.to(self.dtype))
+        best = 0.0
+        for c, lid in enumerate(ids):
+            leaf = leaves.get(lid)
+            sel = W[:, c] > 0
+            if leaf is None or leaf.n == 0 or not bool(sel.any()):
+                continue
+            Xg = X.to(self.dtype)[sel].detach().clone().requires_grad_(True)
+            mean, _ = leaf.predict(Xg, self.hyp)
+            rows = []
+            for i in range(self.p):
+                (g,) = torch.autograd.grad(mean[:, i].sum(), Xg, retain_graph=i + 1 < self.p)
+                rows.append(g)
+            J = torch.stack(rows, 1)  # [m, p, d]
+            best = max(best, float(torch.linalg.matrix_norm(J, 2).max()))
+        return best
 
     def theta_along(self, ts: Tensor, xr: Tensor) -> Tensor:
-        """theta(kappa) at the window points, eq. (22), with a running max of ||eta|| over the window."""
+        """theta(kappa) at the window points ``xr [J, d]``, eq. (22), with a running max of ||eta||.
+
+        Updates ``bound.L_mu`` from :meth:`mean_lipschitz` first (unless ``lipschitz_mu="fixed"``);
+        ``inf`` when condition (21) fails.
+        """
         if self.bound is None:
             return torch.full((ts.shape[0],), self.theta_const, dtype=self.dtype)
+        if self.lipschitz_mu != "fixed":
+            self.bound.L_mu = self.mean_lipschitz(xr)
         c = self.bound.factor
+        self.stats.theorem3.append({"t1": float(ts[0]), "L_mu": self.bound.L_mu, "L_f": self.bound.L_f,
+                                    "condition_21": self.bound.condition_21, "factor": c})
         if not math.isfinite(c):
             return torch.full((ts.shape[0],), math.inf, dtype=self.dtype)
         eta = self.eta(xr, L_f=self.bound.L_f).norm(dim=-1)
-        return c * torch.cummax(eta, 0).values
+        th = c * torch.cummax(eta, 0).values
+        self.stats.theorem3[-1]["theta_max"] = float(th.max())
+        return th
 
     # ------------------------------------------------------------------ learning
     def observe(self, x: Tensor, y: Tensor, t: float) -> bool:
@@ -349,6 +423,7 @@ class NetworkedLoGGP(nn.Module):
         else:
             self._insert(self.local.resident, lid, x, y, sid)
         self.n_samples += 1
+        self.events += 1
         self.stats.update_s.append(time.perf_counter() - t0)
         return True
 
@@ -383,11 +458,14 @@ class NetworkedLoGGP(nn.Module):
         # deliveries (downloads first: they were sent earlier than any upload delivered now)
         for msg in self.down.poll(t):
             self._local_receive(msg)
+            self.events += 1
         for msg in self.up.poll(t):
             self._cloud_receive(msg, msg.arrives_at)
+            self.events += 1
         while t >= self._next_boundary - 1e-12:
             self._boundary(self._next_boundary)
             self._next_boundary += self.interval
+            self.events += 1
         self.stats.memory.append((t, self.local.used))
 
     def _local_receive(self, msg: Message) -> None:
@@ -435,6 +513,7 @@ class NetworkedLoGGP(nn.Module):
         msg = Message("upload", out, self.local.pending, meta={"interval": j})
         self.local.pending = SampleBuffer()
         self.local.outgoing += msg.num_samples
+        self.stats.uploaded_samples += msg.num_samples
         self.up.send(msg, tb)
         for m in staged:
             self.local.reserved -= m.num_samples
@@ -481,6 +560,7 @@ class NetworkedLoGGP(nn.Module):
                 self.stats.download_shortfall += 1
         dmsg = Message("download", send, SampleBuffer(), meta={"retain": sorted(a_hat), "interval": j_next, "needed_at": t1})
         self.local.reserved += dmsg.num_samples
+        self.stats.downloaded_samples += dmsg.num_samples
         self.down.send(dmsg, t)
 
     def _descend(self, i: int, x: Tensor) -> int:

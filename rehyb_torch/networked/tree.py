@@ -159,6 +159,24 @@ class LeafGP:
         var = (hyp.signal_std**2 - v.pow(2).sum(0)).clamp_min(1e-12)
         return mean, var
 
+    def predict_one(self, x: Tensor, hyp: GPHyper) -> tuple[Tensor, float]:
+        """Fast single-input path of :meth:`predict`: ``x [d] -> (mean [p], var float)``."""
+        n = self.n
+        if n == 0:
+            return torch.zeros(self.Y.shape[1], dtype=x.dtype, device=x.device), hyp.signal_std**2
+        key = (x.dtype, x.device)
+        cache = hyp.__dict__.setdefault("_inv_ls2", {})
+        w = cache.get(key)
+        if w is None:
+            w = cache[key] = torch.tensor([1.0 / l**2 for l in hyp.lengthscale], dtype=x.dtype, device=x.device)
+        diff = self.X[:n] - x
+        k = torch.exp((diff * diff) @ w * -0.5)
+        if hyp.signal_std != 1.0:
+            k = k * hyp.signal_std**2
+        v = torch.linalg.solve_triangular(self.L[:n, :n], k.unsqueeze(-1), upper=False).squeeze(-1)
+        var = max(hyp.signal_std**2 - float(v @ v), 1e-12)
+        return v @ self.z[:n], var
+
     def alpha(self) -> Tensor:
         """alpha = (K + sigma_y^2 I)^{-1} Y = L^{-T} z: ``[n, p]``."""
         n = self.n
@@ -372,16 +390,15 @@ def aggregate(x: Tensor, weights: dict[int, float], leaves: dict[int, LeafGP], h
     missing: list[int] = []
     num = None
     prec = 0.0
-    xs = x.unsqueeze(0)
     for lid, w in weights.items():
         leaf = leaves.get(lid)
         if leaf is None:
             missing.append(lid)
             continue
-        mu, var = leaf.predict(xs, hyp)
-        r = w / float(var[0])
+        mu, var = leaf.predict_one(x, hyp)
+        r = w / var
         prec += r
-        num = mu[0] * r if num is None else num + mu[0] * r
+        num = mu * r if num is None else num + mu * r
     if num is None or prec <= 0.0:
         p = next(iter(leaves.values())).Y.shape[1] if leaves else 1
         return torch.zeros(p, dtype=x.dtype, device=x.device), torch.tensor(hyp.signal_std**2, dtype=x.dtype), missing

@@ -1,0 +1,151 @@
+#!/usr/bin/env python
+"""Paper 3 Sec. V: networked online learning for the 4-DoF human-exoskeleton arm.
+
+Runs the five Table I settings (low/medium/high bandwidth, large delay, state noise) plus the
+unconstrained LoG-GP (M_bar = inf) and the no-learning baseline with the feedback-linearising
+law (19), and writes to ``--out``:
+
+* ``results.md``   -- table: T_s (ours vs paper), max local memory, lost samples, Theorem 1
+                      agreement, tracking error, mean update / prediction time;
+* ``fig6_memory.png``, ``fig7_tracking_error.png`` -- local memory and tracking error over time;
+* ``timeseries.csv`` (t, setting, tracking error, local memory) and ``summary.json`` (all numbers,
+  Theorem 3 diagnostics per interval, interval sizes |D_j|).
+
+Default: 40 s of simulated time per setting (a few minutes on 2 cores); ``--full``: 120 s.
+The plant is simulated with MuJoCo directly (1 kHz, torques in ``qfrc_applied``), not through
+the gym wrapper, for speed; torch runs single-threaded (tiny matrices).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import os
+import sys
+import time
+
+import numpy as np
+import torch
+
+SETTINGS = ["low_bandwidth", "medium_bandwidth", "high_bandwidth", "large_delay", "state_noise", "unconstrained", "no_learning"]
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", default="results/networked", help="output folder (default: results/networked)")
+    p.add_argument("--horizon", type=float, default=40.0, help="simulated seconds per setting (default 40)")
+    p.add_argument("--full", action="store_true", help="paper horizon: 120 s per setting")
+    p.add_argument("--settings", default=",".join(SETTINGS), help=f"comma-separated subset of {SETTINGS}")
+    p.add_argument("--m-bar", type=float, default=4000, help="local memory budget M_bar [samples] (default 4000)")
+    p.add_argument("--n-s", type=int, default=1000, help="samples per ball in Algorithm 1 (default 1000)")
+    p.add_argument("--n-bar", type=int, default=100, help="leaf capacity N_bar (default 100)")
+    p.add_argument("--lipschitz-mu", choices=["empirical", "bound"], default="empirical",
+                   help="L_mu in condition (21): per-leaf Jacobian along the reference, or the ||alpha||_1 L_k certificate")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=1, help="torch intra-op threads (default 1)")
+    return p.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> dict:
+    args = parse_args(argv)
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from tqdm import tqdm
+
+    from rehyb_torch.networked.experiment import exo_setup, run_setting
+
+    torch.set_num_threads(args.threads)
+    horizon = 120.0 if args.full else float(args.horizon)
+    names = [s.strip() for s in args.settings.split(",") if s.strip()]
+    for n in names:
+        if n not in SETTINGS:
+            raise SystemExit(f"--settings: unknown setting {n!r}; choose from {SETTINGS}")
+    os.makedirs(args.out, exist_ok=True)
+    t0 = time.time()
+    setup = exo_setup(horizon, seed=args.seed)
+    print(f"setup: L_f ~ {setup.L_f:.2f} (finite differences), L_xref = {setup.L_ref:.3f}, {time.time() - t0:.1f} s", file=sys.stderr)
+    results = {}
+    series = {}
+    for name in names:
+        steps = int(round(horizon / 0.001))
+        with tqdm(total=steps, desc=name, unit="step", mininterval=2.0, file=sys.stderr) as bar:
+            t1 = time.time()
+            res, _ = run_setting(setup, name, horizon, m_bar=args.m_bar, n_s=args.n_s, n_bar=args.n_bar,
+                                 lipschitz_mu=args.lipschitz_mu, seed=args.seed, progress=bar.update)
+        res.summary["wall_s"] = time.time() - t1
+        results[name] = res.summary
+        series[name] = res
+    # ---- raw data
+    with open(os.path.join(args.out, "timeseries.csv"), "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["setting", "t", "tracking_error_rad", "local_memory_samples"])
+        for name, r in series.items():
+            for t, e, m in zip(r.t, r.err, r.mem):
+                w.writerow([name, f"{t:.3f}", f"{e:.6e}", int(m)])
+    meta = {"horizon_s": horizon, "m_bar": args.m_bar, "n_s": args.n_s, "n_bar": args.n_bar, "L_f": setup.L_f,
+            "L_xref": setup.L_ref, "lipschitz_mu": args.lipschitz_mu, "seed": args.seed, "threads": args.threads}
+    with open(os.path.join(args.out, "summary.json"), "w") as fh:
+        json.dump({"meta": meta, "settings": results}, fh, indent=1, default=float)
+    # ---- figures
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for name, r in series.items():
+        if name != "no_learning":
+            ax.plot(r.t, r.mem, label=name)
+    if math.isfinite(args.m_bar):
+        ax.axhline(args.m_bar, color="k", ls="--", lw=0.8, label="M_bar")
+    for name, s in results.items():
+        if s.get("T_s") is not None:
+            ax.axvline(s["T_s"], ls=":", lw=0.8, color="gray")
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("samples in local memory")
+    ax.set_title("Fig. 6: local memory occupation")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(os.path.join(args.out, "fig6_memory.png"), dpi=120)
+    plt.close(fig)
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for name, r in series.items():
+        k = max(1, int(round(1.0 / max(r.t[1] - r.t[0], 1e-9))))  # 1 s moving average
+        e = np.convolve(r.err, np.ones(k) / k, mode="valid")
+        ax.semilogy(r.t[k - 1 :], e, label=name, ls="--" if name == "no_learning" else "-")
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("||q - q_ref|| [rad] (1 s mean)")
+    ax.set_title("Fig. 7: tracking error")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(os.path.join(args.out, "fig7_tracking_error.png"), dpi=120)
+    plt.close(fig)
+    # ---- markdown table
+    lines = [
+        f"# Networked LoG-GP, 4-DoF exoskeleton (paper 3 Sec. V), horizon {horizon:.0f} s",
+        "",
+        f"M_bar = {args.m_bar:g}, N_bar = {args.n_bar}, N_s = {args.n_s}, k_c = 400, lambda = 1, "
+        f"L_f ~ {setup.L_f:.1f}, L_mu: {args.lipschitz_mu}. Timings under shared 2-core load, torch threads = {args.threads}.",
+        "",
+        "| setting | Delta_T [s] | T_s [s] | T_s paper [s] | max local | lost | dup | agree (Thm 1) | err last 6 s [rad] | update [ms] | predict [ms] |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for name, s in results.items():
+        ts = s.get("T_s")
+        tsp = s.get("T_s_paper")
+        def f(v, fmt):
+            return "-" if v is None else format(v, fmt)
+        lines.append(
+            f"| {name} | {f(s.get('interval_s'), '.3g')} | {'never' if ts is None and name in SETTINGS[:5] else f(ts, '.2f')} "
+            f"| {'never' if name == 'high_bandwidth' else f(tsp, '.2f')} | {f(s.get('max_local_samples'), 'd')} "
+            f"| {f(s.get('lost_samples'), 'd')} | {f(s.get('duplicated_samples'), 'd')} | {f(s.get('agree_fraction'), '.4f')} "
+            f"| {s['err_last_period_mean']:.2e} | {f(s.get('update_ms_mean'), '.3f')} | {f(s.get('predict_ms_mean'), '.3f')} |"
+        )
+    lines += ["", "Paper: mean LoG-GP update 0.3 ms; no-learning error about 2e-2 rad.", ""]
+    with open(os.path.join(args.out, "results.md"), "w") as fh:
+        fh.write("\n".join(lines))
+    print("\n".join(lines))
+    return results
+
+
+if __name__ == "__main__":
+    main()
