@@ -1,0 +1,310 @@
+"""Noise-free Gaussian process state-space model (paper 2, Sec. III-A, eqs. (6)-(11), Lemma 1).
+
+The nominal model predicts the next state of a discrete-time system ``x_{k+1} = mu(x_k)`` with one
+independent zero-mean GP per state dimension (eq. (7)), SE-ARD kernels (eq. (6)) and the posterior
+mean of eq. (9). The training set is augmented with the pair ``(0, 0)`` (Lemma 1) so that the origin
+is an equilibrium of the nominal model and every training pair is reproduced (up to the diagonal
+regulariser, 1e-14 in the paper).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+__all__ = ["se_ard_kernel", "psd_cholesky", "GPSSM", "check_points"]
+
+
+def check_points(name: str, x: Any, dim: int | None = None, min_rows: int = 1) -> Tensor:
+    """Validate a ``[N, d]`` point matrix: a finite real tensor with ``d == dim`` and ``N >= min_rows``.
+
+    Raises:
+        ValueError: naming ``name`` and the expected shape, for a wrong type, shape, NaN or inf.
+    """
+    if not isinstance(x, Tensor):
+        raise ValueError(f"{name} must be a torch.Tensor of shape [N, d], got {type(x).__name__}")
+    if x.dim() != 2:
+        raise ValueError(f"{name} must have shape [N, d], got {tuple(x.shape)}")
+    if dim is not None and x.shape[1] != dim:
+        raise ValueError(f"{name} must have shape [N, {dim}], got {tuple(x.shape)}")
+    if x.shape[0] < min_rows:
+        raise ValueError(f"{name} must have at least {min_rows} rows, got {x.shape[0]}")
+    if not (x.is_floating_point()):
+        raise ValueError(f"{name} must be a floating point tensor, got {x.dtype}")
+    if not bool(torch.isfinite(x).all()):
+        raise ValueError(f"{name} must be finite (no NaN or inf)")
+    return x
+
+
+def se_ard_kernel(x1: Tensor, x2: Tensor, lengthscale: Tensor, signal_var: Tensor) -> Tensor:
+    """Squared-exponential ARD kernel, eq. (6): ``sf^2 exp(-1/2 sum_i ((x_i - x'_i) / l_i)^2)``.
+
+    Args:
+        x1: ``[..., n, d]``.
+        x2: ``[..., m, d]``.
+        lengthscale: ``[..., d]`` (positive).
+        signal_var: ``[...]`` the signal variance ``sigma_f^2``.
+
+    Returns:
+        ``[..., n, m]``. Squared distances are computed from explicit differences (no
+        ``|a|^2 + |b|^2 - 2ab`` cancellation), so ``k(x, x) = sigma_f^2`` exactly.
+    """
+    ls = lengthscale.unsqueeze(-2)
+    a = x1 / ls
+    b = x2 / ls
+    diff = a.unsqueeze(-2) - b.unsqueeze(-3)
+    sq = (diff * diff).sum(-1)
+    return signal_var[..., None, None] * torch.exp(-0.5 * sq)
+
+
+def psd_cholesky(
+    K: Tensor, regulariser: float, max_tries: int = 12, growth: float = 10.0
+) -> tuple[Tensor, Tensor]:
+    """Cholesky factor of ``K + jitter I`` with bounded jitter escalation.
+
+    Starts with ``jitter = regulariser`` (the paper's diagonal regulariser, 1e-14) and multiplies it
+    by ``growth`` up to ``max_tries`` times (per batch element) if the factorisation fails.
+
+    Args:
+        K: ``[..., n, n]`` symmetric positive semi-definite.
+        regulariser: initial diagonal jitter (> 0).
+
+    Returns:
+        ``(L [..., n, n], jitter [...])`` with ``L L^T = K + jitter I``.
+
+    Raises:
+        ValueError: if ``K`` is not finite, or no jitter within the bound gives a factorisation.
+    """
+    if not bool(torch.isfinite(K).all()):
+        raise ValueError("K must be finite (no NaN or inf) for a Cholesky factorisation")
+    n = K.shape[-1]
+    eye = torch.eye(n, dtype=K.dtype, device=K.device)
+    batch = K.shape[:-2]
+    jitter = torch.full(batch, float(regulariser), dtype=K.dtype, device=K.device)
+    for _ in range(max_tries + 1):
+        L, info = torch.linalg.cholesky_ex(K + jitter[..., None, None] * eye)
+        bad = info != 0
+        if not bool(bad.any()):
+            return L, jitter
+        jitter = torch.where(bad, jitter * growth, jitter)
+    raise ValueError(
+        f"matrix is not positive definite even with diagonal jitter {float(jitter.max()):.3g} "
+        f"(regulariser={regulariser}, max_tries={max_tries}); check for repeated inputs"
+    )
+
+
+class GPSSM(nn.Module):
+    """Noise-free GP state-space model ``x_{k+1} = mu(x_k)`` (eqs. (7)-(11)).
+
+    One GP per output dimension ``i`` with its own SE-ARD hyperparameters ``psi_i = [l, sigma_f]``,
+    fitted by maximising the log marginal likelihood eq. (10), then conditioned on the training
+    pairs plus ``(0, 0)`` (Lemma 1) with a diagonal regulariser (paper: 1e-14). The mean (eq. (9))
+    ``mu_i(x) = k_i(x)^T K_i^{-1} y_i`` is what the nominal model (eq. (11)) uses.
+
+    Args:
+        state_dim: ``d``.
+        regulariser: diagonal added to ``K_i`` for the final model (paper 1e-14); escalated by
+            :func:`psd_cholesky` only if the factorisation fails (the used value is in ``jitter``).
+        fit_noise_var: noise variance (relative to ``sigma_f^2``) used while maximising eq. (10);
+            the noise-free likelihood is numerically singular for smooth data, so hyperparameter
+            fitting uses this floor and the final model the regulariser.
+        dtype: floating dtype (float64 is needed for the 1e-14 regulariser).
+    """
+
+    def __init__(
+        self,
+        state_dim: int = 2,
+        regulariser: float = 1e-14,
+        fit_noise_var: float = 1e-4,
+        lengthscale: float = 1.5,
+        signal_std: float = 1.0,
+        prior_mean: str = "identity",
+        lengthscale_bounds: tuple[float, float] = (0.5, 2.5),
+        dtype: torch.dtype = torch.float64,
+    ) -> None:
+        super().__init__()
+        if prior_mean not in ("zero", "identity"):
+            raise ValueError(f"prior_mean must be 'zero' or 'identity', got {prior_mean!r}")
+        self.prior_mean = prior_mean
+        if not isinstance(state_dim, int) or state_dim < 1:
+            raise ValueError(f"state_dim must be a positive int, got {state_dim!r}")
+        if not (regulariser > 0 and math.isfinite(regulariser)):
+            raise ValueError(f"regulariser must be a finite positive float, got {regulariser!r}")
+        if not (fit_noise_var > 0 and math.isfinite(fit_noise_var)):
+            raise ValueError(f"fit_noise_var must be a finite positive float, got {fit_noise_var!r}")
+        lo, hi = (float(b) for b in lengthscale_bounds)
+        if not (0 < lo < hi and math.isfinite(hi)):
+            raise ValueError(f"lengthscale_bounds must be (lo, hi) with 0 < lo < hi, got {lengthscale_bounds!r}")
+        if not (lo < lengthscale < hi and signal_std > 0):
+            raise ValueError(f"lengthscale must lie in lengthscale_bounds {lengthscale_bounds} and signal_std > 0")
+        self.lengthscale_bounds = (lo, hi)
+        self.state_dim = state_dim
+        self.regulariser = float(regulariser)
+        self.fit_noise_var = float(fit_noise_var)
+        d = state_dim
+        u = (lengthscale - lo) / (hi - lo)
+        self.raw_lengthscale = nn.Parameter(torch.full((d, d), math.log(u / (1 - u)), dtype=dtype))
+        self.log_signal_std = nn.Parameter(torch.full((d,), math.log(signal_std), dtype=dtype))
+        # noise used only while fitting eq. (10) (absorbs near-duplicate conflicts); the final
+        # model is noise-free apart from the regulariser
+        self.log_fit_noise_std = nn.Parameter(torch.full((d,), 0.5 * math.log(fit_noise_var), dtype=dtype))
+        self.register_buffer("X", torch.zeros(0, d, dtype=dtype))
+        self.register_buffer("Y", torch.zeros(0, d, dtype=dtype))
+        self.register_buffer("alpha", torch.zeros(d, 0, dtype=dtype))
+        self.register_buffer("jitter", torch.zeros(d, dtype=dtype))
+
+    # -- hyperparameters -------------------------------------------------------------------
+    @property
+    def lengthscale(self) -> Tensor:
+        """``[d_out, d]`` SE-ARD length-scales ``l_i`` per output GP."""
+        lo, hi = self.lengthscale_bounds
+        return lo + (hi - lo) * torch.sigmoid(self.raw_lengthscale)
+
+    @property
+    def signal_var(self) -> Tensor:
+        """``[d_out]`` signal variances ``sigma_f^2``."""
+        return (2.0 * self.log_signal_std).exp()
+
+    @property
+    def num_data(self) -> int:
+        """Number of conditioning points (training pairs plus the origin pair)."""
+        return int(self.X.shape[0])
+
+    def _mean(self, x: Tensor) -> Tensor:
+        """Prior mean ``m(x)``: zero (paper) or the identity ``m(x) = x`` (GP on increments)."""
+        return x if self.prior_mean == "identity" else torch.zeros_like(x)
+
+    def _kernel(self, x1: Tensor, x2: Tensor) -> Tensor:
+        """``[d_out, n, m]`` kernel matrices of all output GPs."""
+        return se_ard_kernel(x1.unsqueeze(0), x2.unsqueeze(0), self.lengthscale, self.signal_var)
+
+    def log_marginal_likelihood(self, X: Tensor, Y: Tensor, noise_var: float | None = None) -> Tensor:
+        """Eq. (10) for each output GP: ``-1/2 y^T K^-1 y - 1/2 log|K| - N/2 log 2 pi``.
+
+        Args:
+            X: ``[N, d]`` inputs. Y: ``[N, d]`` targets (column ``i`` is ``y_i`` of eq. (8)).
+            noise_var: diagonal variance relative to ``sigma_f^2`` (default ``fit_noise_var``).
+
+        Returns:
+            ``[d]`` log likelihoods.
+        """
+        K = self._kernel(X, X)
+        n = X.shape[0]
+        if noise_var is None:
+            nv = (2.0 * self.log_fit_noise_std).exp().clamp_min(self.fit_noise_var)[:, None, None]
+        else:
+            nv = torch.as_tensor(float(noise_var), dtype=K.dtype, device=K.device)
+        K = K + nv * torch.eye(n, dtype=K.dtype, device=K.device)
+        L = torch.linalg.cholesky(K)
+        y = Y.T.unsqueeze(-1)  # [d, N, 1]
+        a = torch.cholesky_solve(y, L)
+        quad = (y * a).sum((-1, -2))
+        logdet = 2.0 * torch.log(torch.diagonal(L, dim1=-2, dim2=-1)).sum(-1)
+        return -0.5 * quad - 0.5 * logdet - 0.5 * n * math.log(2 * math.pi)
+
+    # -- training --------------------------------------------------------------------------
+    def fit(
+        self,
+        x_k: Tensor,
+        x_k1: Tensor,
+        optimise: bool = True,
+        max_iter: int = 30,
+        add_origin: bool = True,
+    ) -> "GPSSM":
+        """Condition on the pairs ``(x_k[m], x_k1[m])`` (plus ``(0, 0)``), optionally after fitting
+        the hyperparameters by maximising eq. (10) with L-BFGS.
+
+        Args:
+            x_k: ``[M, d]`` states. x_k1: ``[M, d]`` successor states.
+
+        Raises:
+            ValueError: bad shapes / non-finite data; the model is left unchanged.
+        """
+        d = self.state_dim
+        check_points("x_k", x_k, d)
+        check_points("x_k1", x_k1, d)
+        if x_k.shape != x_k1.shape:
+            raise ValueError(f"x_k and x_k1 must have the same shape [M, {d}], got {tuple(x_k.shape)} and {tuple(x_k1.shape)}")
+        dtype, dev = self.log_signal_std.dtype, self.log_signal_std.device
+        X = x_k.to(dtype=dtype, device=dev)
+        Y = x_k1.to(dtype=dtype, device=dev)
+        if add_origin:
+            z = torch.zeros(1, d, dtype=dtype, device=dev)
+            X = torch.cat([X, z])
+            Y = torch.cat([Y, z])
+        old = {k: v.detach().clone() for k, v in self.state_dict().items()}
+        try:
+            if optimise:
+                self._optimise(X, Y - self._mean(X), max_iter)
+            self._condition(X, Y)
+        except Exception:
+            self.load_state_dict(old)
+            raise
+        return self
+
+    def _optimise(self, X: Tensor, Y: Tensor, max_iter: int) -> None:
+        # initialisation: lengthscale mid-bounds, sigma_f ~ target RMS, fit noise 5% of it
+        with torch.no_grad():
+            self.raw_lengthscale.zero_()
+            ystd = Y.pow(2).mean(0).sqrt().clamp_min(1e-3)
+            self.log_signal_std.copy_(torch.log(ystd))
+            self.log_fit_noise_std.copy_(torch.log(0.05 * ystd))
+        params = [self.raw_lengthscale, self.log_signal_std, self.log_fit_noise_std]
+        opt = torch.optim.LBFGS(params, lr=1.0, max_iter=max_iter, line_search_fn="strong_wolfe")
+        scale = float(X.shape[0])
+
+        def closure() -> Tensor:
+            opt.zero_grad()
+            try:
+                loss = -self.log_marginal_likelihood(X, Y).sum() / scale
+            except torch.linalg.LinAlgError:
+                loss = torch.tensor(float("inf"), dtype=X.dtype)
+                return loss
+            loss.backward()
+            return loss
+
+        best = [p.detach().clone() for p in params]
+        opt.step(closure)
+        if not all(bool(torch.isfinite(p).all()) for p in params):
+            with torch.no_grad():
+                for p, b in zip(params, best):
+                    p.copy_(b)
+
+    @torch.no_grad()
+    def _condition(self, X: Tensor, Y: Tensor) -> None:
+        K = self._kernel(X, X)
+        L, jitter = psd_cholesky(K, self.regulariser)
+        alpha = torch.cholesky_solve((Y - self._mean(X)).T.unsqueeze(-1), L).squeeze(-1)  # [d, N]
+        if not bool(torch.isfinite(alpha).all()):
+            raise ValueError("conditioning produced non-finite weights; data may contain repeated inputs")
+        self.X, self.Y, self.alpha, self.jitter = X.clone(), Y.clone(), alpha, jitter
+
+    # -- prediction ------------------------------------------------------------------------
+    def forward(self, x: Tensor) -> Tensor:
+        """Posterior mean eq. (9), the nominal model eq. (11).
+
+        Args:
+            x: ``[..., d]`` states.
+
+        Returns:
+            ``[..., d]`` predicted next states ``mu(x)``.
+        """
+        if self.num_data == 0:
+            raise RuntimeError("GPSSM.fit must be called before prediction")
+        if x.shape[-1] != self.state_dim:
+            raise ValueError(f"x must have shape [..., {self.state_dim}], got {tuple(x.shape)}")
+        batch = x.shape[:-1]
+        xf = x.reshape(-1, self.state_dim).to(self.X.dtype)
+        k = self._kernel(xf, self.X)  # [d, n, N]
+        mean = self._mean(xf) + torch.einsum("inN,iN->ni", k, self.alpha)
+        return mean.reshape(*batch, self.state_dim)
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):  # type: ignore[override]
+        for name in ("X", "Y", "alpha", "jitter"):
+            key = prefix + name
+            if key in state_dict:
+                setattr(self, name, torch.empty_like(state_dict[key]).to(getattr(self, name)))
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
