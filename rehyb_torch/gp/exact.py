@@ -170,9 +170,13 @@ class ExactGP(nn.Module):
         K = self._gram(X)
         n = X.shape[0]
         noise_var = (2.0 * self.raw_log_noise_std).exp()
-        Kt = K + noise_var[:, None, None] * torch.eye(n, dtype=K.dtype, device=K.device)
+        if torch.is_grad_enabled():
+            Kt = K + noise_var[:, None, None] * torch.eye(n, dtype=K.dtype, device=K.device)
+        else:  # same value, no extra n x n temporaries
+            Kt = K.clone()
+            Kt.diagonal(dim1=-2, dim2=-1).add_(noise_var[:, None])
         L, added = psd_cholesky(
-            Kt, jitter=self.jitter, max_tries=self.max_jitter_tries, name="K + noise_std^2 I"
+            Kt, jitter=self.jitter, max_tries=self.max_jitter_tries, name="K + noise_std^2 I", check_finite=False
         )
         alpha = torch.cholesky_solve(R.unsqueeze(-1), L).squeeze(-1)
         if not torch.isfinite(alpha).all():
@@ -272,9 +276,17 @@ class ExactGP(nn.Module):
 
         Returns:
             ``mean [M, p]`` and ``var [M, p]`` (or ``cov [p, M, M]``), in the model dtype.
-            Differentiable with respect to ``Xs``.
+            Differentiable with respect to ``Xs`` (when ``Xs.requires_grad``); the cached factor is
+            detached, so use :meth:`log_marginal_likelihood` / :meth:`lml_and_grad` for
+            hyperparameter gradients.
         """
         Xs = self._as_inputs(Xs, "Xs", min_rows=0)
+        if not Xs.requires_grad:
+            with torch.no_grad():
+                return self._predict(Xs, include_noise, full_cov)
+        return self._predict(Xs, include_noise, full_cov)
+
+    def _predict(self, Xs: Tensor, include_noise: bool, full_cov: bool) -> tuple[Tensor, Tensor]:
         c = self._ensure_cache()
         Ks = self.kernel(Xs, self.train_X)  # [p, M, N] or [M, N]
         if Ks.dim() == 2:
@@ -327,9 +339,9 @@ class ExactGP(nn.Module):
             c = self._factorise(X, self.train_Y)
             lml = lml_from_factor(c["L"], c["alpha"], c["R"])
             W = lml_gradient_terms(c["L"], c["alpha"])
-            kgrads = self.kernel.lml_gradient(X, c["K"], W)
             noise_var = (2.0 * self.raw_log_noise_std).exp()
             g_noise = noise_var * W.diagonal(dim1=-2, dim2=-1).sum(-1)
+            kgrads = self.kernel.lml_gradient(X, c["K"], W)  # may overwrite W
         grads: dict[str, Tensor] = {"raw_log_noise_std": g_noise}
         for k, v in kgrads.items():
             grads[f"kernel.{k}"] = v

@@ -34,7 +34,11 @@ def scaled_sqdist(z1: Tensor, z2: Tensor) -> Tensor:
     b = z2 - c
     an = (a * a).sum(-1, keepdim=True)
     bn = (b * b).sum(-1, keepdim=True)
-    d2 = an + bn.transpose(-1, -2) - 2.0 * (a @ b.transpose(-1, -2))
+    if torch.is_grad_enabled():
+        d2 = an + bn.transpose(-1, -2) - 2.0 * (a @ b.transpose(-1, -2))
+        return d2.clamp_min(0.0)
+    d2 = a @ b.transpose(-1, -2)
+    d2.mul_(-2.0).add_(an).add_(bn.transpose(-1, -2))
     return d2.clamp_min_(0.0)
 
 
@@ -161,7 +165,12 @@ class SEARDKernel(StationaryKernel):
         ls = self.lengthscale.to(x1.dtype).unsqueeze(-2)  # [*batch, 1, d]
         z1, z2 = x1 / ls, x2 / ls
         sf2 = (2.0 * self.raw_log_signal_std).exp().to(x1.dtype)
-        return sf2[..., None, None] * torch.exp(-0.5 * scaled_sqdist(z1, z2))
+        if torch.is_grad_enabled():
+            return sf2[..., None, None] * torch.exp(-0.5 * scaled_sqdist(z1, z2))
+        # inference path: one n x m buffer, all updates in place
+        K = scaled_sqdist(z1, z2)
+        K.mul_(-0.5).exp_()
+        return K.mul_(sf2[..., None, None])
 
     def diag(self, x: Tensor) -> Tensor:
         """Prior variance ``k(x, x) = sigma_f^2``, shape ``[*batch, n]`` for ``x [n, d]``."""
@@ -185,12 +194,12 @@ class SEARDKernel(StationaryKernel):
 
         Args:
             X: ``[n, d]`` training inputs; K: ``[*batch, n, n]`` noise-free Gram matrix;
-            W: ``[*batch, n, n]`` symmetric.
+            W: ``[*batch, n, n]`` symmetric; overwritten with ``W * K`` outside autograd.
 
         Returns:
             dict with ``raw_log_lengthscale [*batch, d]`` and ``raw_log_signal_std [*batch]``.
         """
-        M = W * K
+        M = W.mul_(K) if not torch.is_grad_enabled() else W * K  # W is consumed (overwritten)
         g_sf = M.sum((-1, -2))  # 0.5 * sum(W * 2K)
         z = X / self.lengthscale.to(X.dtype).unsqueeze(-2)  # [*batch, n, d]
         rows = M.sum(-1)  # [*batch, n]

@@ -40,6 +40,7 @@ def psd_cholesky(
     max_tries: int = 6,
     growth: float = 10.0,
     name: str = "matrix",
+    check_finite: bool = True,
 ) -> tuple[Tensor, Tensor]:
     """Lower Cholesky factor of a (batch of) symmetric positive (semi-)definite matrices.
 
@@ -55,6 +56,8 @@ def psd_cholesky(
         max_tries: number of jitter escalations after the plain attempt (bounded).
         growth: factor by which the jitter grows per try.
         name: name used in the error message.
+        check_finite: scan ``A`` for NaN/inf first (``False``: only the factor's diagonal is
+            checked, which any NaN in the lower triangle reaches).
 
     Returns:
         ``(L, added)`` with ``L`` of shape ``[..., n, n]`` (lower triangular, ``L L^T = A + added I``)
@@ -62,7 +65,7 @@ def psd_cholesky(
     """
     if A.dim() < 2 or A.shape[-1] != A.shape[-2]:
         raise ValueError(f"{name}: expected a square matrix of shape [..., n, n], got {tuple(A.shape)}")
-    if not torch.isfinite(A).all():
+    if check_finite and not torch.isfinite(A).all():
         raise ValueError(f"{name}: contains NaN or inf entries (shape {tuple(A.shape)})")
     n = A.shape[-1]
     batch = A.shape[:-2]
@@ -70,6 +73,8 @@ def psd_cholesky(
     if n == 0:
         return A.clone(), added
     L, info = torch.linalg.cholesky_ex(A)
+    if not check_finite and not torch.isfinite(L.diagonal(dim1=-2, dim2=-1)).all():
+        raise ValueError(f"{name}: contains NaN or inf entries (shape {tuple(A.shape)})")
     if not bool((info != 0).any()):
         return L, added
     eps0 = default_jitter(A.dtype) if jitter is None else float(jitter)

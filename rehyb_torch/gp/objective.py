@@ -42,5 +42,8 @@ def lml_gradient_terms(L: Tensor, alpha: Tensor) -> Tensor:
     ``d log p / d theta = 0.5 * sum(W * dKt/d theta)``; for the noise std held as
     ``sigma = exp(raw)``, ``dKt / d raw = 2 sigma^2 I`` so the gradient is ``sigma^2 tr(W)``.
     """
-    Kinv = torch.cholesky_inverse(L)
-    return alpha.unsqueeze(-1) * alpha.unsqueeze(-2) - Kinv
+    W = torch.cholesky_inverse(L)
+    # W <- alpha alpha^T - Kinv in one fused pass
+    return W.baddbmm_(alpha.unsqueeze(-1), alpha.unsqueeze(-2), beta=-1.0) if W.dim() == 3 else (
+        torch.outer(alpha, alpha) - W
+    )

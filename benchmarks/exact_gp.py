@@ -1,0 +1,193 @@
+"""Exact GP benchmark: rehyb_torch.gp vs GPyTorch on the same data, same optimiser, same steps.
+
+Default: n = 2000 training points in d = 7 dimensions (smooth synthetic function + noise), 30 Adam
+steps (lr 0.05) from identical initial hyperparameters, prediction (mean + latent variance) on
+1000 fresh test points per repetition. GPyTorch runs in two modes: exact Cholesky
+(``max_cholesky_size(10**9)``, the same maths as ours; reported as ``gpytorch_*``) and its default
+settings (CG / Lanczos above 800 points; reported as ``gpytorch_default_*``). Accuracy: GPyTorch
+(Cholesky mode) is loaded with our fitted hyperparameters and its posterior mean and variance are
+compared with ours.
+
+Prints a table and ends stdout with one JSON line ``{"bench": "exact_gp", ...}``.
+
+    python benchmarks/exact_gp.py [--n 2000] [--d 7] [--steps 30] [--threads 1]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+
+import torch
+
+from rehyb_torch.gp import ExactGP, fit_hyperparameters
+
+D64 = torch.float64
+
+
+def make_data(n: int, d: int, m: int, reps: int, seed: int):
+    g = torch.Generator().manual_seed(seed)
+    w = torch.randn(d, generator=g, dtype=D64) / math.sqrt(d)
+    relevance = torch.linspace(1.5, 0.1, d, dtype=D64)
+
+    def f(x: torch.Tensor) -> torch.Tensor:
+        return torch.sin(2.0 * x @ w) + 0.5 * torch.cos((x * relevance).sum(-1)) + 0.3 * x[:, 0] * x[:, 1]
+
+    X = torch.rand(n, d, generator=g, dtype=D64) * 4 - 2
+    y = f(X) + 0.1 * torch.randn(n, generator=g, dtype=D64)
+    tests = [torch.rand(m, d, generator=g, dtype=D64) * 4 - 2 for _ in range(reps)]
+    return X, y, tests, f
+
+
+def ours_fit(X, y, steps, lr):
+    gp = ExactGP(X.shape[1], 1, noise_std=0.1)
+    gp.kernel.lengthscale = 1.0
+    gp.kernel.signal_std = 1.0
+    t0 = time.perf_counter()
+    gp.set_data(X, y)
+    res = fit_hyperparameters(gp, method="adam", steps=steps, lr=lr)
+    return gp, time.perf_counter() - t0, res.best_lml
+
+
+def gpytorch_model(X, y):
+    import gpytorch
+
+    class Model(gpytorch.models.ExactGP):
+        def __init__(self, x, t, lik):
+            super().__init__(x, t, lik)
+            self.mean_module = gpytorch.means.ZeroMean()
+            self.covar_module = gpytorch.kernels.ScaleKernel(gpytorch.kernels.RBFKernel(ard_num_dims=x.shape[1]))
+
+        def forward(self, x):
+            return gpytorch.distributions.MultivariateNormal(self.mean_module(x), self.covar_module(x))
+
+    lik = gpytorch.likelihoods.GaussianLikelihood().double()
+    model = Model(X, y, lik).double()
+    model.covar_module.base_kernel.lengthscale = torch.ones(X.shape[1], dtype=D64)
+    model.covar_module.outputscale = torch.tensor(1.0, dtype=D64)  # sigma_f^2
+    lik.noise = torch.tensor(0.01, dtype=D64)  # sigma_on^2
+    return model, lik
+
+
+def gpytorch_fit(X, y, steps, lr, exact: bool):
+    import gpytorch
+
+    model, lik = gpytorch_model(X, y)
+    ctx = gpytorch.settings.max_cholesky_size(10**9) if exact else gpytorch.settings.max_cholesky_size(800)
+    t0 = time.perf_counter()
+    with ctx:
+        model.train(), lik.train()
+        mll = gpytorch.mlls.ExactMarginalLogLikelihood(lik, model)
+        opt = torch.optim.Adam(model.parameters(), lr=lr)
+        for _ in range(steps):
+            opt.zero_grad()
+            loss = -mll(model(X), y)
+            loss.backward()
+            opt.step()
+        with torch.no_grad():
+            lml = (mll(model(X), y) * X.shape[0]).item()
+    return model, lik, time.perf_counter() - t0, lml
+
+
+def time_ours_predict(gp, tests):
+    gp.predict(tests[0])  # warm-up (cache already built by the fit)
+    t0 = time.perf_counter()
+    for Xs in tests[1:]:
+        gp.predict(Xs)
+    dt = time.perf_counter() - t0
+    return dt / sum(t.shape[0] for t in tests[1:]) * 1e6
+
+
+def time_gpytorch_predict(model, lik, tests, exact: bool):
+    import gpytorch
+
+    ctx = gpytorch.settings.max_cholesky_size(10**9) if exact else gpytorch.settings.max_cholesky_size(800)
+    model.eval(), lik.eval()
+    with torch.no_grad(), ctx:
+        out = model(tests[0])  # warm-up: builds GPyTorch's prediction caches
+        _ = out.mean, out.variance
+        t0 = time.perf_counter()
+        for Xs in tests[1:]:
+            out = model(Xs)
+            _ = out.mean, out.variance
+        dt = time.perf_counter() - t0
+    return dt / sum(t.shape[0] for t in tests[1:]) * 1e6
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--n", type=int, default=2000)
+    ap.add_argument("--d", type=int, default=7)
+    ap.add_argument("--steps", type=int, default=30, help="Adam steps for both libraries")
+    ap.add_argument("--lr", type=float, default=0.05)
+    ap.add_argument("--m", type=int, default=1000, help="test points per prediction call")
+    ap.add_argument("--reps", type=int, default=4, help="prediction calls (first one is warm-up)")
+    ap.add_argument("--threads", type=int, default=1, help="torch intra-op threads for both peers")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--skip-gpytorch-default", action="store_true", help="skip GPyTorch's default CG mode")
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    import gpytorch
+
+    X, y, tests, f = make_data(args.n, args.d, args.m, args.reps, args.seed)
+
+    gp, fit_s, lml = ours_fit(X, y, args.steps, args.lr)
+    pred_us = time_ours_predict(gp, tests)
+    gmodel, glik, g_fit_s, g_lml = gpytorch_fit(X, y, args.steps, args.lr, exact=True)
+    g_pred_us = time_gpytorch_predict(gmodel, glik, tests, exact=True)
+    if not args.skip_gpytorch_default:
+        dmodel, dlik, d_fit_s, d_lml = gpytorch_fit(X, y, args.steps, args.lr, exact=False)
+        d_pred_us = time_gpytorch_predict(dmodel, dlik, tests, exact=False)
+    else:
+        d_fit_s = d_lml = d_pred_us = None
+
+    # accuracy: GPyTorch (exact mode) with our fitted hyperparameters
+    cmodel, clik = gpytorch_model(X, y)
+    cmodel.covar_module.base_kernel.lengthscale = gp.kernel.lengthscale.detach()[0]
+    cmodel.covar_module.outputscale = gp.kernel.signal_std.detach()[0] ** 2
+    clik.noise = gp.noise_std.detach()[0] ** 2
+    cmodel.eval(), clik.eval()
+    Xs = tests[-1]
+    with torch.no_grad(), gpytorch.settings.max_cholesky_size(10**9):
+        out = cmodel(Xs)
+        g_mean, g_var = out.mean, out.variance
+    mean, var = gp.predict(Xs)
+    mean_diff = (mean[:, 0].detach() - g_mean).abs().max().item()
+    var_diff = (var[:, 0].detach() - g_var).abs().max().item()
+    rmse = ((mean[:, 0].detach() - f(Xs)) ** 2).mean().sqrt().item()
+
+    rows = [
+        ("rehyb_torch.gp (analytic eq. 7)", fit_s, pred_us, lml),
+        ("GPyTorch, Cholesky", g_fit_s, g_pred_us, g_lml),
+        ("GPyTorch, default (CG/Lanczos)", d_fit_s, d_pred_us, d_lml),
+    ]
+    print(f"exact GP benchmark: n={args.n}, d={args.d}, {args.steps} Adam steps (lr {args.lr}), "
+          f"{args.m} test points x {args.reps - 1} timed calls, threads={args.threads}, float64")
+    print(f"{'library':34s} {'fit [s]':>9s} {'predict [us/pt]':>16s} {'final LML':>12s}")
+    for name, a, b, c in rows:
+        if a is None:
+            print(f"{name:34s} {'skipped':>9s}")
+            continue
+        print(f"{name:34s} {a:9.2f} {b:16.1f} {c:12.2f}")
+    print(f"fit ratio ours/GPyTorch(Cholesky) = {fit_s / g_fit_s:.2f}; "
+          f"predict ratio = {pred_us / g_pred_us:.2f}")
+    print(f"same hyperparameters: max|mean diff| = {mean_diff:.2e}, max|var diff| = {var_diff:.2e}; "
+          f"test RMSE vs noise-free f = {rmse:.4f}")
+    out_json = {
+        "bench": "exact_gp", "n": args.n, "d": args.d, "steps": args.steps, "threads": args.threads,
+        "fit_s": round(fit_s, 4), "predict_us_per_point": round(pred_us, 3),
+        "gpytorch_fit_s": round(g_fit_s, 4), "gpytorch_predict_us_per_point": round(g_pred_us, 3),
+        "gpytorch_default_fit_s": None if d_fit_s is None else round(d_fit_s, 4),
+        "gpytorch_default_predict_us_per_point": None if d_pred_us is None else round(d_pred_us, 3),
+        "max_abs_mean_diff_vs_gpytorch": mean_diff, "max_abs_var_diff_vs_gpytorch": var_diff,
+        "final_lml": round(lml, 4), "gpytorch_final_lml": round(g_lml, 4),
+        "gpytorch_default_final_lml": None if d_lml is None else round(d_lml, 4), "test_rmse": round(rmse, 6),
+        "gpytorch_version": gpytorch.__version__, "torch_version": torch.__version__,
+    }
+    print(json.dumps(out_json))
+
+
+if __name__ == "__main__":
+    main()
