@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import time
 
 import torch
@@ -132,6 +133,10 @@ def main() -> None:
     import gpytorch
 
     X, y, tests, f = make_data(args.n, args.d, args.m, args.reps, args.seed)
+    load_before = os.getloadavg()[0]
+    # untimed warm-up of both libraries (one-off import / first-call costs)
+    ours_fit(X[:50], y[:50], 2, args.lr)
+    gpytorch_fit(X[:50], y[:50], 2, args.lr, exact=True)
 
     gp, fit_s, lml = ours_fit(X, y, args.steps, args.lr)
     pred_us = time_ours_predict(gp, tests)
@@ -164,7 +169,8 @@ def main() -> None:
         ("GPyTorch, default (CG/Lanczos)", d_fit_s, d_pred_us, d_lml),
     ]
     print(f"exact GP benchmark: n={args.n}, d={args.d}, {args.steps} Adam steps (lr {args.lr}), "
-          f"{args.m} test points x {args.reps - 1} timed calls, threads={args.threads}, float64")
+          f"{args.m} test points x {args.reps - 1} timed calls, threads={args.threads}, float64, "
+          f"1-min load average {load_before:.1f} (shared machine)")
     print(f"{'library':34s} {'fit [s]':>9s} {'predict [us/pt]':>16s} {'final LML':>12s}")
     for name, a, b, c in rows:
         if a is None:
@@ -184,6 +190,7 @@ def main() -> None:
         "max_abs_mean_diff_vs_gpytorch": mean_diff, "max_abs_var_diff_vs_gpytorch": var_diff,
         "final_lml": round(lml, 4), "gpytorch_final_lml": round(g_lml, 4),
         "gpytorch_default_final_lml": None if d_lml is None else round(d_lml, 4), "test_rmse": round(rmse, 6),
+        "load_avg_1min_before": round(load_before, 2), "load_avg_1min_after": round(os.getloadavg()[0], 2),
         "gpytorch_version": gpytorch.__version__, "torch_version": torch.__version__,
     }
     print(json.dumps(out_json))

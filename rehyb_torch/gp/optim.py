@@ -122,6 +122,35 @@ class RPROPState(nn.Module):
         return new
 
 
+class _Adam:
+    """Adam (Kingma & Ba 2015) with bias correction, the same update as ``torch.optim.Adam``
+    defaults (``betas = (0.9, 0.999)``, ``eps = 1e-8``), kept local so that a fit does not pay
+    ``torch.optim``'s one-off import cost (about 2 s on the first ``step``)."""
+
+    def __init__(self, params: list[nn.Parameter], lr: float, betas: tuple[float, float] = (0.9, 0.999), eps: float = 1e-8):
+        self.params = params
+        self.param_groups = [{"lr": float(lr)}]
+        self.b1, self.b2, self.eps = betas[0], betas[1], eps
+        self.m = [torch.zeros_like(p) for p in params]
+        self.v = [torch.zeros_like(p) for p in params]
+        self.t = 0
+
+    @torch.no_grad()
+    def step(self) -> None:
+        self.t += 1
+        lr = self.param_groups[0]["lr"]
+        c1 = 1.0 - self.b1**self.t
+        c2 = 1.0 - self.b2**self.t
+        for p, m, v in zip(self.params, self.m, self.v):
+            if p.grad is None:
+                continue
+            g = p.grad
+            m.mul_(self.b1).add_(g, alpha=1.0 - self.b1)
+            v.mul_(self.b2).addcmul_(g, g, value=1.0 - self.b2)
+            denom = (v / c2).sqrt_().add_(self.eps)
+            p.addcdiv_(m, denom, value=-lr / c1)
+
+
 @dataclass
 class FitResult:
     """Outcome of :func:`fit_hyperparameters`.
@@ -138,6 +167,14 @@ class FitResult:
     rejected: int
     seconds: float
     history: list[float] = field(default_factory=list)
+
+
+class _NoBar:
+    def update(self, n: int = 1) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
 
 
 def _flat_params(gp: ExactGP) -> list[tuple[str, nn.Parameter]]:
@@ -226,9 +263,12 @@ def fit_hyperparameters(
                 p.clamp_(-max_abs_log, max_abs_log)
             gp.raw_log_noise_std.clamp_(min=log_min_noise)
 
-    from tqdm.auto import tqdm
+    if progress:
+        from tqdm.auto import tqdm
 
-    bar = tqdm(total=steps, desc=f"fit ({method})", disable=not progress, leave=False)
+        bar = tqdm(total=steps, desc=f"fit ({method})", leave=False)
+    else:
+        bar = _NoBar()
     done = 0
     if method == "lbfgs" and steps > 0:
         opt = torch.optim.LBFGS(
@@ -246,7 +286,7 @@ def fit_hyperparameters(
         done = int(opt.state[opt._params[0]].get("n_iter", steps))
         bar.update(done)
     elif method == "adam" and steps > 0:
-        opt = torch.optim.Adam(params, lr=0.05 if lr is None else lr)
+        opt = _Adam(params, lr=0.05 if lr is None else lr)
         for _ in range(steps):
             opt.step()
             clamp_noise()

@@ -165,3 +165,20 @@ def test_online_rprop_on_lml_improves_likelihood():
     assert set(names) == set(states)
     assert gp.log_marginal_likelihood().sum().item() > lml_fixed + 50
     assert math.isfinite(gp.log_marginal_likelihood().sum().item())
+
+
+def test_local_adam_matches_torch_optim_adam():
+    from rehyb_torch.gp.optim import _Adam
+
+    g = torch.Generator().manual_seed(1)
+    th = torch.randn(4, 3, generator=g, dtype=D64)
+    p1 = torch.nn.Parameter(th.clone())
+    p2 = torch.nn.Parameter(th.clone())
+    ref = torch.optim.Adam([p1], lr=0.03)
+    ours = _Adam([p2], lr=0.03)
+    for _ in range(25):
+        for p in (p1, p2):
+            p.grad = torch.cos(3 * p.detach()) + p.detach() ** 3
+        ref.step()
+        ours.step()
+    torch.testing.assert_close(p2.detach(), p1.detach(), rtol=0, atol=1e-12)
