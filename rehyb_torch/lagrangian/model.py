@@ -25,7 +25,7 @@ from typing import Any, Callable, Literal, Sequence
 
 import torch
 from torch import Tensor, nn
-from torch.func import hessian, jacrev, vmap
+from torch.func import hessian, jacfwd, jacrev, vmap
 
 from rehyb_torch.lagrangian.operators import (
     elastic_kernel,
@@ -163,6 +163,7 @@ class LagrangianGP(nn.Module):
         self.register_buffer("alpha", torch.zeros(0, **f))
         self._fast: dict[str, Tensor] | None = None
         self._basis_cache: tuple[tuple, Tensor] | None = None
+        self._fit_lengths = False
         if device is not None:
             self.to(device)
 
@@ -248,11 +249,11 @@ class LagrangianGP(nn.Module):
     # ------------------------------------------------------------------ kernels (single points)
     def _kT(self, h: dict[str, Tensor], z1: Tensor, z2: Tensor) -> Tensor:
         if "S" not in h:
-            return (z1 * z2).sum() * 0.0
+            return (z1 * z2 * 0.0).sum()
         return kinetic_kernel(z1, z2, h["S"], h["lamT"])
 
     def _kV(self, h: dict[str, Tensor], q1: Tensor, q2: Tensor) -> Tensor:
-        out = (q1 * q2).sum() * 0.0
+        out = (q1 * q2 * 0.0).sum()
         if "sG2" in h:
             out = out + gravity_kernel(q1, q2, h["sG2"], h["lamG"])
         if "SU" in h:
@@ -268,7 +269,7 @@ class LagrangianGP(nn.Module):
         """Cov(V(q), gamma_0) = [k_V(q, 0), grad_{q'} k_V(q, q')|_{q'=0}], ``[1 + N]`` (eq. (21a))."""
         z0 = torch.zeros_like(q)
         c = self._kV(h, q, z0)
-        g = jacrev(lambda b: self._kV(h, q, b))(z0)
+        g = jacfwd(lambda b: self._kV(h, q, b))(z0)
         return torch.cat([c.reshape(1), g])
 
     def _K0(self, h: dict[str, Tensor], like: Tensor) -> Tensor:
@@ -331,11 +332,31 @@ class LagrangianGP(nn.Module):
                     hs.append({"SU": E, "lamU": self.lam_U})
         return coefs, hs
 
+    def _basis_grams(self, hs: list[dict[str, Tensor]], Z: Tensor, Wd: Tensor) -> Tensor:
+        """Gram of every basis kernel, ``[P, M, M]``; the matrix-coefficient groups (S_T, S_U entries)
+        are evaluated in one ``vmap`` over their one-hot coefficient matrices."""
+        out: list[Tensor] = []
+        i = 0
+        while i < len(hs):
+            key = "S" if "S" in hs[i] else ("SU" if "SU" in hs[i] else None)
+            if key is None:
+                out.append(self._full_kernel(hs[i], Z, Wd).unsqueeze(0))
+                i += 1
+                continue
+            j = i
+            while j < len(hs) and key in hs[j]:
+                j += 1
+            Es = torch.stack([h[key] for h in hs[i:j]])
+            base = {k: v for k, v in hs[i].items() if k != key}
+            out.append(vmap(lambda E: self._full_kernel({**base, key: E}, Z, Wd))(Es))
+            i = j
+        return torch.cat(out, 0)
+
     def _kernel_matrix(self, Z: Tensor, Wd: Tensor, use_cache: bool) -> Tensor:
         coefs, hs = self._basis()
-        lengths_grad = any(
-            p.requires_grad and torch.is_grad_enabled() for p in (self.log_ls_T, self.log_ls_G, self.log_ls_U)
-        )
+        # the Gram basis depends only on the (fixed) metrics: rebuilt with gradients only while fit()
+        # learns a lengthscale, otherwise cached per lengthscale value
+        lengths_grad = self._fit_lengths and torch.is_grad_enabled()
         key = tuple(t.detach().clone() for t in (self.log_ls_T, self.log_ls_G, self.log_ls_U))
         B = None
         if use_cache and not lengths_grad and self._basis_cache is not None:
@@ -345,7 +366,7 @@ class LagrangianGP(nn.Module):
             hs_eval = hs
             if not lengths_grad:
                 hs_eval = [{k: v.detach() for k, v in h.items()} for h in hs]
-            B = torch.stack([self._full_kernel(h, Z, Wd) for h in hs_eval])
+            B = self._basis_grams(hs_eval, Z, Wd)
             if use_cache and not lengths_grad:
                 self._basis_cache = (key, B.detach())
         return torch.einsum("p,pij->ij", torch.stack(coefs), B)
@@ -516,6 +537,7 @@ class LagrangianGP(nn.Module):
             p.requires_grad_(False)
         for p in params:
             p.requires_grad_(True)
+        self._fit_lengths = any(h.startswith("ls_") for h in names)
         try:
             with torch.no_grad():
                 lml0 = float(self.log_marginal_likelihood())
@@ -548,6 +570,7 @@ class LagrangianGP(nn.Module):
             self.load_state_dict(backup)
             raise ValueError(f"fit failed, previous hyperparameters restored: {e}") from e
         finally:
+            self._fit_lengths = False
             for p, f in flags.items():
                 p.requires_grad_(f)
         return {"lml_start": lml0, "lml_end": lml1, "steps": float(steps)}
@@ -719,7 +742,7 @@ class LagrangianGP(nn.Module):
     def _T_hat_single(self, q: Tensor, qd: Tensor) -> Tensor:
         h = self._hyper()
         z = torch.cat([q, qd])
-        return 0.5 * qd @ self.prior.inertia(q) @ qd + self._obs_cov_T(h, z) @ self.alpha
+        return (0.5 * qd) @ self.prior.inertia(q) @ qd + self._obs_cov_T(h, z) @ self.alpha
 
     def _V_hat_single(self, q: Tensor) -> Tensor:
         h = self._hyper()
@@ -859,15 +882,18 @@ class LagrangianGP(nn.Module):
         return tau.reshape(*lead, n), cov.reshape(*lead, n, n)
 
     def forward_dynamics(self, q: Tensor, qd: Tensor, u: Tensor) -> Tensor:
-        """L-GP dynamics of eq. (43): ``qdd = M_hat^{-1} (u - C_hat qd - g_hat)``, ``[B, N]``.
+        """L-GP dynamics of eq. (43): ``qdd = M_hat^{-1} (u - C_hat qd - g_hat)``, flat ``[B, N]``.
 
-        Raises ValueError where M_hat is not positive definite (outside the domain Xi of Cor. 2).
+        Solved by LU, so it is defined wherever M_hat is invertible; the losslessness identity
+        ``dE_hat/dt = qd^T u`` holds there. Corollary 2's domain Xi additionally needs M_hat > 0
+        (check with :meth:`min_eig_on_grid` / :meth:`pd_lower_bound`). Raises ValueError where
+        M_hat is singular.
         """
         M, c, g = self.dynamics_terms(q, qd)
-        L, info = torch.linalg.cholesky_ex(M)
-        if bool((info != 0).any()):
-            raise ValueError("M_hat(q) is not positive definite here (outside the domain Xi of Corollary 2)")
-        return torch.cholesky_solve((u - c - g).unsqueeze(-1), L).squeeze(-1)
+        out = torch.linalg.solve_ex(M, (u - c - g).unsqueeze(-1))
+        if bool((out.info != 0).any()) or not torch.isfinite(out.result).all():
+            raise ValueError("M_hat(q) is singular here: the L-GP dynamics (43) are undefined")
+        return out.result.squeeze(-1)
 
     # ------------------------------------------------------------------ Theorem 1
     @torch.no_grad()
