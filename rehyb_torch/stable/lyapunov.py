@@ -1,0 +1,405 @@
+"""Control Lyapunov functions of paper 2: nonparametric V_NP (eqs. (12)-(18)) and the parametric
+baselines WSAQF (eqs. (20)-(21)) and SOS (eq. (22)), the latter fitted by eq. (23).
+
+All three act on states ``x`` in data units. The quadratic / polynomial parts are written in the
+normalised state ``z = x / s`` with ``s = max_m ||x_k^(m)||`` (a buffer set by ``fit``), so that
+the eigenvalue floor 0.01 of the Cholesky-parameterised PD matrices and the decrease margin
+``rho log(1 + V)`` of eq. (24) mean the same for every shape and every function.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from rehyb_torch.stable.gpssm import check_points, psd_cholesky, se_ard_kernel
+
+__all__ = ["PDMatrix", "LyapunovFunction", "NonparametricLyapunov", "WSAQFLyapunov", "SOSLyapunov"]
+
+
+class PDMatrix(nn.Module):
+    """Positive definite ``P = L L^T + floor I`` with a Cholesky factor ``L`` (diagonal through a
+    softplus), so every eigenvalue of ``P`` is ``>= floor`` (paper 2 Sec. IV-A: 0.01).
+
+    Args:
+        n: matrix size. floor: eigenvalue floor. init_scale: ``P ~= init_scale I`` at start.
+    """
+
+    def __init__(self, n: int, floor: float = 0.01, init_scale: float = 1.0, dtype: torch.dtype = torch.float64) -> None:
+        super().__init__()
+        if not (floor > 0):
+            raise ValueError(f"floor must be > 0, got {floor!r}")
+        self.n = n
+        self.floor = float(floor)
+        diag0 = math.sqrt(max(init_scale - floor, 1e-6))
+        raw = torch.zeros(n, n, dtype=dtype)
+        raw.diagonal().fill_(math.log(math.expm1(diag0)))
+        self.raw = nn.Parameter(raw)
+
+    def cholesky_factor(self) -> Tensor:
+        """``[n, n]`` lower-triangular ``L`` with positive diagonal."""
+        off = torch.tril(self.raw, -1)
+        return off + torch.diag_embed(F.softplus(torch.diagonal(self.raw)))
+
+    def forward(self) -> Tensor:
+        """``[n, n]`` the PD matrix ``L L^T + floor I``."""
+        L = self.cholesky_factor()
+        return L @ L.T + self.floor * torch.eye(self.n, dtype=L.dtype, device=L.device)
+
+    @torch.no_grad()
+    def randomise(self, generator: torch.Generator, scale: float = 1.0) -> None:
+        """Random restart: ``raw ~ N(0, scale^2)`` drawn from ``generator`` (on CPU)."""
+        r = torch.randn(self.raw.shape, generator=generator, dtype=self.raw.dtype) * scale
+        self.raw.copy_(r.to(self.raw.device))
+
+
+class LyapunovFunction(nn.Module):
+    """Base class: ``V(x)`` for ``x [..., d]`` -> ``[...]``, with ``V(0) = 0`` and ``V > 0`` elsewhere.
+
+    Subclasses implement :meth:`_value` on normalised states and :meth:`fit`.
+    """
+
+    def __init__(self, state_dim: int = 2, dtype: torch.dtype = torch.float64) -> None:
+        super().__init__()
+        if not isinstance(state_dim, int) or state_dim < 1:
+            raise ValueError(f"state_dim must be a positive int, got {state_dim!r}")
+        self.state_dim = state_dim
+        self.register_buffer("scale", torch.ones((), dtype=dtype))
+        self.register_buffer("fitted", torch.zeros((), dtype=torch.bool))
+        self.train_seconds = float("nan")
+
+    def _check_pairs(self, x_k: Tensor, x_k1: Tensor) -> tuple[Tensor, Tensor]:
+        check_points("x_k", x_k, self.state_dim)
+        check_points("x_k1", x_k1, self.state_dim)
+        if x_k.shape != x_k1.shape:
+            raise ValueError(
+                f"x_k and x_k1 must have the same shape [M, {self.state_dim}], got {tuple(x_k.shape)} and {tuple(x_k1.shape)}"
+            )
+        dtype, dev = self.scale.dtype, self.scale.device
+        return x_k.to(dtype=dtype, device=dev), x_k1.to(dtype=dtype, device=dev)
+
+    def forward(self, x: Tensor) -> Tensor:
+        """``V(x)``: ``x [..., d]`` -> ``[...]``."""
+        if x.shape[-1] != self.state_dim:
+            raise ValueError(f"x must have shape [..., {self.state_dim}], got {tuple(x.shape)}")
+        return self._value(x.to(self.scale.dtype))
+
+    def _value(self, x: Tensor) -> Tensor:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def decrease_violation(self, x_k: Tensor, x_k1: Tensor) -> Tensor:
+        """Eq. (23) objective: ``sum_m max(0, V(x_{k+1}^(m)) - V(x_k^(m)))`` (scalar)."""
+        return torch.relu(self(x_k1) - self(x_k)).sum()
+
+    def value_and_grad(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        """``V(x) [n]`` and ``dV/dx [n, d]`` for independent points ``x [n, d]`` (autograd)."""
+        with torch.enable_grad():
+            xg = x.detach().clone().requires_grad_(True)
+            v = self(xg)
+            (g,) = torch.autograd.grad(v.sum(), xg)
+        return v.detach(), g
+
+
+def _fit_parametric(
+    model: LyapunovFunction,
+    x_k: Tensor,
+    x_k1: Tensor,
+    steps: int,
+    lr: float,
+    restarts: int,
+    generator: torch.Generator | None,
+) -> None:
+    """Minimise eq. (23) with Adam from ``restarts`` random starts (the first from the default init);
+    keeps the best parameters. Everything runs on the normalised states."""
+    gen = generator if generator is not None else torch.Generator().manual_seed(0)
+    params = [p for p in model.parameters()]
+    best_loss = float("inf")
+    best = [p.detach().clone() for p in params]
+    init = [p.detach().clone() for p in params]
+    for r in range(max(1, restarts)):
+        with torch.no_grad():
+            for p, p0 in zip(params, init):
+                p.copy_(p0)
+            if r > 0:
+                for mod in model.modules():
+                    if isinstance(mod, PDMatrix):
+                        mod.randomise(gen, 0.7)
+                if isinstance(model, WSAQFLyapunov):
+                    e = torch.randn(model.eps.shape, generator=gen, dtype=model.eps.dtype) * 0.5
+                    model.eps.copy_(e.to(model.eps.device))
+        opt = torch.optim.Adam(params, lr=lr)
+        for _ in range(steps):
+            opt.zero_grad()
+            loss = model.decrease_violation(x_k, x_k1)
+            if loss.item() == 0.0:
+                break
+            loss.backward()
+            opt.step()
+        with torch.no_grad():
+            final = float(model.decrease_violation(x_k, x_k1))
+        if final < best_loss and math.isfinite(final):
+            best_loss = final
+            best = [p.detach().clone() for p in params]
+    with torch.no_grad():
+        for p, b in zip(params, best):
+            p.copy_(b)
+    model.final_loss = best_loss
+
+
+class WSAQFLyapunov(LyapunovFunction):
+    """Weighted sum of asymmetric quadratic functions, eqs. (20)-(21) ([7] of paper 2):
+
+    ``V(x) = z^T P0 z + sum_{l=1}^L beta_l(z) (z^T P_l (z - eps_l))^2``, ``beta_l = 1`` iff
+    ``z^T P_l (z - eps_l) >= 0``; ``z = x / s``. ``L = 3`` gives 18 parameters in 2-D.
+    """
+
+    def __init__(self, state_dim: int = 2, num_terms: int = 3, floor: float = 0.01, dtype: torch.dtype = torch.float64) -> None:
+        super().__init__(state_dim, dtype)
+        if not isinstance(num_terms, int) or num_terms < 0:
+            raise ValueError(f"num_terms must be a non-negative int, got {num_terms!r}")
+        self.num_terms = num_terms
+        self.P = nn.ModuleList([PDMatrix(state_dim, floor, 1.0, dtype) for _ in range(num_terms + 1)])
+        self.eps = nn.Parameter(torch.zeros(num_terms, state_dim, dtype=dtype))
+        if num_terms:
+            with torch.no_grad():  # spread the asymmetry centres for a non-degenerate start
+                ang = torch.arange(num_terms, dtype=dtype) * (2 * math.pi / num_terms)
+                self.eps.copy_(0.3 * torch.stack([ang.cos(), ang.sin()], -1)[:, :state_dim])
+
+    def _value(self, x: Tensor) -> Tensor:
+        z = x / self.scale
+        v = torch.einsum("...i,ij,...j->...", z, self.P[0](), z)
+        for l in range(self.num_terms):
+            s = torch.einsum("...i,ij,...j->...", z, self.P[l + 1](), z - self.eps[l])
+            v = v + torch.where(s >= 0, s * s, torch.zeros_like(s))
+        return v
+
+    def fit(
+        self,
+        x_k: Tensor,
+        x_k1: Tensor,
+        steps: int = 200,
+        lr: float = 0.05,
+        restarts: int = 3,
+        generator: torch.Generator | None = None,
+    ) -> "WSAQFLyapunov":
+        """Fit ``P_0..P_L`` and ``eps_l`` by eq. (23). ``x_k, x_k1``: ``[M, d]``."""
+        x_k, x_k1 = self._check_pairs(x_k, x_k1)
+        t0 = time.perf_counter()
+        with torch.no_grad():
+            self.scale.copy_(x_k.norm(dim=-1).max().clamp_min(1e-12))
+        _fit_parametric(self, x_k, x_k1, steps, lr, restarts, generator)
+        self.train_seconds = time.perf_counter() - t0
+        self.fitted.fill_(True)
+        return self
+
+
+def _monomials_deg2(z: Tensor) -> Tensor:
+    """``[..., d]`` -> all monomials of degree 1 and 2, ``[..., d + d (d + 1) / 2]`` (eq. (22))."""
+    d = z.shape[-1]
+    quad = [z[..., i] * z[..., j] for i in range(d) for j in range(i, d)]
+    return torch.cat([z, torch.stack(quad, -1)], -1)
+
+
+class SOSLyapunov(LyapunovFunction):
+    """Sum-of-squares Lyapunov function eq. (22) ([8] of paper 2): ``V(x) = m(z)^T P0 m(z)`` with
+    the monomials of degree 1 and 2 of ``z = x / s`` (5 in 2-D, so 15 free parameters)."""
+
+    def __init__(self, state_dim: int = 2, floor: float = 0.01, dtype: torch.dtype = torch.float64) -> None:
+        super().__init__(state_dim, dtype)
+        n = state_dim + state_dim * (state_dim + 1) // 2
+        self.P = PDMatrix(n, floor, 1.0, dtype)
+
+    def _value(self, x: Tensor) -> Tensor:
+        m = _monomials_deg2(x / self.scale)
+        return torch.einsum("...i,ij,...j->...", m, self.P(), m)
+
+    def fit(
+        self,
+        x_k: Tensor,
+        x_k1: Tensor,
+        steps: int = 200,
+        lr: float = 0.05,
+        restarts: int = 3,
+        generator: torch.Generator | None = None,
+    ) -> "SOSLyapunov":
+        """Fit ``P0`` by eq. (23). ``x_k, x_k1``: ``[M, d]``."""
+        x_k, x_k1 = self._check_pairs(x_k, x_k1)
+        t0 = time.perf_counter()
+        with torch.no_grad():
+            self.scale.copy_(x_k.norm(dim=-1).max().clamp_min(1e-12))
+        _fit_parametric(self, x_k, x_k1, steps, lr, restarts, generator)
+        self.train_seconds = time.perf_counter() - t0
+        self.fitted.fill_(True)
+        return self
+
+
+class NonparametricLyapunov(LyapunovFunction):
+    """Nonparametric control Lyapunov function V_NP, eqs. (12)-(16), Lemma 2.
+
+    ``V_inf(x) = lambda^T (k(X_k, x) - k(X_{k+1}, x))`` (eq. (12)) with
+    ``lambda = kappa^{-1} l(X_{k+1})`` (eq. (14)) and kappa of eq. (15), i.e. the GP-regression
+    solution of the Bellman equation ``V_inf(x) - V_inf(f(x)) = l(f(x))`` on the training pairs.
+    ``V(x) = l(x) + max{0, V_inf(x) - V_inf(0)}`` (eq. (16)) with ``l(x) = z^T P0 z``.
+
+    Note on eq. (16): the paper prints ``+ V_inf(0)`` but states the intent "enforce V(0) = 0";
+    only the shift ``- V_inf(0)`` gives ``V(0) = 0`` for every fit, so that is what is used.
+    Along each training chain that ends at the origin, ``V_inf(x_k) - V_inf(0)`` is the sum of the
+    remaining stage costs (>= 0), so the max is inactive there and
+    ``V(x_k) - V(x_{k+1}) = l(x_k) > 0``.
+
+    Hyperparameters ``psi = [l_1..l_d, sigma_f]`` and ``P0`` are fitted jointly by maximising the
+    likelihood eq. (18) (the paper's eq. (17) writes min of the log-likelihood; the negative is
+    minimised here).
+
+    Args:
+        regulariser: diagonal added to kappa (paper 1e-14), escalated only if Cholesky fails.
+        lengthscale_bounds: bounds of the SE-ARD length-scales (data units).
+    """
+
+    def __init__(
+        self,
+        state_dim: int = 2,
+        regulariser: float = 1e-14,
+        floor: float = 0.01,
+        lengthscale: float = 1.5,
+        signal_std: float = 1.0,
+        lengthscale_bounds: tuple[float, float] = (0.5, 2.5),
+        dtype: torch.dtype = torch.float64,
+    ) -> None:
+        super().__init__(state_dim, dtype)
+        lo, hi = (float(b) for b in lengthscale_bounds)
+        if not (0 < lo < lengthscale < hi):
+            raise ValueError(f"need 0 < lengthscale_bounds[0] < lengthscale < lengthscale_bounds[1], got {lengthscale}, {lengthscale_bounds}")
+        if not (regulariser > 0 and math.isfinite(regulariser)):
+            raise ValueError(f"regulariser must be a finite positive float, got {regulariser!r}")
+        if not (signal_std > 0):
+            raise ValueError(f"signal_std must be > 0, got {signal_std!r}")
+        self.regulariser = float(regulariser)
+        self.lengthscale_bounds = (lo, hi)
+        u = (lengthscale - lo) / (hi - lo)
+        self.raw_lengthscale = nn.Parameter(torch.full((state_dim,), math.log(u / (1 - u)), dtype=dtype))
+        self.log_signal_std = nn.Parameter(torch.full((), math.log(signal_std), dtype=dtype))
+        self.P0 = PDMatrix(state_dim, floor, 1.0, dtype)
+        self.register_buffer("Z", torch.zeros(0, state_dim, dtype=dtype))  # [2M, d] = [X_k; X_{k+1}]
+        self.register_buffer("w", torch.zeros(0, dtype=dtype))  # [2M] = [lambda; -lambda]
+        self.register_buffer("v_inf0", torch.zeros((), dtype=dtype))
+        self.register_buffer("jitter", torch.zeros((), dtype=dtype))
+
+    @property
+    def lengthscale(self) -> Tensor:
+        """``[d]`` SE-ARD length-scales."""
+        lo, hi = self.lengthscale_bounds
+        return lo + (hi - lo) * torch.sigmoid(self.raw_lengthscale)
+
+    @property
+    def signal_var(self) -> Tensor:
+        """Scalar signal variance ``sigma_f^2``."""
+        return (2.0 * self.log_signal_std).exp()
+
+    def stage_cost(self, x: Tensor) -> Tensor:
+        """``l(x) = z^T P0 z``, ``z = x / s``: ``[..., d]`` -> ``[...]``."""
+        z = x / self.scale
+        return torch.einsum("...i,ij,...j->...", z, self.P0(), z)
+
+    def kappa(self, x_k: Tensor, x_k1: Tensor) -> Tensor:
+        """Eq. (15): ``kappa_mn = k(x_k^m, x_k^n) - k(x_{k+1}^m, x_k^n) - k(x_k^m, x_{k+1}^n)
+        + k(x_{k+1}^m, x_{k+1}^n)`` (the paper's print repeats one index pair; this is the kernel
+        of its proof). ``[M, d]`` x2 -> ``[M, M]``."""
+        M = x_k.shape[0]
+        Zs = torch.cat([x_k, x_k1])
+        K = se_ard_kernel(Zs, Zs, self.lengthscale, self.signal_var)
+        k11, k12, k21, k22 = K[:M, :M], K[:M, M:], K[M:, :M], K[M:, M:]
+        kap = k11 - k21 - k12 + k22
+        return 0.5 * (kap + kap.T)
+
+    def negative_log_likelihood(self, x_k: Tensor, x_k1: Tensor) -> Tensor:
+        """Negative of eq. (18): ``1/2 l^T kappa^-1 l + 1/2 log|kappa| + M/2 log 2 pi`` (scalar)."""
+        kap = self.kappa(x_k, x_k1)
+        _, jit_t = psd_cholesky(kap.detach(), self.regulariser)
+        jit = float(jit_t)
+        L = torch.linalg.cholesky(kap + jit * torch.eye(kap.shape[0], dtype=kap.dtype, device=kap.device))
+        y = self.stage_cost(x_k1).unsqueeze(-1)
+        a = torch.cholesky_solve(y, L)
+        M = x_k.shape[0]
+        return 0.5 * (y * a).sum() + torch.log(L.diagonal()).sum() + 0.5 * M * math.log(2 * math.pi)
+
+    def v_inf(self, x: Tensor) -> Tensor:
+        """Eq. (12): ``[..., d]`` -> ``[...]``."""
+        batch = x.shape[:-1]
+        xf = x.reshape(-1, self.state_dim)
+        k = se_ard_kernel(xf, self.Z, self.lengthscale, self.signal_var)
+        return (k @ self.w).reshape(batch)
+
+    def _value(self, x: Tensor) -> Tensor:
+        if self.Z.shape[0] == 0:
+            raise RuntimeError("NonparametricLyapunov.fit must be called before evaluation")
+        return self.stage_cost(x) + torch.relu(self.v_inf(x) - self.v_inf0)
+
+    def fit(
+        self, x_k: Tensor, x_k1: Tensor, optimise: bool = True, max_iter: int = 20
+    ) -> "NonparametricLyapunov":
+        """Fit ``psi`` and ``P0`` by eq. (18) (L-BFGS), then solve eq. (14) for ``lambda``.
+
+        Args:
+            x_k: ``[M, d]``; x_k1: ``[M, d]`` (the pair ``(0, 0)`` must not be included: it makes
+                kappa singular; it is implied by ``V(0) = 0``).
+
+        Raises:
+            ValueError: bad input (model unchanged).
+        """
+        x_k, x_k1 = self._check_pairs(x_k, x_k1)
+        if bool(((x_k - x_k1).norm(dim=-1) == 0).any()):
+            raise ValueError("x_k and x_k1 must differ in every pair (a pair (x, x) makes kappa singular)")
+        old = {k: v.detach().clone() for k, v in self.state_dict().items()}
+        t0 = time.perf_counter()
+        try:
+            with torch.no_grad():
+                self.scale.copy_(x_k.norm(dim=-1).max().clamp_min(1e-12))
+            if optimise:
+                params = [self.raw_lengthscale, self.log_signal_std, self.P0.raw]
+                opt = torch.optim.LBFGS(params, lr=1.0, max_iter=max_iter, line_search_fn="strong_wolfe")
+                M = float(x_k.shape[0])
+
+                def closure() -> Tensor:
+                    opt.zero_grad()
+                    loss = self.negative_log_likelihood(x_k, x_k1) / M
+                    loss.backward()
+                    return loss
+
+                start = [p.detach().clone() for p in params]
+                opt.step(closure)
+                if not all(bool(torch.isfinite(p).all()) for p in params):
+                    with torch.no_grad():
+                        for p, s in zip(params, start):
+                            p.copy_(s)
+            self._condition(x_k, x_k1)
+        except Exception:
+            self.load_state_dict(old)
+            raise
+        self.train_seconds = time.perf_counter() - t0
+        self.fitted.fill_(True)
+        return self
+
+    @torch.no_grad()
+    def _condition(self, x_k: Tensor, x_k1: Tensor) -> None:
+        kap = self.kappa(x_k, x_k1)
+        L, jit = psd_cholesky(kap, self.regulariser)
+        lam = torch.cholesky_solve(self.stage_cost(x_k1).unsqueeze(-1), L).squeeze(-1)
+        if not bool(torch.isfinite(lam).all()):
+            raise ValueError("eq. (14) produced non-finite weights; check for repeated pairs")
+        self.Z = torch.cat([x_k, x_k1]).clone()
+        self.w = torch.cat([lam, -lam])
+        self.jitter = jit
+        zero = torch.zeros(1, self.state_dim, dtype=x_k.dtype, device=x_k.device)
+        self.v_inf0 = self.v_inf(zero)[0]
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):  # type: ignore[override]
+        for name in ("Z", "w"):
+            key = prefix + name
+            if key in state_dict:
+                setattr(self, name, torch.empty_like(state_dict[key]).to(getattr(self, name)))
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
