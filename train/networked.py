@@ -43,6 +43,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--n-bar", type=int, default=100, help="leaf capacity N_bar (default 100)")
     p.add_argument("--lipschitz-mu", choices=["empirical", "bound"], default="empirical",
                    help="L_mu in condition (21): per-leaf Jacobian along the reference, or the ||alpha||_1 L_k certificate")
+    p.add_argument("--interval-mode", choices=["periodic", "lemma2"], default="periodic",
+                   help="Delta_T: Lemma 2 bound rounded up to divide T_p = 6 s (Theorem 2 exactly), or the bound itself")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=1, help="torch intra-op threads (default 1)")
     return p.parse_args(argv)
@@ -75,7 +77,8 @@ def main(argv: list[str] | None = None) -> dict:
         with tqdm(total=steps, desc=name, unit="step", mininterval=2.0, file=sys.stderr) as bar:
             t1 = time.time()
             res, _ = run_setting(setup, name, horizon, m_bar=args.m_bar, n_s=args.n_s, n_bar=args.n_bar,
-                                 lipschitz_mu=args.lipschitz_mu, seed=args.seed, progress=bar.update)
+                                 lipschitz_mu=args.lipschitz_mu, seed=args.seed, interval_mode=args.interval_mode,
+                                 progress=bar.update)
         res.summary["wall_s"] = time.time() - t1
         results[name] = res.summary
         series[name] = res
@@ -87,7 +90,7 @@ def main(argv: list[str] | None = None) -> dict:
             for t, e, m in zip(r.t, r.err, r.mem):
                 w.writerow([name, f"{t:.3f}", f"{e:.6e}", int(m)])
     meta = {"horizon_s": horizon, "m_bar": args.m_bar, "n_s": args.n_s, "n_bar": args.n_bar, "L_f": setup.L_f,
-            "L_xref": setup.L_ref, "lipschitz_mu": args.lipschitz_mu, "seed": args.seed, "threads": args.threads}
+            "L_xref": setup.L_ref, "lipschitz_mu": args.lipschitz_mu, "interval_mode": args.interval_mode, "seed": args.seed, "threads": args.threads}
     with open(os.path.join(args.out, "summary.json"), "w") as fh:
         json.dump({"meta": meta, "settings": results}, fh, indent=1, default=float)
     # ---- figures
@@ -124,7 +127,7 @@ def main(argv: list[str] | None = None) -> dict:
         f"# Networked LoG-GP, 4-DoF exoskeleton (paper 3 Sec. V), horizon {horizon:.0f} s",
         "",
         f"M_bar = {args.m_bar:g}, N_bar = {args.n_bar}, N_s = {args.n_s}, k_c = 400, lambda = 1, "
-        f"L_f ~ {setup.L_f:.1f}, L_mu: {args.lipschitz_mu}. Timings under shared 2-core load, torch threads = {args.threads}.",
+        f"L_f ~ {setup.L_f:.1f}, L_mu: {args.lipschitz_mu}, Delta_T: {args.interval_mode}. Timings under shared 2-core load, torch threads = {args.threads}.",
         "",
         "| setting | Delta_T [s] | T_s [s] | T_s paper [s] | max local | lost | dup | agree (Thm 1) | err last 6 s [rad] | update [ms] | predict [ms] |",
         "|---|---|---|---|---|---|---|---|---|---|---|",
@@ -135,7 +138,7 @@ def main(argv: list[str] | None = None) -> dict:
         def f(v, fmt):
             return "-" if v is None else format(v, fmt)
         lines.append(
-            f"| {name} | {f(s.get('interval_s'), '.3g')} | {'never' if ts is None and name in SETTINGS[:5] else f(ts, '.2f')} "
+            f"| {name} | {f(s.get('interval_s'), '.3g')} | {('never (<= %.0f s)' % horizon) if ts is None and name in SETTINGS[:5] else f(ts, '.2f')} "
             f"| {'never' if name == 'high_bandwidth' else f(tsp, '.2f')} | {f(s.get('max_local_samples'), 'd')} "
             f"| {f(s.get('lost_samples'), 'd')} | {f(s.get('duplicated_samples'), 'd')} | {f(s.get('agree_fraction'), '.4f')} "
             f"| {s['err_last_period_mean']:.2e} | {f(s.get('update_ms_mean'), '.3f')} | {f(s.get('predict_ms_mean'), '.3f')} |"

@@ -310,7 +310,7 @@ def exo_setup(horizon: float, ls_angle: float = 1.0, ls_velocity: float = 3.0, l
 
 
 def run_setting(setup: ExperimentSetup, name: str, horizon: float, m_bar: float = 4000, n_s: int = 1000,
-                n_bar: int = 100, lipschitz_mu: str = "empirical", seed: int = 0,
+                n_bar: int = 100, lipschitz_mu: str = "empirical", seed: int = 0, interval_mode: str = "periodic",
                 progress: Callable[[int], None] | None = None, **run_kw: Any) -> tuple[RunResult, NetworkedLoGGP | None]:
     """One row of the experiment: a Table I setting, ``"unconstrained"`` (M_bar = inf) or ``"no_learning"``."""
     q0, qd0, _ = setup.reference(0.0)
@@ -323,7 +323,8 @@ def run_setting(setup: ExperimentSetup, name: str, horizon: float, m_bar: float 
         elif name in TABLE_I:
             s = TABLE_I[name]
             state_noise = s["state_noise"]
-            cfg = NetworkConfig(m_bar=m_bar, bandwidth=s["bandwidth"], delay=s["delay"], n_bar=n_bar, n_s=n_s, seed=seed)
+            cfg = NetworkConfig(m_bar=m_bar, bandwidth=s["bandwidth"], delay=s["delay"], n_bar=n_bar, n_s=n_s, seed=seed,
+                                interval_mode=interval_mode)
         else:
             raise ValueError(f"name must be one of {sorted(TABLE_I)} + ['unconstrained', 'no_learning'], got {name!r}")
         bound = TrackingErrorBound.for_joints(setup.n_joints, setup.k_c, setup.lam, L_f=setup.L_f)

@@ -72,7 +72,8 @@ class NetworkConfig:
     ``bandwidth`` B [samples/s]; ``delay`` T_d [s]; ``n_bar`` leaf capacity; ``tau`` data period [s];
     ``period`` T_p of the reference [s] (Theorem 2); ``interval`` Delta_T (default: Lemma 2 bound
     rounded up to divide T_p); ``n_s`` samples per ball; ``dt`` Delta_t of Algorithm 1; ``zeta`` of
-    eq. (14); ``m_growth`` m-bar of eq. (16) (default ceil(T_p / tau)); ``stop_rule``
+    eq. (14); ``m_growth`` m-bar of eq. (16) (default ceil(q Delta_T / tau), = ceil(T_p / tau)
+    when T_p = q Delta_T); ``interval_mode`` see :meth:`resolved_interval`; ``stop_rule``
     ``"theorem2"`` or ``"none"``; ``delta``, the grid ``rho_grid`` and ``domain_width`` of eqs. (10)-(12).
     """
 
@@ -93,6 +94,7 @@ class NetworkConfig:
     rho_grid: tuple[float, ...] = tuple(10.0**-k for k in range(2, 15))
     domain_width: float = 10.0
     jitter_std: float = 0.0
+    interval_mode: str = "periodic"
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -110,6 +112,8 @@ class NetworkConfig:
             raise ValueError(f"delay must be finite and >= 0, got {self.delay}")
         if self.n_s < 1:
             raise ValueError(f"n_s must be >= 1, got {self.n_s}")
+        if self.interval_mode not in ("periodic", "lemma2"):
+            raise ValueError(f"interval_mode must be 'periodic' or 'lemma2', got {self.interval_mode!r}")
         if self.stop_rule not in ("theorem2", "none"):
             raise ValueError(f"stop_rule must be 'theorem2' or 'none', got {self.stop_rule!r}")
         if self.interval is not None and self.networked:
@@ -122,10 +126,14 @@ class NetworkConfig:
         return math.isfinite(self.m_bar)
 
     def resolved_interval(self) -> tuple[float, int]:
-        """(Delta_T, q): the given interval, or the Lemma 2 bound rounded so that T_p = q Delta_T."""
+        """(Delta_T, q): the given interval, or the Lemma 2 bound -- rounded up so that T_p = q Delta_T
+        (``interval_mode="periodic"``, Theorem 2 exactly) or as is with ``q = ceil(T_p / Delta_T)``
+        (``"lemma2"``; the look-ahead then spans at least one period)."""
         lo = lemma2_min_interval(self.m_bar, self.bandwidth, self.delay)
         if self.interval is not None:
-            return float(self.interval), max(1, int(round(self.period / self.interval)))
+            return float(self.interval), max(1, int(math.ceil(self.period / self.interval - 1e-9)))
+        if self.interval_mode == "lemma2":
+            return lo, max(1, int(math.ceil(self.period / lo - 1e-9)))
         return interval_for_period(lo, self.period)
 
 
@@ -240,7 +248,10 @@ class NetworkedLoGGP(nn.Module):
             )
         self.up, self.down = links
         self.interval, self.q = config.resolved_interval() if config.networked else (math.inf, 1)
-        self.m_growth = config.m_growth if config.m_growth is not None else int(math.ceil(config.period / config.tau - 1e-9))
+        # m-bar of eq. (16): at most one sample per tau can join during the q-interval look-ahead
+        self.m_growth = config.m_growth if config.m_growth is not None else int(
+            math.ceil(max(config.period, self.q * self.interval) / config.tau - 1e-9)
+            if math.isfinite(self.interval) else math.ceil(config.period / config.tau - 1e-9))
         self.threshold = theorem2_threshold(config.m_bar, self.m_growth) if config.networked else math.inf
         self.n_samples = 0  # samples accepted into the data set (ids 0..n_samples-1)
         self.n_refused = 0  # samples offered after learning stopped
