@@ -11,6 +11,7 @@ once; tests check that both give the same results.
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -70,6 +71,10 @@ class NumpyBackend:
         a.flat[:: a.shape[0] + 1] += c
 
     def all_finite(self, a: np.ndarray) -> bool:
+        # one reduction in the common case; NaN/inf propagate into the sum (an overflowing sum of
+        # finite values falls through to the exact test)
+        if math.isfinite(float(a.sum())):
+            return True
         return bool(np.isfinite(a).all())
 
     def to_torch(self, a: np.ndarray) -> torch.Tensor:
@@ -85,6 +90,25 @@ class NumpyBackend:
             _blas.trsv_lower(self.l_base + s * self.slot_stride + i * self.out_stride, self.nb, n, v, self.double)
             return v
         return scipy.linalg.solve_triangular(self.a["L"][s, i, :n, :n], v, lower=True, check_finite=False)
+
+    def solve_all(self, s: int, n: int, K: np.ndarray) -> np.ndarray:
+        """Row ``i`` of ``K`` ``[p, n]`` solved with ``L_{s,i}[:n,:n]``, in place if ``K`` is a
+        C-contiguous float array (as made by the kernel evaluation); returns ``V [p, n]``."""
+        if not (K.flags["C_CONTIGUOUS"] and K.dtype == self.dtype):
+            K = np.ascontiguousarray(K, dtype=self.dtype)
+        if not self.fast:
+            for i in range(K.shape[0]):
+                K[i] = scipy.linalg.solve_triangular(self.a["L"][s, i, :n, :n], K[i], lower=True, check_finite=False)
+            return K
+        base = self.l_base + s * self.slot_stride
+        kp = K.ctypes.data
+        row = n * self.itemsize
+        for i in range(K.shape[0]):
+            _blas.trsv_lower_ptr(base + i * self.out_stride, self.nb, n, kp + i * row, self.double)
+        return K
+
+    def maximum(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        return np.maximum(a, b)
 
     def solve_rows(self, s: int, i: int, n: int, B: np.ndarray) -> np.ndarray:
         """``(L_{s,i}[:n,:n]^{-1} B^T)^T`` for ``B`` ``[m, n]`` (returns a new ``[m, n]`` array)."""
@@ -185,6 +209,12 @@ class TorchBackend:
         if n == 0:
             return b.clone()
         return torch.linalg.solve_triangular(self.a["L"][s, i, :n, :n], b.reshape(n, 1), upper=False).reshape(n)
+
+    def solve_all(self, s: int, n: int, K: torch.Tensor) -> torch.Tensor:
+        return torch.linalg.solve_triangular(self.a["L"][s, :, :n, :n], K.unsqueeze(-1), upper=False).squeeze(-1)
+
+    def maximum(self, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+        return torch.maximum(a, b)
 
     def solve_rows(self, s: int, i: int, n: int, B: torch.Tensor) -> torch.Tensor:
         if n == 0 or B.shape[0] == 0:

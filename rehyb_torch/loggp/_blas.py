@@ -20,7 +20,7 @@ import ctypes
 
 import numpy as np
 
-__all__ = ["AVAILABLE", "trsv_lower", "trsv_lower_t", "trsm_lower"]
+__all__ = ["AVAILABLE", "trsv_lower", "trsv_lower_ptr", "trsv_lower_t", "trsm_lower"]
 
 AVAILABLE = False
 _FN: dict[str, object] = {}
@@ -74,6 +74,13 @@ def trsv_lower(l_ptr: int, lda: int, n: int, b: np.ndarray, double: bool = True)
     _n.value = n
     _lda.value = lda
     (_FN["dtrsv"] if double else _FN["strsv"])(_U, _T, _N, _pn, l_ptr, _plda, b.ctypes.data, _pone)  # type: ignore[operator]
+
+
+def trsv_lower_ptr(l_ptr: int, lda: int, n: int, b_ptr: int, double: bool = True) -> None:
+    """As :func:`trsv_lower` with the right-hand side given by its address (contiguous)."""
+    _n.value = n
+    _lda.value = lda
+    (_FN["dtrsv"] if double else _FN["strsv"])(_U, _T, _N, _pn, l_ptr, _plda, b_ptr, _pone)  # type: ignore[operator]
 
 
 def trsv_lower_t(l_ptr: int, lda: int, n: int, b: np.ndarray, double: bool = True) -> None:

@@ -16,7 +16,7 @@ Design (see ``docs/loggp.md``):
   ``L [S, p, N_bar, N_bar]`` (lower Cholesky factor of ``K + sigma_n^2 I``) and
   ``z [S, p, N_bar] = L^{-1} y``; the tree in integer/float arrays (split dim, split value,
   overlap width, children, parent, node -> slot).  On a split the left child reuses the parent's
-  slot and the right child takes a new one.  Capacity doubles when needed (amortised, memory is
+  slot and the right child takes a new one.  Capacity grows by 25% when needed (amortised, memory is
   proportional to the stored samples).
 * **Rank-one growth.** A new sample extends the leaf's factor by one row
   ``[l^T, sqrt(c - l^T l)]`` with ``l = L^{-1} k(X, x)`` and ``z`` by one entry: O(n^2), no
@@ -45,7 +45,7 @@ _NODE_BUFFERS = ("split_dim", "split_val", "overlap", "child", "parent", "node_s
 _POOL = 1024
 
 # RPROP constants of the authors' Simulink block (see docs/loggp.md)
-_ETA_PLUS, _ETA_MINUS, _STEP_MIN, _STEP_MAX = 1.2, 0.5, 1e-6, 50.0
+_ETA_PLUS, _ETA_MINUS = 1.2, 0.5
 
 
 def _as_float_tuple(v: Any, n: int, name: str) -> list[float]:
@@ -80,10 +80,15 @@ class LoGGP(nn.Module):
         device: device of the buffers.
         backend: ``"auto"`` (numpy/BLAS on CPU, torch elsewhere), ``"numpy"`` or ``"torch"``.
         lr: step width Delta_t for ``hyper_update="sgd"``.
-        rprop_init_step: initial RPROP step (in log-hyperparameter space).
+        rprop_init_step: initial RPROP step Delta_0 (in log-hyperparameter space).
+        rprop_step_bounds: ``(min, max)`` RPROP step sizes (log space).  The authors' Simulink
+            block bounds its steps to [1e-6, 50]; in log space 50 is meaningless, so the default
+            upper bound is 0.2 (a factor e^0.2 = 1.22 per update at most).
         noise_min: lower bound on sigma_n during adaptation (keeps K + sigma_n^2 I well conditioned).
-        hyper_bounds: ``(lo, hi)`` bounds for lengthscales and sigma_f during adaptation.
-        initial_slots: initial slot capacity (grows by doubling).
+        hyper_range: ``(lo, hi)`` multiplicative box around the initial values within which
+            adapted lengthscales, sigma_f and sigma_n stay (per-sample LML steps on a leaf with a
+            handful of points would otherwise run to degenerate values).
+        initial_slots: initial slot capacity (grows by 25% when full).
         split_metric: how "largest spread" is measured when choosing the split dimension:
             ``"lengthscale"`` (extent divided by the leaf's length scale, i.e. in the kernel's
             own metric; default) or ``"raw"`` (extent in input units, as in the authors' code).
@@ -108,9 +113,10 @@ class LoGGP(nn.Module):
         device: torch.device | str | None = None,
         backend: Literal["auto", "numpy", "torch"] = "auto",
         lr: float = 1e-3,
-        rprop_init_step: float = 0.1,
+        rprop_init_step: float = 0.02,
+        rprop_step_bounds: tuple[float, float] = (1e-6, 0.2),
         noise_min: float = 1e-3,
-        hyper_bounds: tuple[float, float] = (1e-3, 1e3),
+        hyper_range: tuple[float, float] = (0.1, 10.0),
         initial_slots: int = 16,
         blas_threads: int | None = 1,
         split_metric: Literal["lengthscale", "raw"] = "lengthscale",
@@ -134,8 +140,10 @@ class LoGGP(nn.Module):
             raise ValueError(f"dtype must be torch.float64 or torch.float32, got {dtype}")
         if backend not in ("auto", "numpy", "torch"):
             raise ValueError(f"backend must be 'auto', 'numpy' or 'torch', got {backend!r}")
-        if not (noise_min > 0 and hyper_bounds[0] > 0 and hyper_bounds[1] > hyper_bounds[0]):
-            raise ValueError(f"need noise_min > 0 and 0 < hyper_bounds[0] < hyper_bounds[1], got {noise_min}, {hyper_bounds}")
+        if not (noise_min > 0 and 0 < hyper_range[0] <= 1.0 <= hyper_range[1]):
+            raise ValueError(f"need noise_min > 0 and 0 < hyper_range[0] <= 1 <= hyper_range[1], got {noise_min}, {hyper_range}")
+        if not (0 < rprop_step_bounds[0] <= rprop_init_step <= rprop_step_bounds[1]):
+            raise ValueError(f"need 0 < rprop_step_bounds[0] <= rprop_init_step <= rprop_step_bounds[1], got {rprop_step_bounds}, {rprop_init_step}")
         d, p = input_dim, output_dim
         self.input_dim, self.output_dim, self.n_bar = d, p, n_bar
         self.overlap_ratio = float(overlap_ratio)
@@ -146,7 +154,8 @@ class LoGGP(nn.Module):
         self.lr = float(lr)
         self.rprop_init_step = float(rprop_init_step)
         self.noise_min = float(noise_min)
-        self.hyper_bounds = (float(hyper_bounds[0]), float(hyper_bounds[1]))
+        self.hyper_range = (float(hyper_range[0]), float(hyper_range[1]))
+        self.rprop_step_bounds = (float(rprop_step_bounds[0]), float(rprop_step_bounds[1]))
         self.seed = int(seed)
         self._blas = BlasThreadLimit(blas_threads)
         if split_metric not in ("lengthscale", "raw"):
@@ -184,6 +193,7 @@ class LoGGP(nn.Module):
         a["meta"][0] = 1
         a["meta"][1] = 1
         self._init_slot(0, 0)
+        self._rebuild_lists()
         self.register_load_state_dict_post_hook(LoGGP._post_load)
 
     # ------------------------------------------------------------------------------------------
@@ -208,6 +218,7 @@ class LoGGP(nn.Module):
             "inv_ls": ((S, p, d), None),
             "sf2": ((S, p), None),
             "sn2": ((S, p), None),
+            "nhil2": ((S, p, d), None),
         }
 
     def _node_shapes(self, S: int) -> dict[str, tuple[tuple[int, ...], torch.dtype | None]]:
@@ -249,10 +260,12 @@ class LoGGP(nn.Module):
             del old
         del old_S
         self._refresh()
+        if hasattr(self, "_cnt"):
+            self._cnt.extend([0] * (new_S - len(self._cnt)))
 
     def _refresh(self) -> None:
         """(Re)create the backend views after allocation, ``.to()`` or loading."""
-        names = (*self._slot_shapes(1), *self._node_shapes(1), "meta", "rng_pool", "rng_idx")
+        names = (*self._slot_shapes(1), *self._node_shapes(1), "meta", "rng_pool", "rng_idx", "init_log_ls", "init_log_sf", "init_log_sn")
         use_numpy = self.X.device.type == "cpu" and self.backend_name in ("auto", "numpy")
         if self.backend_name == "numpy" and self.X.device.type != "cpu":
             raise ValueError("backend='numpy' needs the buffers on the CPU")
@@ -266,6 +279,9 @@ class LoGGP(nn.Module):
             self._be = TorchBackend(self._a)
             self._t = self._a
         self._xp = self._be.xp
+        # single-slot cache of the noise-free kernel matrix (see _hyper_step); not saved
+        self._kf_cache = self._be.zeros(self.output_dim, self.n_bar, self.n_bar)
+        self._kf_slot, self._kf_n = -1, 0
 
     def _apply(self, fn: Any, recurse: bool = True) -> "LoGGP":  # type: ignore[override]
         super()._apply(fn, recurse)
@@ -278,6 +294,7 @@ class LoGGP(nn.Module):
         a["inv_ls"][s] = xp.exp(-a["log_ls"][s])
         a["sf2"][s] = xp.exp(2.0 * a["log_sf"][s])
         a["sn2"][s] = xp.exp(2.0 * a["log_sn"][s])
+        a["nhil2"][s] = -0.5 * a["inv_ls"][s] * a["inv_ls"][s]
 
     def _init_slot(self, s: int, node: int) -> None:
         a = self._a
@@ -291,6 +308,9 @@ class LoGGP(nn.Module):
         a["node_slot"][node] = s
         a["child"][node] = -1
         self._sync_derived(s)
+        if hasattr(self, "_cnt"):
+            self._cnt[s] = 0
+            self._ns[node] = s
 
     # ------------------------------------------------------------------------------------------
     # state dict
@@ -324,6 +344,7 @@ class LoGGP(nn.Module):
     def _post_load(module: "LoGGP", incompatible: Any) -> None:
         module._gen.set_state(module.rng_state.cpu().clone())
         module._refresh()
+        module._rebuild_lists()
 
     # ------------------------------------------------------------------------------------------
     # random numbers (explicit torch.Generator, pooled)
@@ -356,9 +377,7 @@ class LoGGP(nn.Module):
 
     def leaf_ids(self) -> list[int]:
         """Ids (node indices) of all leaves, ascending."""
-        nn_ = int(self._a["meta"][0])
-        ch = self._t["child"][:nn_, 0]
-        return [int(i) for i in (ch < 0).nonzero()[0]] if self._be.is_numpy else (ch < 0).nonzero().reshape(-1).tolist()
+        return [i for i, c in enumerate(self._cl) if c < 0]
 
     # ------------------------------------------------------------------------------------------
     # input validation
@@ -411,11 +430,23 @@ class LoGGP(nn.Module):
     # ------------------------------------------------------------------------------------------
     # routing, eq. (6)
     # ------------------------------------------------------------------------------------------
+    def _rebuild_lists(self) -> None:
+        """Python-list mirrors of the tree arrays and leaf counts (fast scalar access for routing;
+        the buffers stay the saved state and are written alongside at every change)."""
+        nn_ = int(self.meta[0])
+        ch = self.child[:nn_].cpu().tolist()
+        self._cl = [c[0] for c in ch]
+        self._cr = [c[1] for c in ch]
+        self._sd = self.split_dim[:nn_].cpu().tolist()
+        self._sv = self.split_val[:nn_].cpu().tolist()
+        self._ov = self.overlap[:nn_].cpu().tolist()
+        self._ns = self.node_slot[:nn_].cpu().tolist()
+        self._cnt = self.count.cpu().tolist()
+
     def _prob_right(self, node: int, xj: float) -> float:
         """p_n(x) of eq. (6): continuous ramp clamp(0.5 + (x_j - s)/o, 0, 1) toward the right child."""
-        t = self._t
-        s = float(t["split_val"][node])
-        o = float(t["overlap"][node])
+        s = self._sv[node]
+        o = self._ov[node]
         if o > 0.0:
             v = 0.5 + (xj - s) / o
             return 0.0 if v <= 0.0 else (1.0 if v >= 1.0 else v)
@@ -423,38 +454,42 @@ class LoGGP(nn.Module):
 
     def _route_from(self, node: int, x: Any) -> int:
         """Step 1): descend by Bernoulli draws from p_n(x) until a leaf is reached."""
-        t = self._t
-        ch = t["child"]
+        cl, cr, sd, sv, ov = self._cl, self._cr, self._sd, self._sv, self._ov
         while True:
-            left = int(ch[node, 0])
+            left = cl[node]
             if left < 0:
                 return node
-            pr = self._prob_right(node, float(x[int(t["split_dim"][node])]))
+            o = ov[node]
+            xj = float(x[sd[node]])
+            if o > 0.0:
+                pr = 0.5 + (xj - sv[node]) / o
+            else:
+                s_ = sv[node]
+                pr = 1.0 if xj > s_ else (0.0 if xj < s_ else 0.5)
             if pr >= 1.0:
-                node = int(ch[node, 1])
+                node = cr[node]
             elif pr <= 0.0:
                 node = left
             else:
-                node = int(ch[node, 1]) if self._uniform() < pr else left
+                node = cr[node] if self._uniform() < pr else left
 
     def _leaf_weights(self, x: Any, leaves: set[int] | None = None) -> list[tuple[int, float]]:
         """Leaves with positive weight w_m(x) = product of p_n along the path (eq. (9))."""
-        t = self._t
-        ch = t["child"]
+        cl, cr, sd = self._cl, self._cr, self._sd
         out: list[tuple[int, float]] = []
         stack = [(0, 1.0)]
         while stack:
             node, w = stack.pop()
-            left = int(ch[node, 0])
+            left = cl[node]
             if left < 0:
                 if leaves is None or node in leaves:
                     out.append((node, w))
                 continue
-            pr = self._prob_right(node, float(x[int(t["split_dim"][node])]))
+            pr = self._prob_right(node, float(x[sd[node]]))
             if pr < 1.0:
                 stack.append((left, w * (1.0 - pr)))
             if pr > 0.0:
-                stack.append((int(ch[node, 1]), w * pr))
+                stack.append((cr[node], w * pr))
         return out
 
     def active_leaves(self, x: Any) -> list[int]:
@@ -482,8 +517,11 @@ class LoGGP(nn.Module):
         """k(X_s, x) for all outputs: ``[p, n]``."""
         a, xp = self._a, self._xp
         diff = a["X"][s, :n] - x  # [n, d]
-        u = diff[None, :, :] * a["inv_ls"][s][:, None, :]  # [p, n, d]
-        return a["sf2"][s][:, None] * xp.exp(-0.5 * (u * u).sum(-1))
+        diff *= diff
+        r = a["nhil2"][s] @ diff.T  # [p, n] = -1/2 sum_j (x_j - x'_j)^2 / l_j^2 (one GEMM)
+        r = xp.exp(r)
+        r *= a["sf2"][s][:, None]
+        return r
 
     def _kmat(self, Xs: Any, inv_ls: Any, sf2: float) -> Any:
         """Noise-free kernel matrix ``[n, n]`` of eq. (2) for one output."""
@@ -505,7 +543,9 @@ class LoGGP(nn.Module):
     def _refactor(self, s: int) -> bool:
         """Cholesky of slot ``s`` from scratch for every output (O(n^3)); False if not PD."""
         a, be = self._a, self._be
-        n = int(a["count"][s])
+        if self._kf_slot == s:
+            self._kf_slot = -1
+        n = self._cnt[s]
         if n == 0:
             return True
         Xs = a["X"][s, :n]
@@ -523,29 +563,38 @@ class LoGGP(nn.Module):
         return True
 
     def _add_to_slot(self, s: int, x: Any, y: Any) -> None:
-        """Step 5): rank-one extension of the leaf's Cholesky factor and of z = L^{-1} y."""
-        a, be = self._a, self._be
-        n = int(a["count"][s])
+        """Step 5): rank-one extension of the leaf's Cholesky factors and of z = L^{-1} y.
+
+        With ``v = L^{-1} k(X, x)`` and ``c = k(x, x) + sigma_n^2`` the new row of ``L`` is
+        ``[v^T, sqrt(c - v^T v)]`` and the new entry of ``z`` is ``(y - v^T z) / sqrt(c - v^T v)``:
+        O(n^2) per output, no refactorisation.  All outputs are handled in one vectorised pass.
+        """
+        a, be, xp = self._a, self._be, self._xp
+        n = self._cnt[s]
         L, z = a["L"], a["z"]
-        sf2, sn2 = a["sf2"][s], a["sn2"][s]
+        c = a["sf2"][s] + a["sn2"][s]  # [p]
         if n == 0:
-            for i in range(self.output_dim):
-                dd = math.sqrt(float(sf2[i]) + float(sn2[i]))
-                L[s, i, 0, 0] = dd
-                z[s, i, 0] = y[i] / dd
+            dd = xp.sqrt(c)
+            L[s, :, 0, 0] = dd
+            z[s, :, 0] = y / dd
         else:
-            k = self._kvec(s, n, x)
-            for i in range(self.output_dim):
-                v = be.solve(s, i, n, k[i])
-                c = float(sf2[i]) + float(sn2[i])
-                d2 = c - float(v @ v)
-                dd = math.sqrt(d2 if d2 > 1e-12 * c else 1e-12 * c)
-                L[s, i, n, :n] = v
-                L[s, i, n, n] = dd
-                z[s, i, n] = (y[i] - v @ z[s, i, :n]) / dd
+            k = self._kvec(s, n, x)  # [p, n]
+            if self._kf_slot == s and self._kf_n == n:
+                kc = self._kf_cache
+                kc[:, n, :n] = k
+                kc[:, :n, n] = k
+                kc[:, n, n] = a["sf2"][s]
+                self._kf_n = n + 1
+            V = be.solve_all(s, n, k)  # [p, n] (in place on k)
+            d2 = c - (V * V).sum(1)
+            dd = xp.sqrt(be.maximum(d2, 1e-12 * c))
+            L[s, :, n, :n] = V
+            L[s, :, n, n] = dd
+            z[s, :, n] = (y - (V * z[s, :, :n]).sum(1)) / dd
         a["X"][s, n] = x
         a["Y"][s, n] = y
         a["count"][s] = n + 1
+        self._cnt[s] = n + 1
 
     # ------------------------------------------------------------------------------------------
     # splitting, steps 3)-4)
@@ -554,7 +603,9 @@ class LoGGP(nn.Module):
         a = self._a
         S = int(a["meta"][1])
         if S >= self.capacity:
-            new_S = 2 * self.capacity
+            # grow by 25% (at least 16 slots): memory stays within ~1.25x of the used slots; the
+            # copy is a one-off pause proportional to the model size (set initial_slots to avoid)
+            new_S = self.capacity + max(16, self.capacity // 4)
             if self.max_leaves is not None:
                 new_S = min(new_S, self.max_leaves)
             self._grow(new_S)
@@ -567,8 +618,8 @@ class LoGGP(nn.Module):
         a, be = self._a, self._be
         if self.max_leaves is not None and self.num_leaves >= self.max_leaves:
             return False
-        s = int(a["node_slot"][leaf])
-        n = int(a["count"][s])
+        s = self._ns[leaf]
+        n = self._cnt[s]
         Xs = be.copy(a["X"][s, :n])
         Ys = be.copy(a["Y"][s, :n])
         ext = be.colmax(Xs) - be.colmin(Xs)
@@ -588,6 +639,7 @@ class LoGGP(nn.Module):
         a["split_dim"][leaf] = j
         a["split_val"][leaf] = sv
         a["overlap"][leaf] = o
+        self._sd[leaf], self._sv[leaf], self._ov[leaf] = j, sv, o
         for r in range(n):
             pr = self._prob_right(leaf, float(Xs[r, j]))
             right.append(pr >= 1.0 or (pr > 0.0 and self._uniform() < pr))
@@ -605,8 +657,11 @@ class LoGGP(nn.Module):
         a["parent"][rnode] = leaf
         a["child"][lnode] = -1
         a["child"][rnode] = -1
+        self._cl[leaf], self._cr[leaf], self._ns[leaf] = lnode, rnode, -1
+        for lst, v in ((self._cl, -1), (self._cr, -1), (self._sd, 0), (self._sv, 0.0), (self._ov, 0.0), (self._ns, -1)):
+            lst.extend((v, v))
         # hyperparameters and RPROP state inherited from the parent
-        for name in ("log_ls", "log_sf", "log_sn", "rp_step", "rp_prev", "inv_ls", "sf2", "sn2"):
+        for name in ("log_ls", "log_sf", "log_sn", "rp_step", "rp_prev", "inv_ls", "sf2", "sn2", "nhil2"):
             a[name][s2] = a[name][s]
         ri = [r for r in range(n) if right[r]]
         li = [r for r in range(n) if not right[r]]
@@ -617,8 +672,10 @@ class LoGGP(nn.Module):
                 a["X"][slot, :m] = Xs[ii]
                 a["Y"][slot, :m] = Ys[ii]
             a["count"][slot] = m
+            self._cnt[slot] = m
             a["slot_node"][slot] = node
             a["node_slot"][node] = slot
+            self._ns[node] = slot
             if not self._refactor(slot):  # pragma: no cover - principal submatrix of a PD matrix
                 raise RuntimeError("refactorisation of a child failed")
         return True
@@ -626,22 +683,27 @@ class LoGGP(nn.Module):
     # ------------------------------------------------------------------------------------------
     # online hyperparameters, eqs. (7)-(8)
     # ------------------------------------------------------------------------------------------
-    def _lml_grad(self, s: int, i: int) -> tuple[Any, Any]:
+    def _lml_grad(self, s: int, i: int, Kf: Any = None) -> Any:
         """Gradient of eq. (3) w.r.t. theta~ = [log l, log sigma_f, log sigma_n] via eq. (7).
 
-        Returns ``(grad [d + 2], Kf [n, n])``.
+        With ``W = alpha alpha^T - K~^{-1}`` and ``A = W o K_f``:
+        ``d/d log l_j = sum_a rowsum(A)_a u_aj^2 - u_j^T A u_j`` (``u = x / l``),
+        ``d/d log sigma_f = sum(A)``, ``d/d log sigma_n = sigma_n^2 tr(W)``.
+        ``Kf`` (noise-free kernel matrix ``[n, n]`` at the current hyperparameters) is computed
+        if not given.  Returns ``grad [d + 2]``.
         """
         a, be, xp = self._a, self._be, self._xp
-        n = int(a["count"][s])
+        n = self._cnt[s]
         Xs = a["X"][s, :n]
         inv_ls = a["inv_ls"][s, i]
         sf2, sn2 = float(a["sf2"][s, i]), float(a["sn2"][s, i])
         Kinv = be.chol_inverse_slot(s, i, n)
         alpha = be.solve_t(s, i, n, a["z"][s, i, :n])
         U = (Xs - Xs.mean(0)) * inv_ls
-        sq = (U * U).sum(1)
-        r2 = be.clamp_min(sq[:, None] + sq[None, :] - 2.0 * (U @ U.T), 0.0)
-        Kf = sf2 * xp.exp(-0.5 * r2)
+        if Kf is None:
+            sq = (U * U).sum(1)
+            r2 = be.clamp_min(sq[:, None] + sq[None, :] - 2.0 * (U @ U.T), 0.0)
+            Kf = sf2 * xp.exp(-0.5 * r2)
         W = alpha[:, None] * alpha[None, :] - Kinv  # alpha alpha^T - K~^{-1}
         A = W * Kf
         rs = A.sum(1)
@@ -649,7 +711,7 @@ class LoGGP(nn.Module):
         g[: self.input_dim] = (rs[:, None] * U * U).sum(0) - (U * (A @ U)).sum(0)
         g[self.input_dim] = A.sum()
         g[self.input_dim + 1] = sn2 * (W.diagonal().sum())
-        return g, Kf
+        return g
 
     def _hyper_step(self, s: int) -> bool:
         """One RPROP (iRprop-) or steepest-ascent step of the leaf's LML per output, eq. (8).
@@ -658,16 +720,19 @@ class LoGGP(nn.Module):
         hyperparameters and factor are kept.  Returns True if a step was accepted for all outputs.
         """
         a, be, xp = self._a, self._be, self._xp
-        n = int(a["count"][s])
+        n = self._cnt[s]
         if n < 2:
             return False
         d = self.input_dim
         Xs = a["X"][s, :n]
-        lo, hi = math.log(self.hyper_bounds[0]), math.log(self.hyper_bounds[1])
+        lo, hi = math.log(self.hyper_range[0]), math.log(self.hyper_range[1])
         lo_n = math.log(self.noise_min)
+        smin, smax = self.rprop_step_bounds
+        cache = self._kf_cache if (self._kf_slot == s and self._kf_n == n) else None
+        self._kf_slot = -1  # rewritten below once every output has a new factor
         ok_all = True
         for i in range(self.output_dim):
-            g, _ = self._lml_grad(s, i)
+            g = self._lml_grad(s, i, None if cache is None else cache[i, :n, :n])
             if not be.all_finite(g):
                 ok_all = False
                 continue
@@ -679,39 +744,49 @@ class LoGGP(nn.Module):
                 prod = g * a["rp_prev"][s, i]
                 pos, neg = prod > 0, prod < 0
                 step = a["rp_step"][s, i]
-                step = be.clip(xp.where(pos, step * _ETA_PLUS, xp.where(neg, step * _ETA_MINUS, step)), _STEP_MIN, _STEP_MAX)
+                step = be.clip(xp.where(pos, step * _ETA_PLUS, xp.where(neg, step * _ETA_MINUS, step)), smin, smax)
                 g_eff = g * (~neg)  # iRprop-: no step (and no memory) after a sign change
                 new = theta + xp.sign(g_eff) * step
             else:
                 g_eff = g
                 step = None
                 new = theta + self.lr * g
-            new[:d] = be.clip(new[:d], lo, hi)
-            new[d] = min(max(float(new[d]), lo), hi)
-            new[d + 1] = min(max(float(new[d + 1]), lo_n), hi)
+            t0 = self._a["init_log_ls"][i]
+            new[:d] = xp.minimum(xp.maximum(new[:d], t0 + lo), t0 + hi)
+            f0 = float(self._a["init_log_sf"][i])
+            n0 = float(self._a["init_log_sn"][i])
+            new[d] = min(max(float(new[d]), f0 + lo), f0 + hi)
+            new[d + 1] = min(max(float(new[d + 1]), max(n0 + lo, lo_n)), n0 + hi)
             inv_ls = xp.exp(-new[:d])
             sf2 = math.exp(2.0 * float(new[d]))
             sn2 = math.exp(2.0 * float(new[d + 1]))
-            K = self._kmat(Xs, inv_ls, sf2)
+            Kf = self._kmat(Xs, inv_ls, sf2)
+            K = be.copy(Kf)
             be.add_diag_(K, sn2)
             Lc = be.cholesky(K)
             if Lc is None:
                 ok_all = False
                 if step is not None:
-                    a["rp_step"][s, i] = be.clamp_min(a["rp_step"][s, i] * _ETA_MINUS, _STEP_MIN)
+                    a["rp_step"][s, i] = be.clamp_min(a["rp_step"][s, i] * _ETA_MINUS, smin)
                     a["rp_prev"][s, i] = 0.0
                 continue
+            self._kf_cache[i, :n, :n] = Kf
             a["L"][s, i, :n, :n] = Lc
             a["z"][s, i, :n] = be.solve(s, i, n, a["Y"][s, :n, i])
             a["log_ls"][s, i] = new[:d]
             a["log_sf"][s, i] = new[d]
             a["log_sn"][s, i] = new[d + 1]
             a["inv_ls"][s, i] = inv_ls
+            a["nhil2"][s, i] = -0.5 * inv_ls * inv_ls
             a["sf2"][s, i] = sf2
             a["sn2"][s, i] = sn2
             if step is not None:
                 a["rp_step"][s, i] = step
                 a["rp_prev"][s, i] = g_eff
+        if ok_all:
+            # noise-free K of this leaf at its new hyperparameters: the next rank-one add extends
+            # it by the kernel row it computes anyway, so the next step needs no kernel matrix
+            self._kf_slot, self._kf_n = s, n
         return ok_all
 
     # ------------------------------------------------------------------------------------------
@@ -735,7 +810,7 @@ class LoGGP(nn.Module):
         a = self._a
         leaf = self._route_from(0, x)
         guard = 0
-        while int(a["count"][int(a["node_slot"][leaf])]) >= self.n_bar:
+        while self._cnt[self._ns[leaf]] >= self.n_bar:
             guard += 1
             with self._blas:
                 ok = guard <= 64 and self._split(leaf)
@@ -744,7 +819,7 @@ class LoGGP(nn.Module):
                 return
             a = self._a
             leaf = self._route_from(leaf, x)
-        s = int(a["node_slot"][leaf])
+        s = self._ns[leaf]
         self._add_to_slot(s, x, y)
         if self.hyper_update is not None:
             with self._blas:
@@ -754,45 +829,52 @@ class LoGGP(nn.Module):
     # ------------------------------------------------------------------------------------------
     # public: prediction
     # ------------------------------------------------------------------------------------------
-    def _leaf_predict_one(self, s: int, x: Any) -> tuple[list[float], list[float], list[float]]:
-        """Mean, latent variance and sigma_f^2 of every output of leaf slot ``s`` at ``x`` ``[d]``."""
+    def _leaf_predict_one(self, s: int, x: Any) -> tuple[Any, Any, Any]:
+        """Mean ``[p]``, latent variance ``[p]`` and sigma_f^2 ``[p]`` of leaf slot ``s`` at ``x``.
+
+        ``v = L^{-1} k(X, x)``; ``mu = v^T z`` (eq. (4)), ``sigma^2 = sigma_f^2 - v^T v`` (eq. (5)).
+        """
         a, be = self._a, self._be
-        n = int(a["count"][s])
+        n = self._cnt[s]
         sf2 = a["sf2"][s]
         if n == 0:
-            return [0.0] * self.output_dim, [float(v) for v in sf2], [float(v) for v in sf2]
-        k = self._kvec(s, n, x)
-        mus, vs, fs = [], [], []
-        for i in range(self.output_dim):
-            v = be.solve(s, i, n, k[i])
-            f = float(sf2[i])
-            mus.append(float(v @ a["z"][s, i, :n]))
-            vs.append(max(f - float(v @ v), 0.0))
-            fs.append(f)
-        return mus, vs, fs
+            return sf2 * 0.0, be.copy(sf2), sf2
+        V = be.solve_all(s, n, self._kvec(s, n, x))
+        mu = (V * a["z"][s, :, :n]).sum(1)
+        var = be.clamp_min(sf2 - (V * V).sum(1), 0.0)
+        return mu, var, sf2
 
-    def _aggregate(self, ws: Sequence[float], mus: Sequence[Sequence[float]], vs: Sequence[Sequence[float]], fs: Sequence[Sequence[float]]) -> tuple[list[float], list[float]]:
-        p = self.output_dim
-        mean, var = [0.0] * p, [0.0] * p
-        if self.aggregation == "moe":
-            tw = sum(ws)
-            for i in range(p):
-                m = sum(w * mu[i] for w, mu in zip(ws, mus)) / tw
-                s2 = sum(w * (v[i] + mu[i] * mu[i]) for w, mu, v in zip(ws, mus, vs)) / tw
-                mean[i], var[i] = m, max(s2 - m * m, 0.0)
-        else:
-            for i in range(p):
-                prec = sum(w / max(v[i], 1e-14 * f[i]) for w, v, f in zip(ws, vs, fs))
-                num = sum(w * mu[i] / max(v[i], 1e-14 * f[i]) for w, mu, v, f in zip(ws, mus, vs, fs))
-                var[i] = 1.0 / prec
-                mean[i] = num / prec
-        return mean, var
+    def _predict_vec(self, x: Any, sub: set[int] | None, agg: str) -> tuple[Any, Any]:
+        """Single-point prediction ``[p], [p]`` (MoE eq. (9) / gPoE paper 3 eq. (8))."""
+        lw = self._leaf_weights(x, sub)
+        ns = self._ns
+        if len(lw) == 1:
+            mu, var, _ = self._leaf_predict_one(ns[lw[0][0]], x)
+            return mu, var
+        if not lw:
+            f = self._be.asarray(np.exp(2.0 * self.init_log_sf.cpu().numpy()))
+            return f * 0.0, f
+        parts = [(w, *self._leaf_predict_one(ns[leaf], x)) for leaf, w in lw]
+        if agg == "moe":
+            tw = sum(w for w, _, _, _ in parts)
+            mean = sum(w * mu for w, mu, _, _ in parts) / tw
+            var = sum(w * (v + (mu - mean) ** 2) for w, mu, v, _ in parts) / tw
+            return mean, var
+        prec = 0.0
+        num = 0.0
+        for w, mu, v, f in parts:
+            iv = w / self._be.maximum(v, 1e-14 * f)
+            prec = prec + iv
+            num = num + iv * mu
+        return num / prec, 1.0 / prec
 
     def predict(self, x: Any, leaves: Iterable[int] | None = None, aggregation: str | None = None) -> tuple[Tensor, Tensor]:
         """Aggregated posterior mean and variance (paper 1 eq. (9) / paper 3 eq. (8)).
 
         Only leaves with omega_l(x) > 0 are evaluated.  With ``leaves`` given, the sum runs over
         that subset only (paper 3 eq. (13)); MoE weights are renormalised over the subset.
+        MoE variance is the mixture variance ``sum_l w_l (sigma_l^2 + (mu_l - mu)^2) / sum w``;
+        gPoE gives ``sigma~^2 = 1 / sum_l w_l / sigma_l^2``.
 
         Args:
             x: ``[d]`` or ``[M, d]`` query points.
@@ -802,26 +884,22 @@ class LoGGP(nn.Module):
         Returns:
             ``(mean, var)``, each ``[p]`` (single x) or ``[M, p]``; ``var`` is the latent
             (noise-free) variance.  A query with no active leaf in ``leaves`` gets mean 0 and
-            variance = prior sigma_f^2 of the root's initial hyperparameters.
+            the prior variance sigma_f^2 of the initial hyperparameters.
         """
-        agg = aggregation or self.aggregation
+        agg = self.aggregation if aggregation is None else aggregation
         if agg not in ("moe", "gpoe"):
             raise ValueError(f"aggregation must be 'moe' or 'gpoe', got {agg!r}")
         xa, single = self._check_x(x, "x")
-        sub = self._leaf_set(leaves)
-        saved, self.aggregation = self.aggregation, agg
-        try:
-            if xa.shape[0] <= 4:
-                rows = [self._predict_one(xa[r], sub) for r in range(xa.shape[0])]
-                mean = torch.tensor([r[0] for r in rows], dtype=self.X.dtype, device=self.X.device)
-                var = torch.tensor([r[1] for r in rows], dtype=self.X.dtype, device=self.X.device)
-            else:
-                mean, var = self._predict_batch(xa, sub)
-        finally:
-            self.aggregation = saved
-        if single:
-            return mean[0], var[0]
-        return mean, var
+        sub = None if leaves is None else self._leaf_set(leaves)
+        M = xa.shape[0]
+        be = self._be
+        if M <= 4:
+            rows = [self._predict_vec(xa[r], sub, agg) for r in range(M)]
+            if single:
+                return be.to_torch(rows[0][0]), be.to_torch(rows[0][1])
+            xp = self._xp
+            return be.to_torch(xp.stack([r[0] for r in rows])), be.to_torch(xp.stack([r[1] for r in rows]))
+        return self._predict_batch(xa, sub, agg)
 
     def _leaf_set(self, leaves: Iterable[int] | None) -> set[int] | None:
         if leaves is None:
@@ -832,21 +910,6 @@ class LoGGP(nn.Module):
         if bad:
             raise ValueError(f"leaves contains ids that are not leaves: {sorted(bad)[:10]}")
         return sub
-
-    def _predict_one(self, x: Any, sub: set[int] | None) -> tuple[list[float], list[float]]:
-        lw = self._leaf_weights(x, sub)
-        if not lw:
-            f = [math.exp(2.0 * float(v)) for v in self.init_log_sf.tolist()]
-            return [0.0] * self.output_dim, f
-        ws, mus, vs, fs = [], [], [], []
-        nodeslot = self._t["node_slot"]
-        for leaf, w in lw:
-            m, v, f = self._leaf_predict_one(int(nodeslot[leaf]), x)
-            ws.append(w)
-            mus.append(m)
-            vs.append(v)
-            fs.append(f)
-        return self._aggregate(ws, mus, vs, fs)
 
     def _route_batch(self, xq: np.ndarray, sub: set[int] | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """All (query, leaf, weight) triples with positive weight, vectorised over the queries."""
@@ -929,7 +992,7 @@ class LoGGP(nn.Module):
                 var_e[st:en, i] = np.maximum(vv, 0.0)
         return P, Nd, W, mu_e, var_e, f_e
 
-    def _predict_batch(self, xa: Any, sub: set[int] | None) -> tuple[Tensor, Tensor]:
+    def _predict_batch(self, xa: Any, sub: set[int] | None, agg: str) -> tuple[Tensor, Tensor]:
         """Batched path: route all queries, then one [m, n] triangular solve per (leaf, output)."""
         p = self.output_dim
         M = xa.shape[0]
@@ -937,14 +1000,14 @@ class LoGGP(nn.Module):
         mean = np.zeros((M, p))
         var = np.zeros((M, p))
         Wc = W[:, None]
-        if self.aggregation == "moe":
+        if agg == "moe":
             tw = np.zeros(M)
             np.add.at(tw, P, W)
             np.add.at(mean, P, Wc * mu_e)
-            np.add.at(var, P, Wc * (var_e + mu_e * mu_e))
             has = tw > 0
             mean[has] /= tw[has, None]
-            var[has] = np.maximum(var[has] / tw[has, None] - mean[has] ** 2, 0.0)
+            np.add.at(var, P, Wc * (var_e + (mu_e - mean[P]) ** 2))
+            var[has] /= tw[has, None]
         else:
             prec = np.zeros((M, p))
             ve = np.maximum(var_e, 1e-14 * f_e)
@@ -1142,7 +1205,7 @@ class LoGGP(nn.Module):
             if not bool(torch.isfinite(t).all()):
                 raise ValueError(f"data[{k!r}] contains NaN or inf")
         names = {"log_lengthscale": "log_ls", "log_signal_std": "log_sf", "log_noise_std": "log_sn", "rprop_step": "rp_step", "rprop_prev": "rp_prev"}
-        backup = {k: getattr(self, k)[s].clone() for k in ("X", "Y", "L", "z", "count", "log_ls", "log_sf", "log_sn", "rp_step", "rp_prev", "inv_ls", "sf2", "sn2")}
+        backup = {k: getattr(self, k)[s].clone() for k in ("X", "Y", "L", "z", "count", "log_ls", "log_sf", "log_sn", "rp_step", "rp_prev", "inv_ls", "sf2", "sn2", "nhil2")}
         with torch.no_grad():
             self.X[s, :n] = X
             self.Y[s, :n] = Y
@@ -1150,10 +1213,12 @@ class LoGGP(nn.Module):
             for k, t in extra.items():
                 getattr(self, names[k])[s] = t
         self._sync_derived(s)
+        self._cnt[s] = n
         if not self._refactor(s):
             with torch.no_grad():
                 for k, t in backup.items():
                     getattr(self, k)[s] = t
+            self._cnt[s] = int(backup["count"])
             raise ValueError("imported leaf data give a kernel matrix that is not positive definite")
         old_n = int(backup["count"])
         self._a["meta"][2] += n - old_n

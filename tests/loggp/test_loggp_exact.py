@@ -128,7 +128,7 @@ def test_lml_gradient_matches_finite_differences_and_exact_gp() -> None:
     m = _model(50)
     m.update(torch.tensor(X), torch.tensor(Y))
     for i in range(P):
-        g, _ = m._lml_grad(0, i)
+        g = m._lml_grad(0, i)
         theta = np.concatenate([np.log(LS[i]), [math.log(SF[i]), math.log(SN[i])]])
         fd = np.zeros_like(theta)
         for j in range(len(theta)):
@@ -143,7 +143,7 @@ def test_lml_gradient_matches_finite_differences_and_exact_gp() -> None:
     gp.set_data(torch.tensor(X), torch.tensor(Y))
     gr = gp.lml_grad()
     for i in range(P):
-        g, _ = m._lml_grad(0, i)
+        g = m._lml_grad(0, i)
         g = np.asarray(g)
         np.testing.assert_allclose(g[:D], gr["kernel.raw_log_lengthscale"][i].numpy(), rtol=1e-8, atol=1e-9)
         np.testing.assert_allclose(g[D], gr["kernel.raw_log_signal_std"][i].item(), rtol=1e-8, atol=1e-9)
@@ -162,7 +162,7 @@ def test_rprop_step_follows_irprop_rule_and_refactorises() -> None:
     m2 = _model(100)
     m2.update(torch.tensor(X), torch.tensor(Y))
     for i in range(P):
-        g = np.asarray(m2._lml_grad(0, i)[0])
+        g = np.asarray(m2._lml_grad(0, i))
         theta0 = np.concatenate([np.log(LS[i]), [math.log(SF[i]), math.log(SN[i])]])
         theta1 = np.concatenate([m.log_ls[0, i].numpy(), [m.log_sf[0, i].item(), m.log_sn[0, i].item()]])
         np.testing.assert_allclose(theta1 - theta0, 0.05 * np.sign(g), atol=1e-12)
@@ -183,10 +183,25 @@ def test_sgd_step_is_steepest_ascent() -> None:
     X, Y = _data(30, seed=8)
     m = _model(100, hyper_update=None, lr=1e-3)
     m.update(torch.tensor(X), torch.tensor(Y))
-    g = [np.asarray(m._lml_grad(0, i)[0]) for i in range(P)]
+    g = [np.asarray(m._lml_grad(0, i)) for i in range(P)]
     m.hyper_update = "sgd"
     m._hyper_step(0)
     for i in range(P):
         theta0 = np.concatenate([np.log(LS[i]), [math.log(SF[i]), math.log(SN[i])]])
         theta1 = np.concatenate([m.log_ls[0, i].numpy(), [m.log_sf[0, i].item(), m.log_sn[0, i].item()]])
         np.testing.assert_allclose(theta1 - theta0, 1e-3 * g[i], atol=1e-12)
+
+
+def test_cached_kernel_matrix_path_equals_recomputation() -> None:
+    """The hyperparameter step reuses the previous step's K_f extended by the rank-one row; the
+    result equals recomputing K_f from scratch at every step."""
+    X, Y = _data(80, seed=9)
+    a = _model(100, hyper_update="rprop")
+    b = _model(100, hyper_update="rprop")
+    for j in range(80):
+        a.update(torch.tensor(X[j]), torch.tensor(Y[j]))
+        b._kf_slot = -1  # invalidate: b recomputes K_f every time
+        b.update(torch.tensor(X[j]), torch.tensor(Y[j]))
+    assert a._kf_slot == 0 and a._kf_n == 80
+    for k in ("log_ls", "log_sf", "log_sn", "L", "z", "rp_step"):
+        assert torch.allclose(getattr(a, k), getattr(b, k), atol=1e-10, rtol=0), k

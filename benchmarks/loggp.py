@@ -1,0 +1,297 @@
+#!/usr/bin/env python
+"""LoG-GP streaming benchmark (issue 3): update/predict latency at control-loop rates.
+
+Streams the 7-D inverse-dynamics residual of a planar two-link arm
+(:class:`rehyb_torch.loggp.data.TwoLinkResidualStream`, 2 targets, 200 Hz) through a
+predict-then-update loop, one sample per tick, in a single Python process, and measures
+
+* ``update_us_*`` / ``predict_us_*``: per-call wall time with fixed hyperparameters;
+* ``update_us_*_hyp``: with one RPROP step of the leaf's LML per update (eqs. (7)-(8));
+* ``update_us_mean_at_1k`` vs ``update_us_mean_at_n``: mean update in a 1,000-sample window
+  around N = 1,000 and at the end of the stream (flatness in N);
+* ``nmse``: LoG-GP (all n samples) on held-out noise-free targets; ``nmse_exact_gp_subset``: an
+  exact GP (``rehyb_torch.gp.ExactGP``, same hyperparameters) on the largest random subset of the
+  stream that fits in a few seconds, scored on the same points;
+* ``gpytorch_fantasy_update_us_at_5k``: GPyTorch ``get_fantasy_model`` one-sample update of an
+  exact GP with 5,000 points (one output), measured in the same run;
+* ``bytes_per_sample``: bytes of all LoG-GP buffers (capacity included) per stored sample.
+
+Hyperparameters for every model come from an L-BFGS fit of the exact GP's LML on 300 stream
+samples.  Timings include Python overhead, input validation and conversion of torch inputs.
+``--long`` streams 1,000,000 samples (fixed hyperparameters) and reports latency and memory per
+100k window.  Prints a table, then one JSON line.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import resource
+import sys
+import time
+
+import numpy as np
+import torch
+
+from rehyb_torch.gp import ExactGP
+from rehyb_torch.gp.optim import fit_hyperparameters
+from rehyb_torch.loggp import LoGGP
+from rehyb_torch.loggp._backend import BlasThreadLimit
+from rehyb_torch.loggp.data import TwoLinkResidualStream
+
+try:
+    from tqdm import tqdm
+except ImportError:  # pragma: no cover
+    tqdm = None
+
+
+def _bar(it, total: int, desc: str, enable: bool):  # type: ignore[no-untyped-def]
+    if enable and tqdm is not None:
+        return tqdm(it, total=total, desc=desc, file=sys.stderr, mininterval=1.0, leave=False)
+    return it
+
+
+def nmse(mu: torch.Tensor, y: torch.Tensor) -> float:
+    """Mean over outputs of MSE / Var(y)."""
+    return float((((mu - y) ** 2).mean(0) / y.var(0)).mean())
+
+
+def stream_loop(m: LoGGP, X: torch.Tensor, Y: torch.Tensor, progress: bool, desc: str) -> tuple[np.ndarray, np.ndarray]:
+    """Predict-then-update, one sample per tick; returns per-call times [us]."""
+    n = X.shape[0]
+    t_pred = np.empty(n)
+    t_upd = np.empty(n)
+    rows_x = list(X.unbind(0))
+    rows_y = list(Y.unbind(0))
+    clock = time.perf_counter_ns
+    for j in _bar(range(n), n, desc, progress):
+        x, y = rows_x[j], rows_y[j]
+        t0 = clock()
+        m.predict(x)
+        t1 = clock()
+        m.update(x, y)
+        t2 = clock()
+        t_pred[j] = (t1 - t0) * 1e-3
+        t_upd[j] = (t2 - t1) * 1e-3
+    return t_pred, t_upd
+
+
+def buffer_bytes(m: torch.nn.Module) -> int:
+    return sum(t.numel() * t.element_size() for t in m.buffers())
+
+
+def rss_mib() -> float:
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * resource.getpagesize() / 2**20
+
+
+def gpytorch_fantasy(X: torch.Tensor, y: torch.Tensor, ls: torch.Tensor, sf: float, sn: float, x_new: torch.Tensor, y_new: torch.Tensor, reps: int) -> tuple[float, float]:
+    """Median wall time [us] of get_fantasy_model (one sample) and of fantasy + one prediction."""
+    import gpytorch
+
+    class Model(gpytorch.models.ExactGP):
+        def __init__(self, x: torch.Tensor, yy: torch.Tensor, lik: gpytorch.likelihoods.GaussianLikelihood) -> None:
+            super().__init__(x, yy, lik)
+            self.mean_module = gpytorch.means.ZeroMean()
+            self.covar_module = gpytorch.kernels.ScaleKernel(gpytorch.kernels.RBFKernel(ard_num_dims=X.shape[1]))
+
+        def forward(self, x: torch.Tensor) -> gpytorch.distributions.MultivariateNormal:
+            return gpytorch.distributions.MultivariateNormal(self.mean_module(x), self.covar_module(x))
+
+    lik = gpytorch.likelihoods.GaussianLikelihood().double()
+    model = Model(X, y, lik).double()
+    model.covar_module.base_kernel.lengthscale = ls
+    model.covar_module.outputscale = torch.tensor(sf**2, dtype=torch.float64)  # variance
+    lik.noise = torch.tensor(sn**2, dtype=torch.float64)  # variance
+    model.eval()
+    lik.eval()
+    t_f, t_fp = [], []
+    with torch.no_grad():
+        model(x_new[:1])  # builds the prediction caches (required before get_fantasy_model)
+        for r in range(reps):
+            t0 = time.perf_counter()
+            fm = model.get_fantasy_model(x_new[r : r + 1], y_new[r : r + 1])
+            t1 = time.perf_counter()
+            fm(x_new[r + 1 : r + 2]).mean
+            t2 = time.perf_counter()
+            t_f.append((t1 - t0) * 1e6)
+            t_fp.append((t2 - t0) * 1e6)
+    return float(np.median(t_f)), float(np.median(t_fp))
+
+
+def main(argv: list[str] | None = None) -> dict[str, object]:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    ap.add_argument("--n", type=int, default=100_000, help="stream length (fixed hyperparameters)")
+    ap.add_argument("--n-hyp", type=int, default=20_000, help="stream length with the RPROP step on")
+    ap.add_argument("--n-bar", type=int, default=100, help="max samples per leaf")
+    ap.add_argument("--overlap", type=float, default=0.1, help="overlap ratio o_n / extent")
+    ap.add_argument("--rate", type=float, default=200.0, help="sample rate of the stream [Hz]")
+    ap.add_argument("--n-test", type=int, default=2000, help="held-out points")
+    ap.add_argument("--exact-subset", type=int, default=4000, help="exact-GP subset size")
+    ap.add_argument("--fantasy-n", type=int, default=5000, help="GPyTorch fantasy model size (0: skip)")
+    ap.add_argument("--fantasy-reps", type=int, default=3)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--long", action="store_true", help="also stream 1,000,000 samples (memory/latency per 100k)")
+    ap.add_argument("--long-n", type=int, default=1_000_000)
+    ap.add_argument("--no-progress", action="store_true")
+    args = ap.parse_args(argv)
+    prog = not args.no_progress
+    torch.manual_seed(args.seed)
+    gen = TwoLinkResidualStream(seed=args.seed)
+    X, Y = gen.stream(args.n, rate=args.rate)
+    t_max = args.n / args.rate
+    Xt, Yt = gen.random(args.n_test, t_max=t_max, seed=args.seed + 1)
+
+    # hyperparameters: exact-GP LML fit on 300 random stream samples
+    g = torch.Generator().manual_seed(args.seed)
+    idx = torch.randperm(args.n, generator=g)
+    t0 = time.perf_counter()
+    hp_gp = ExactGP(7, 2, noise_std=0.1)
+    hp_gp.kernel.set_hyperparameters(lengthscale=X.std(0).clamp_min(1e-3), signal_std=Y.std(0))
+    hp_gp.set_data(X[idx[:300]], Y[idx[:300]])
+    fit_hyperparameters(hp_gp, "lbfgs", steps=30)
+    t_hp = time.perf_counter() - t0
+    ls = hp_gp.kernel.lengthscale.detach().clone()
+    sf = hp_gp.kernel.signal_std.detach().clone()
+    sn = hp_gp.noise_std.detach().clone()
+
+    kw = dict(n_bar=args.n_bar, overlap_ratio=args.overlap, lengthscale=ls, signal_std=sf, noise_std=sn, seed=args.seed)
+    blas1 = BlasThreadLimit(1)  # small-matrix BLAS on one thread for the LoG-GP loops
+    with blas1:
+        m = LoGGP(7, 2, **kw)  # type: ignore[arg-type]
+        tp, tu = stream_loop(m, X, Y, prog, "loggp")
+        w = 1000
+        at_1k = float(tu[500 : 500 + w].mean()) if args.n >= 1500 else float(tu.mean())
+        at_n = float(tu[-w:].mean())
+        mu_moe, _ = m.predict(Xt)
+        mu_gpoe, _ = m.predict(Xt, aggregation="gpoe")
+        t0 = time.perf_counter()
+        m.predict(Xt)
+        t_batch = (time.perf_counter() - t0) * 1e6 / args.n_test
+        n_hyp = min(args.n_hyp, args.n)
+        mh = LoGGP(7, 2, hyper_update="rprop", **kw)  # type: ignore[arg-type]
+        tph, tuh = stream_loop(mh, X[:n_hyp], Y[:n_hyp], prog, "loggp+rprop")
+        tick_h = tph + tuh
+        Xt_h, Yt_h = gen.random(args.n_test, t_max=n_hyp / args.rate, seed=args.seed + 2)
+        nmse_hyp = nmse(mh.predict(Xt_h)[0], Yt_h)
+        m_fix_h = LoGGP(7, 2, **kw)  # type: ignore[arg-type]
+        m_fix_h.update(X[:n_hyp], Y[:n_hyp])
+        nmse_fix_h = nmse(m_fix_h.predict(Xt_h)[0], Yt_h)
+
+    # exact GP on a random subset (peer, same hyperparameters)
+    ns = min(args.exact_subset, args.n)
+    t0 = time.perf_counter()
+    gp = ExactGP(7, 2, noise_std=sn)
+    gp.kernel.set_hyperparameters(ls, sf)
+    gp.set_data(X[idx[:ns]], Y[idx[:ns]])
+    mu_ex, _ = gp.predict(Xt)
+    t_exact = time.perf_counter() - t0
+    # exact GP on the same data as a LoG-GP with n = 2 * exact subset... (same-data check)
+    n_same = min(2000, args.n)
+    gp_same = ExactGP(7, 2, noise_std=sn)
+    gp_same.kernel.set_hyperparameters(ls, sf)
+    gp_same.set_data(X[idx[:n_same]], Y[idx[:n_same]])
+    with blas1:
+        m_same = LoGGP(7, 2, **kw)  # type: ignore[arg-type]
+        m_same.update(X[idx[:n_same]].sort(0).values[:0], Y[:0]) if False else None
+        m_same.update(X[:n_same], Y[:n_same])
+    gp_same2 = ExactGP(7, 2, noise_std=sn)
+    gp_same2.kernel.set_hyperparameters(ls, sf)
+    gp_same2.set_data(X[:n_same], Y[:n_same])
+    Xs_t, Ys_t = gen.random(args.n_test, t_max=n_same / args.rate, seed=args.seed + 3)
+    Xs_tn, Ys_tn = gen.random(args.n_test, t_max=n_same / args.rate, seed=args.seed + 3, noisy=True)
+    same = {
+        "n": n_same,
+        "loggp_moe": nmse(m_same.predict(Xs_t)[0], Ys_t),
+        "loggp_gpoe": nmse(m_same.predict(Xs_t, aggregation="gpoe")[0], Ys_t),
+        "exact": nmse(gp_same2.predict(Xs_t)[0], Ys_t),
+        "loggp_moe_noisy": nmse(m_same.predict(Xs_tn)[0], Ys_tn),
+        "loggp_gpoe_noisy": nmse(m_same.predict(Xs_tn, aggregation="gpoe")[0], Ys_tn),
+        "exact_noisy": nmse(gp_same2.predict(Xs_tn)[0], Ys_tn),
+    }
+
+    fant = (float("nan"), float("nan"))
+    if args.fantasy_n > 0:
+        nf = min(args.fantasy_n, args.n)
+        xf = X[idx[nf : nf + args.fantasy_reps + 1]]
+        yf = Y[idx[nf : nf + args.fantasy_reps + 1], 0]
+        fant = gpytorch_fantasy(X[idx[:nf]], Y[idx[:nf], 0].contiguous(), ls[0], float(sf[0]), float(sn[0]), xf, yf, args.fantasy_reps)
+
+    res: dict[str, object] = {
+        "bench": "loggp",
+        "n": args.n,
+        "n_bar": args.n_bar,
+        "outputs": 2,
+        "input_dim": 7,
+        "update_us_mean": float(tu.mean()),
+        "update_us_p99": float(np.percentile(tu, 99)),
+        "update_us_max": float(tu.max()),
+        "update_us_mean_hyp": float(tuh.mean()),
+        "update_us_p99_hyp": float(np.percentile(tuh, 99)),
+        "tick_us_p99_hyp": float(np.percentile(tick_h, 99)),
+        "n_hyp": n_hyp,
+        "predict_us_mean": float(tp.mean()),
+        "predict_us_p99": float(np.percentile(tp, 99)),
+        "predict_batch_us_per_point": t_batch,
+        "update_us_mean_at_1k": at_1k,
+        "update_us_mean_at_n": at_n,
+        "flatness_ratio": at_n / at_1k,
+        "nmse": nmse(mu_moe, Yt),
+        "nmse_gpoe": nmse(mu_gpoe, Yt),
+        "nmse_exact_gp_subset": nmse(mu_ex, Yt),
+        "exact_gp_subset_n": ns,
+        "exact_gp_subset_s": t_exact,
+        "nmse_hyp_at_n_hyp": nmse_hyp,
+        "nmse_fixed_at_n_hyp": nmse_fix_h,
+        "same_data": same,
+        "gpytorch_fantasy_update_us_at_5k": fant[0],
+        "gpytorch_fantasy_update_predict_us_at_5k": fant[1],
+        "bytes_per_sample": buffer_bytes(m) / m.num_samples,
+        "leaves": m.num_leaves,
+        "hyperparameter_fit_s": t_hp,
+    }
+
+    if args.long:
+        with blas1:
+            ml = LoGGP(7, 2, **kw)  # type: ignore[arg-type]
+            chunk = 100_000
+            rows = []
+            rss0 = rss_mib()
+            for c in range(math.ceil(args.long_n / chunk)):
+                Xc, Yc = gen.stream(min(chunk, args.long_n - c * chunk), rate=args.rate, t0=c * chunk / args.rate)
+                tpc, tuc = stream_loop(ml, Xc, Yc, prog, f"long {c + 1}")
+                rows.append(
+                    {
+                        "n": ml.num_samples,
+                        "update_us_mean": float(tuc.mean()),
+                        "update_us_p99": float(np.percentile(tuc, 99)),
+                        "predict_us_mean": float(tpc.mean()),
+                        "bytes_per_sample": buffer_bytes(ml) / ml.num_samples,
+                        "rss_mib": rss_mib() - rss0,
+                        "leaves": ml.num_leaves,
+                    }
+                )
+            Xl, Yl = gen.random(args.n_test, t_max=args.long_n / args.rate, seed=args.seed + 4)
+            res["long"] = {"windows": rows, "nmse": nmse(ml.predict(Xl)[0], Yl)}
+
+    print("| quantity | value |")
+    print("|---|---|")
+    for k, v in res.items():
+        if isinstance(v, (dict, list)):
+            continue
+        print(f"| {k} | {v:.4g} |" if isinstance(v, float) else f"| {k} | {v} |")
+    print("\nsame data (held-out noise-free / noisy targets):")
+    for k, v in same.items():
+        print(f"  {k}: {v:.4g}")
+    if "long" in res:
+        print("\n| n | update mean us | update p99 us | predict mean us | bytes/sample | RSS growth MiB | leaves |")
+        print("|---|---|---|---|---|---|---|")
+        for r in res["long"]["windows"]:  # type: ignore[index]
+            print(f"| {r['n']} | {r['update_us_mean']:.1f} | {r['update_us_p99']:.1f} | {r['predict_us_mean']:.1f} | {r['bytes_per_sample']:.0f} | {r['rss_mib']:.0f} | {r['leaves']} |")
+    print(json.dumps(res))
+    return res
+
+
+if __name__ == "__main__":
+    main()
