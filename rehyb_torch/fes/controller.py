@@ -218,14 +218,15 @@ class PIDStimController(nn.Module):
 
     Anti-windup by conditional integration (the integrator freezes while the output saturates).
     Same safety layer (bounds, rate limit, sensor-fault hold) as :class:`MapController`.
-    Gains in mA/rad, mA/(rad s), mA s/rad.
+    Gains in mA/rad, mA/(rad s), mA s/rad; the defaults come from a grid search on the nominal
+    patient (60 s session, best full-session RMSE among stable settings; twice the gains oscillate).
     """
 
     def __init__(
         self,
-        kp: float = 40.0,
-        ki: float = 40.0,
-        kd: float = 4.0,
+        kp: float = 100.0,
+        ki: float = 1200.0,
+        kd: float = 40.0,
         bias: float = 25.0,
         dt: float = 0.02,
         stim_max: float = 55.0,

@@ -75,11 +75,13 @@ def run_session(
     eval_every: int = 1,
     progress: Any = None,
     corrupt: Callable[[int, np.ndarray, float], tuple[np.ndarray, float]] | None = None,
+    callback: Callable[[int, np.ndarray, Any, Any], None] | None = None,
 ) -> dict[str, Any]:
     """Calibrate, then run a controller through the therapy session; returns a log of arrays.
 
-    ``corrupt(k, obs, qdd) -> (obs, qdd)`` may inject sensor faults (tests). ``progress`` is an
-    optional tqdm-like object with ``update(n)``. Timings of ``controller.step`` are recorded [s].
+    ``corrupt(k, obs, qdd) -> (obs, qdd)`` may inject sensor faults (tests);
+    ``callback(k, obs, controller, env)`` runs before every therapy tick (snapshots). ``progress``
+    is an optional tqdm-like object with ``update(n)``. Timings of ``controller.step`` are recorded [s].
     """
     u = env.unwrapped
     cal, samples, obs, info = run_calibration(env, seed, **(calibration_kwargs or {}))
@@ -89,12 +91,14 @@ def run_session(
     t0 = float(obs[5])
     logs: dict[str, list] = {k: [] for k in (
         "t", "q", "qd", "q_ref", "err", "stim", "fallback", "eta", "tau_des", "step_s", "rejected",
-        "mu", "map_t", "map_true", "map_model", "map_fixed")}
+        "mu", "map_t", "map_true", "map_model", "map_fixed", "stim_filt", "qdd")}
     truncated = False
     while not truncated:
         qdd = float(info["qdd"])
         if corrupt is not None:
             obs, qdd = corrupt(len(logs["t"]), obs.copy(), qdd)
+        if callback is not None:
+            callback(len(logs["t"]), obs, ctrl, env)
         tic = time.perf_counter()
         stim, cinfo = ctrl.step(obs, qdd)
         logs["step_s"].append(time.perf_counter() - tic)
@@ -119,6 +123,8 @@ def run_session(
         logs["eta"].append(float(cinfo["eta"]))
         logs["tau_des"].append(float(cinfo["tau_des"]))
         logs["mu"].append(float(u.muscle_state()["mu"]))
+        logs["stim_filt"].append(float(ctrl.stim_filt) if hasattr(ctrl, "stim_filt") else float("nan"))
+        logs["qdd"].append(float(info["qdd"]))
         if progress is not None:
             progress.update(1)
     out: dict[str, Any] = {k: np.asarray(v) for k, v in logs.items()}
