@@ -221,9 +221,9 @@ class SineReference(Reference):
 
 def ellipse_joint_reference(xml_path: str, site: str, center: Sequence[float], axis_u: Sequence[float],
                             axis_v: Sequence[float], q_init: Sequence[float], period: float = 6.0,
-                            repetitions: int = 10, ramp_time: float = 2.0, n_samples: int = 512,
-                            n_harmonics: int = 20, posture_weight: float = 1e-2,
-                            tol: float = 1e-9) -> FourierReference:
+                            repetitions: int = 10, ramp_time: float = 2.0, n_samples: int = 256,
+                            n_harmonics: int = 20, posture_weight: float = 0.2,
+                            tol: float = 1e-10) -> FourierReference:
     """Hand ellipse ``c + cos(phi) u + sin(phi) v`` (paper 3 Sec. V, period 6 s) in joint space.
 
     Damped least-squares IK on the MuJoCo model, warm-started along the curve; the redundancy of
@@ -256,7 +256,7 @@ def ellipse_joint_reference(xml_path: str, site: str, center: Sequence[float], a
         for i in range(n_samples):
             phi = 2 * math.pi * i / n_samples
             target = c + math.cos(phi) * u + math.sin(phi) * v
-            for _ in range(200):
+            for _ in range(30):
                 d.qpos[:] = q
                 mujoco.mj_kinematics(m, d)
                 mujoco.mj_comPos(m, d)
@@ -265,7 +265,7 @@ def ellipse_joint_reference(xml_path: str, site: str, center: Sequence[float], a
                 jp = jac.T @ np.linalg.inv(jac @ jac.T + 1e-8 * np.eye(3))  # damped pseudo-inverse
                 dq = jp @ err + (np.eye(m.nv) - jp @ jac) @ (posture_weight * (q0 - q))
                 q = q + dq
-                if np.linalg.norm(dq) < tol:
+                if float(err @ err) < tol * tol and np.linalg.norm(dq) < 1e-4:
                     break
             d.qpos[:] = q
             mujoco.mj_kinematics(m, d)

@@ -160,19 +160,33 @@ class CTCPD(_PolicyMixin, nn.Module):
         return saturate(u, self.u_max)
 
     def act(self, obs: np.ndarray) -> np.ndarray:
-        """Policy interface; numpy fast path for constant-inertia chains without feedforward."""
-        if self._fast is None or self.feedforward is not None:
+        """Policy interface ``obs [5 d + 1] -> u [d]`` with numpy fast paths (same arithmetic as
+        :meth:`forward`): constant-inertia chains use the constant ``H, g``; dynamics with
+        ``numpy_terms`` (``ChainDynamics``) are evaluated by MuJoCo's RNE on the same model.
+        A learned feedforward is evaluated through its torch ``predict``."""
+        obs = np.asarray(obs, dtype=np.float64)
+        fast = self._fast is not None or callable(getattr(self.dynamics, "numpy_terms", None))
+        if not fast or (self.feedforward is not None and self.features is not None):
             return super().act(obs)
         d = self.dof
         if obs.shape != (5 * d + 1,):
             raise ValueError(f"obs must have shape ({5 * d + 1},), got {obs.shape}")
-        H, g = self._fast
         if not hasattr(self, "_np_gains"):
             self._np_gains = (self.Kp.cpu().numpy(), self.Kd.cpu().numpy(),
                               None if self.u_max is None else self.u_max.cpu().numpy())
         Kp, Kd, um = self._np_gains
         q, qd, q_ref, qd_ref, qdd_ref = obs[:d], obs[d:2 * d], obs[2 * d:3 * d], obs[3 * d:4 * d], obs[4 * d:5 * d]
-        u = H @ qdd_ref + g - Kp @ (q - q_ref) - Kd @ (qd - qd_ref)
+        if self._fast is not None:
+            H, g = self._fast
+            u = H @ qdd_ref + g  # C = 0
+        else:
+            H, Cv, g = self.dynamics.numpy_terms(q, qd, qd_ref)
+            u = H @ qdd_ref + Cv + g  # eq. (14)
+        u = u - Kp @ (q - q_ref) - Kd @ (qd - qd_ref)  # eq. (15)
+        if self.feedforward is not None:  # eq. (13), x = [q, qd, qdd_ref]
+            x = torch.from_numpy(np.concatenate([q, qd, qdd_ref])).unsqueeze(0)
+            with torch.no_grad():
+                u = u + _predict_mean(self.feedforward, x).reshape(-1).double().cpu().numpy()
         if um is not None:
             u = np.minimum(np.maximum(u, -um), um)
         return u
@@ -233,3 +247,28 @@ class FeedbackLinearization(_PolicyMixin, nn.Module):
         if self.nominal:  # -H mu_nominal = C qd + g
             u = u + (self.dynamics.coriolis(q, qd) @ qd.unsqueeze(-1)).squeeze(-1) + self.dynamics.gravity(q)
         return saturate(u, self.u_max)
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        """Policy interface ``obs [5 d + 1] -> u [d]``; numpy fast path through ``numpy_terms``
+        when the dynamics provide it and no custom ``features`` are set."""
+        obs = np.asarray(obs, dtype=np.float64)
+        if not callable(getattr(self.dynamics, "numpy_terms", None)) or self.features is not None:
+            return super().act(obs)
+        d = self.dof
+        if obs.shape != (5 * d + 1,):
+            raise ValueError(f"obs must have shape ({5 * d + 1},), got {obs.shape}")
+        q, qd, q_ref, qd_ref, qdd_ref = obs[:d], obs[d:2 * d], obs[2 * d:3 * d], obs[3 * d:4 * d], obs[4 * d:5 * d]
+        kc, lam = float(self.kc), self.lam.cpu().numpy()
+        a = -kc * (lam * (q - q_ref) + (qd - qd_ref)) + qdd_ref
+        if self.model is not None:
+            x = torch.from_numpy(np.concatenate([q, qd])).unsqueeze(0)
+            with torch.no_grad():
+                a = a - _predict_mean(self.model, x).reshape(-1).double().cpu().numpy()
+        H, Cqd, g = self.dynamics.numpy_terms(q, qd)
+        u = H @ a
+        if self.nominal:
+            u = u + Cqd + g
+        if self.u_max is not None:
+            um = self.u_max.cpu().numpy()
+            u = np.minimum(np.maximum(u, -um), um)
+        return u

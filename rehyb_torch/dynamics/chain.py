@@ -66,7 +66,7 @@ class ChainDynamics(nn.Module):
         self.xml = xml
         self.dof = int(m.nv)
         self.joint_names: list[str] = [m.joint(j).name for j in range(m.njnt)]
-        chain = pk.build_chain_from_mjcf(xml)
+        chain = self._float64_chain(pk.build_chain_from_mjcf(xml), m)
         pk_names = chain.get_joint_parameter_names()
         if sorted(pk_names) != sorted(self.joint_names):
             raise ValueError(f"joint names differ between MuJoCo {self.joint_names} and pytorch-kinematics {pk_names}")
@@ -105,6 +105,8 @@ class ChainDynamics(nn.Module):
         self.chain = chain.to(dtype=dtype, device=device)
         self.constant_inertia: bool = bool((m.jnt_type == mujoco.mjtJoint.mjJNT_SLIDE).all())
         """True for chains of slide joints only: then H is constant, C = 0 and g is constant."""
+        self._mj_model = m
+        self._mj_data = mujoco.MjData(m)
 
     # ------------------------------------------------------------------ construction helpers
     @classmethod
@@ -113,6 +115,41 @@ class ChainDynamics(nn.Module):
         """Build from an MJCF file (self-contained: no ``<include>``)."""
         with open(path, encoding="utf-8") as fh:
             return cls(fh.read(), dtype=dtype, device=device)
+
+    @staticmethod
+    def _float64_chain(chain: "pk.Chain", m: "mujoco.MjModel") -> "pk.Chain":
+        """Rebuild the pk chain with float64 link offsets and axes taken from the compiled model.
+
+        pytorch-kinematics creates its transforms in float32, which rounds link offsets such as
+        0.3255 m to ~1e-8 relative; the offsets are restored from MuJoCo's float64 values.
+        """
+        import pytorch_kinematics.transforms as tf
+
+        f64 = torch.float64
+        stack = [chain._root]
+        while stack:
+            fr = stack.pop()
+            stack.extend(fr.children)
+            name = fr.name.strip("\n")
+            bid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, name)
+            if bid >= 0:
+                pos, quat = m.body_pos[bid], m.body_quat[bid]
+            else:
+                sid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, name)
+                if sid < 0:
+                    raise ValueError(f"xml: frame {name!r} is neither a body nor a site")
+                pos, quat = m.site_pos[sid], m.site_quat[sid]
+            fr.link.offset = tf.Transform3d(rot=quat.copy(), pos=pos.copy(), dtype=f64)
+            if fr.joint.joint_type != "fixed":
+                jid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, fr.joint.name)
+                fr.joint.offset = tf.Transform3d(pos=m.jnt_pos[jid].copy(), dtype=f64)
+                axis = torch.tensor(m.jnt_axis[jid], dtype=f64)
+                fr.joint.axis = axis / axis.norm()
+            else:
+                fr.joint.axis = fr.joint.axis.to(f64)
+                if fr.joint.offset is not None:
+                    fr.joint.offset = fr.joint.offset.to(device="cpu", dtype=f64)
+        return pk.chain.Chain(chain._root, dtype=f64)
 
     @staticmethod
     def _check_model(m: "mujoco.MjModel") -> None:
@@ -243,6 +280,60 @@ class ChainDynamics(nn.Module):
         rhs = u - self.bias(q, self._check("qd", qd))
         L = torch.linalg.cholesky(self.inertia(q))
         return torch.cholesky_solve(rhs.unsqueeze(-1), L).squeeze(-1)
+
+    def numpy_terms(self, q: np.ndarray, qd: np.ndarray, v: np.ndarray | None = None
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Per-tick numpy fast path for controllers: ``H(q) [d, d]``, ``C(q, qd) v [d]``, ``g(q) [d]``.
+
+        Computed by MuJoCo on the same compiled model (``mj_fullM``; recursive Newton-Euler
+        ``mj_rne`` with zero acceleration). ``C(q, qd) v`` for ``v != qd`` uses the symmetry of the
+        Christoffel symbols in their last two indices: with ``Q(x) = C(q, x) x``,
+        ``C(q, qd) v = (Q(qd + v) - Q(qd - v)) / 4``. Single configuration only (``q``, ``qd``,
+        ``v`` of shape ``[d]``, float64); tested against the torch path. ``v=None`` means ``v = qd``.
+        """
+        m, d = self._mj_model, self._mj_data
+        q = np.asarray(q, dtype=np.float64)
+        qd = np.asarray(qd, dtype=np.float64)
+        if q.shape != (self.dof,) or qd.shape != (self.dof,):
+            raise ValueError(f"q and qd must have shape ({self.dof},)")
+        d.qpos[:] = q
+        d.qvel[:] = 0.0
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_comPos(m, d)
+        mujoco.mj_makeM(m, d)  # composite rigid body + armature -> qM
+        H = np.zeros((self.dof, self.dof))
+        mujoco.mj_fullM(m, H, d.qM)
+        g = np.zeros(self.dof)
+        mujoco.mj_comVel(m, d)
+        mujoco.mj_rne(m, d, 0, g)
+        r1 = np.zeros(self.dof)
+        if v is None:
+            d.qvel[:] = qd
+            mujoco.mj_comVel(m, d)
+            mujoco.mj_rne(m, d, 0, r1)
+            return H, r1 - g, g
+        v = np.asarray(v, dtype=np.float64)
+        if v.shape != (self.dof,):
+            raise ValueError(f"v must have shape ({self.dof},)")
+        r2 = np.zeros(self.dof)
+        d.qvel[:] = qd + v
+        mujoco.mj_comVel(m, d)
+        mujoco.mj_rne(m, d, 0, r1)
+        d.qvel[:] = qd - v
+        mujoco.mj_comVel(m, d)
+        mujoco.mj_rne(m, d, 0, r2)
+        return H, 0.25 * (r1 - r2), g
+
+    def __getstate__(self) -> dict:
+        state = self.__dict__.copy()
+        state.pop("_mj_data", None)
+        state.pop("_mj_model", None)
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self._mj_model = mujoco.MjModel.from_xml_string(self.xml)
+        self._mj_data = mujoco.MjData(self._mj_model)
 
     def constant_terms(self) -> tuple[np.ndarray, np.ndarray] | None:
         """For slide-only chains: the constant ``(H [d, d], g [d])`` as float64 numpy arrays, else None.
