@@ -142,6 +142,7 @@ class UniformErrorBound(nn.Module):
     def _beta(self, tau: Tensor, delta_beta: float) -> Tensor:
         d = self.gp.input_dim
         r_inf = float((self.upper - self.lower).max())
+        tau = tau.to(dtype=torch.float64, device="cpu")
         log_cover = d * torch.log(math.sqrt(d) * r_inf / (2.0 * tau)).clamp_min(0.0)  # M(tau) >= 1
         return 2.0 * log_cover - 2.0 * math.log(delta_beta)
 
@@ -149,24 +150,25 @@ class UniformErrorBound(nn.Module):
         gp = self.gp
         cache = gp._ensure_cache()
         p, n = gp.output_dim, gp.num_data
+        cpu = dict(dtype=torch.float64, device="cpu")  # the [p] constants live on the CPU in float64
         with torch.no_grad():
             kern: SEARDKernel = gp.kernel  # type: ignore[assignment]
-            L_k = kern.lipschitz_constant().to(torch.float64).expand(p)
-            max_k = kern.max_variance().to(torch.float64).expand(p)
-            alpha = cache["alpha"].to(torch.float64)  # [p, N]
+            L_k = kern.lipschitz_constant().to(**cpu).expand(p)
+            max_k = kern.max_variance().to(**cpu).expand(p)
+            alpha = cache["alpha"].to(**cpu)  # [p, N]
             L_mu = L_k * math.sqrt(n) * torch.linalg.vector_norm(alpha, dim=-1)
             # lambda_min(K + sigma_on^2 I) >= sigma_on^2 since K is PSD; the eigenvalue itself is
             # tighter and affordable for moderate N.
-            noise_var = (2.0 * gp.raw_log_noise_std.detach()).exp().to(torch.float64)
+            noise_var = (2.0 * gp.raw_log_noise_std.detach()).exp().to(**cpu)
             if n <= 2000:
-                Lc = cache["L"].to(torch.float64)
+                Lc = cache["L"].to(**cpu)
                 lam_min = torch.maximum(torch.linalg.eigvalsh(Lc @ Lc.transpose(-1, -2))[..., 0], noise_var)
             else:
                 lam_min = noise_var
             inv_norm = 1.0 / lam_min
-            diameter = float(torch.linalg.vector_norm(self.upper - self.lower))
+            diameter = float(torch.linalg.vector_norm((self.upper - self.lower).to(**cpu)))
             if self._lf_arg is None:
-                L_f = sample_lipschitz_bound(kern, diameter, self.delta_lipschitz, gp.input_dim).to(torch.float64).expand(p)
+                L_f = sample_lipschitz_bound(kern, diameter, self.delta_lipschitz, gp.input_dim).to(**cpu).expand(p)
             else:
                 L_f = torch.as_tensor(self._lf_arg, dtype=torch.float64).expand(p)
             delta_beta = self.delta - self.delta_lipschitz
@@ -220,7 +222,7 @@ class UniformErrorBound(nn.Module):
         X = self._check_inside(Xs)
         c = self.constants()
         mean, var = self.gp.predict(X)
-        eta = c["beta"].sqrt().to(var.dtype) * var.sqrt() + c["gamma"].to(var.dtype)
+        eta = c["beta"].sqrt().to(var) * var.sqrt() + c["gamma"].to(var)
         return mean, var, eta
 
     def forward(self, Xs: Tensor) -> Tensor:

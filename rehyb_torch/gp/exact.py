@@ -152,6 +152,7 @@ class ExactGP(nn.Module):
             raise ValueError(
                 f"mean function must return shape [{X.shape[0]}, {self.output_dim}], got {tuple(m.shape)}"
             )
+        check_finite(m, "mean function output")
         return m.to(X.dtype)
 
     # ------------------------------------------------------------------ factorisation
@@ -188,11 +189,17 @@ class ExactGP(nn.Module):
             raise ValueError("the GP has no training data: call set_data(X [N, d], Y [N, p]) with N >= 1 first")
         key = self._param_key()
         c = self._cache
-        if c is None or c["key"].shape != key.shape or not torch.equal(c["key"], key):
+        if (
+            c is None
+            or c.get("mean_id") != id(self.mean)
+            or c["key"].shape != key.shape
+            or not torch.equal(c["key"], key)
+        ):
             with torch.no_grad():
                 c = self._factorise(self.train_X, self.train_Y)
             c.pop("K")
             c["key"] = key
+            c["mean_id"] = id(self.mean)  # type: ignore[assignment]
             self._cache = c
         return c
 
@@ -259,6 +266,7 @@ class ExactGP(nn.Module):
             c = self._factorise(X, Y)  # raises before anything is stored
         c.pop("K")
         c["key"] = self._param_key()
+        c["mean_id"] = id(self.mean)  # type: ignore[assignment]
         self.train_X = X.detach().clone()
         self.train_Y = Y.detach().clone()
         self._cache = c
@@ -354,7 +362,10 @@ class ExactGP(nn.Module):
                     gs = torch.autograd.grad(surrogate, [p for _, p in mparams], allow_unused=True)
                 for (n, p), g in zip(mparams, gs):
                     grads[f"mean.{n}"] = torch.zeros_like(p) if g is None else g
-        self._cache = {"L": c["L"], "alpha": c["alpha"], "R": c["R"], "jitter": c["jitter"], "key": self._param_key()}
+        self._cache = {
+            "L": c["L"], "alpha": c["alpha"], "R": c["R"], "jitter": c["jitter"], "key": self._param_key(),
+            "mean_id": id(self.mean),  # type: ignore[dict-item]
+        }
         return lml, grads
 
     def lml_grad(self) -> dict[str, Tensor]:

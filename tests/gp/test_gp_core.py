@@ -242,3 +242,14 @@ def test_psd_cholesky_jitter_and_error():
     L, added = psd_cholesky(batch)
     assert added[0].item() == 0 and added[1].item() > 0
     assert torch.equal(L[0], torch.eye(6, dtype=D64))
+
+
+def test_swapping_the_mean_callable_refreshes_the_cache():
+    X, Y, Xs = _data(p=1)
+    gp = _make_gp(3, 1, LS[:1], SF[:1], SN[:1]).set_data(X, Y)
+    m0, _ = gp.predict(Xs)
+    gp.mean = lambda x: torch.full((x.shape[0], 1), 5.0, dtype=x.dtype)
+    m1, _ = gp.predict(Xs)
+    m_ref, _, _ = _numpy_gp(X, Y[:, 0] - 5.0, Xs, LS[0], SF[0], SN[0])
+    np.testing.assert_allclose(m1[:, 0].numpy(), m_ref + 5.0, atol=1e-10)
+    assert (m1 - m0).abs().max() > 1e-3
