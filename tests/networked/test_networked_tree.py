@@ -174,3 +174,29 @@ def test_float32_and_dtype_agnostic_predict():
         m.observe(x, torch.sin(x), 0.01 * i)
     mean, var = m.predict(torch.tensor([0.5]))
     assert mean.dtype == torch.float32 and abs(float(mean[0]) - math.sin(0.5)) < 0.05
+
+
+def test_single_leaf_matches_issue3_loggp_and_exact_gp():
+    """Below N_bar samples both trees are one exact GP: our leaf == rehyb_torch.loggp.LoGGP (gPoE) == ExactGP."""
+    from rehyb_torch.gp import ExactGP, SEARDKernel
+    from rehyb_torch.loggp import LoGGP
+
+    g = torch.Generator().manual_seed(5)
+    X = torch.rand(60, 3, generator=g, dtype=torch.float64) * 2
+    Y = torch.stack([torch.sin(X[:, 0]) * X[:, 2], X[:, 1] ** 2], -1)
+    ours = NetworkedLoGGP(HYP, 2, NetworkConfig(m_bar=math.inf, n_bar=100))
+    peer = LoGGP(3, 2, n_bar=100, lengthscale=list(HYP.lengthscale), signal_std=1.2, noise_std=0.1,
+                 hyper_update=None, aggregation="gpoe")
+    for i in range(60):
+        ours.observe(X[i], Y[i], 0.0)
+        peer.update(X[i], Y[i])
+    exact = ExactGP(3, 2, kernel=SEARDKernel(3, lengthscale=torch.tensor(HYP.lengthscale), signal_std=1.2), noise_std=0.1)
+    exact.set_data(X, Y)
+    Xs = torch.rand(5, 3, generator=g, dtype=torch.float64) * 2
+    me, ve = exact.predict(Xs)
+    for r in range(5):
+        m_o, v_o = ours.predict(Xs[r])
+        m_p, v_p = peer.predict(Xs[r])
+        torch.testing.assert_close(m_o, m_p, rtol=1e-8, atol=1e-10)
+        torch.testing.assert_close(m_o, me[r], rtol=1e-6, atol=1e-7)  # ExactGP factorises with bounded jitter
+        assert abs(float(v_o) - float(ve[r, 0])) < 1e-7 and abs(float(v_o) - float(v_p[0])) < 1e-9
