@@ -82,6 +82,9 @@ class UniformErrorBound(nn.Module):
             :func:`sample_lipschitz_bound` with ``delta_lipschitz``.
         delta_lipschitz: share of ``delta`` spent on ``L_f`` (default ``delta / 2``; only when
             ``lipschitz_f`` is None).
+        union_over_outputs: if True, ``delta`` is split evenly over the ``p`` outputs (union bound),
+            so that all outputs are bounded simultaneously with probability ``>= 1 - delta``;
+            otherwise each output separately holds with ``>= 1 - delta``.
 
     Attributes (all ``[p]``, refreshed automatically when the GP's data or hyperparameters change):
         ``beta``, ``gamma``, ``tau``, ``L_k``, ``L_mu``, ``omega_sigma``, ``L_f``, ``delta_beta``.
@@ -99,6 +102,7 @@ class UniformErrorBound(nn.Module):
         tau: float | Tensor | None = None,
         lipschitz_f: float | Tensor | None = None,
         delta_lipschitz: float | None = None,
+        union_over_outputs: bool = False,
     ) -> None:
         super().__init__()
         if not isinstance(gp, ExactGP):
@@ -114,6 +118,11 @@ class UniformErrorBound(nn.Module):
             raise ValueError("lower and upper must be finite with lower < upper in every dimension")
         if not (0.0 < float(delta) < 1.0):
             raise ValueError(f"delta must lie in (0, 1), got {delta}")
+        self.delta_total = float(delta)
+        if union_over_outputs:
+            delta = float(delta) / gp.output_dim
+            if delta_lipschitz is not None:
+                delta_lipschitz = float(delta_lipschitz) / gp.output_dim
         if lipschitz_f is None:
             dl = float(delta) / 2.0 if delta_lipschitz is None else float(delta_lipschitz)
             if not (0.0 < dl < float(delta)):

@@ -116,6 +116,11 @@ class ExactGP(nn.Module):
     def num_data(self) -> int:
         return int(self.train_X.shape[0])
 
+    @property
+    def jitter_added(self) -> Tensor:
+        """Absolute diagonal jitter added by :func:`psd_cholesky` in the current factor, ``[p]``."""
+        return self._ensure_cache()["jitter"]
+
     def hyperparameters(self) -> list[nn.Parameter]:
         """Parameters that define the posterior (kernel, noise and prior mean)."""
         return [p for p in self.parameters()]
@@ -192,6 +197,8 @@ class ExactGP(nn.Module):
         if (
             c is None
             or c.get("mean_id") != id(self.mean)
+            or c["L"].dtype != self.dtype
+            or c["L"].device != self.device
             or c["key"].shape != key.shape
             or not torch.equal(c["key"], key)
         ):

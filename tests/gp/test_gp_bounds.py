@@ -166,3 +166,11 @@ def test_automatic_tau_and_refresh_and_validation():
         UniformErrorBound(gp, [0], [1])
     with pytest.raises(ValueError, match="tau must be"):
         UniformErrorBound(gp, [0, 0], [1, 1], tau=0.0)
+
+
+def test_union_over_outputs_splits_delta():
+    gp, b = _bound(delta=0.02, tau=1e-4, lipschitz_f=1.0)
+    gp2 = ExactGP(2, 4, noise_std=0.1).set_data(gp.train_X, gp.train_Y.expand(-1, 4))
+    single = UniformErrorBound(gp2, [0, 0], [1, 1], delta=0.02, tau=1e-4, lipschitz_f=1.0)
+    joint = UniformErrorBound(gp2, [0, 0], [1, 1], delta=0.02, tau=1e-4, lipschitz_f=1.0, union_over_outputs=True)
+    torch.testing.assert_close(joint.beta - single.beta, torch.full((4,), 2 * math.log(4), dtype=D64))

@@ -253,3 +253,39 @@ def test_swapping_the_mean_callable_refreshes_the_cache():
     m_ref, _, _ = _numpy_gp(X, Y[:, 0] - 5.0, Xs, LS[0], SF[0], SN[0])
     np.testing.assert_allclose(m1[:, 0].numpy(), m_ref + 5.0, atol=1e-10)
     assert (m1 - m0).abs().max() > 1e-3
+
+
+def test_predict_is_differentiable_in_inputs():
+    X, Y, Xs = _data(p=2)
+    gp = _make_gp(3, 2, LS, SF, SN).set_data(X, Y)
+    x = Xs[:4].clone().requires_grad_()
+    mean, var = gp.predict(x)
+    (g,) = torch.autograd.grad(mean[:, 1].sum() + var[:, 0].sum(), x)
+    h = 1e-6
+    for i in range(3):
+        e = torch.zeros(3, dtype=D64)
+        e[i] = h
+        mp, vp = gp.predict(Xs[:4] + e)
+        mm, vm = gp.predict(Xs[:4] - e)
+        fd = ((mp[:, 1] + vp[:, 0]) - (mm[:, 1] + vm[:, 0])) / (2 * h)
+        torch.testing.assert_close(g[:, i], fd, rtol=1e-5, atol=1e-7)
+
+
+def test_duplicate_inputs_tiny_noise_uses_bounded_jitter():
+    X, Y, Xs = _data(n=20, p=1)
+    X2 = torch.cat([X, X])  # exact duplicates: K is singular
+    Y2 = torch.cat([Y, Y])
+    gp = ExactGP(3, 1, noise_std=1e-9)
+    gp.set_data(X2, Y2)
+    assert gp.jitter_added.item() > 0
+    mean, _ = gp.predict(X)
+    assert (mean - Y).abs().max() < 1e-3  # interpolates (duplicates agree)
+
+
+def test_dtype_conversion_refreshes_cache():
+    X, Y, Xs = _data(p=2)
+    gp = _make_gp(3, 2, LS, SF, SN).set_data(X, Y)
+    m64, _ = gp.predict(Xs)
+    gp = gp.to(torch.float32)
+    m32, v32 = gp.predict(Xs.float())
+    assert m32.dtype == torch.float32 and (m32.double() - m64).abs().max() < 1e-3

@@ -182,3 +182,11 @@ def test_local_adam_matches_torch_optim_adam():
         ref.step()
         ours.step()
     torch.testing.assert_close(p2.detach(), p1.detach(), rtol=0, atol=1e-12)
+
+
+def test_float32_fit_works():
+    X, Y = _data(n=80)
+    gp = ExactGP(3, 2, noise_std=0.5, dtype=torch.float32).set_data(X.float(), Y.float())
+    res = fit_hyperparameters(gp, method="adam", steps=40)
+    assert gp.raw_log_noise_std.dtype == torch.float32
+    assert res.best_lml > res.initial_lml + 50
