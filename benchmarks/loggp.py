@@ -27,6 +27,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import resource
 import sys
 import time
@@ -57,23 +58,37 @@ def nmse(mu: torch.Tensor, y: torch.Tensor) -> float:
     return float((((mu - y) ** 2).mean(0) / y.var(0)).mean())
 
 
+CPU: dict[str, list[float]] = {}
+
+
 def stream_loop(m: LoGGP, X: torch.Tensor, Y: torch.Tensor, progress: bool, desc: str) -> tuple[np.ndarray, np.ndarray]:
-    """Predict-then-update, one sample per tick; returns per-call times [us]."""
+    """Predict-then-update, one sample per tick; returns per-call wall times [us].
+
+    The thread CPU time of the predict and update calls is stored in ``CPU[desc]`` as
+    ``[predict mean, update mean]`` [us] (wall - CPU is time lost to other processes)."""
     n = X.shape[0]
     t_pred = np.empty(n)
     t_upd = np.empty(n)
     rows_x = list(X.unbind(0))
     rows_y = list(Y.unbind(0))
     clock = time.perf_counter_ns
+    cpu = time.thread_time_ns
+    cp = cu = 0
     for j in _bar(range(n), n, desc, progress):
         x, y = rows_x[j], rows_y[j]
+        c0 = cpu()
         t0 = clock()
         m.predict(x)
         t1 = clock()
+        c1 = cpu()
         m.update(x, y)
         t2 = clock()
+        c2 = cpu()
         t_pred[j] = (t1 - t0) * 1e-3
         t_upd[j] = (t2 - t1) * 1e-3
+        cp += c1 - c0
+        cu += c2 - c1
+    CPU[desc] = [cp * 1e-3 / n, cu * 1e-3 / n]
     return t_pred, t_upd
 
 
@@ -175,6 +190,9 @@ def main(argv: list[str] | None = None) -> dict[str, object]:
         tick_h = tph + tuh
         Xt_h, Yt_h = gen.random(args.n_test, t_max=n_hyp / args.rate, seed=args.seed + 2)
         nmse_hyp = nmse(mh.predict(Xt_h)[0], Yt_h)
+        kw1 = dict(kw, lengthscale=ls[0], signal_std=sf[0], noise_std=sn[0])
+        m1 = LoGGP(7, 1, hyper_update="rprop", **kw1)  # type: ignore[arg-type]
+        tph1, tuh1 = stream_loop(m1, X[:n_hyp], Y[:n_hyp, :1], prog, "loggp+rprop 1 output")
         m_fix_h = LoGGP(7, 2, **kw)  # type: ignore[arg-type]
         m_fix_h.update(X[:n_hyp], Y[:n_hyp])
         nmse_fix_h = nmse(m_fix_h.predict(Xt_h)[0], Yt_h)
@@ -187,14 +205,10 @@ def main(argv: list[str] | None = None) -> dict[str, object]:
     gp.set_data(X[idx[:ns]], Y[idx[:ns]])
     mu_ex, _ = gp.predict(Xt)
     t_exact = time.perf_counter() - t0
-    # exact GP on the same data as a LoG-GP with n = 2 * exact subset... (same-data check)
+    # same-data check: LoG-GP and exact GP on the first n_same stream samples
     n_same = min(2000, args.n)
-    gp_same = ExactGP(7, 2, noise_std=sn)
-    gp_same.kernel.set_hyperparameters(ls, sf)
-    gp_same.set_data(X[idx[:n_same]], Y[idx[:n_same]])
     with blas1:
         m_same = LoGGP(7, 2, **kw)  # type: ignore[arg-type]
-        m_same.update(X[idx[:n_same]].sort(0).values[:0], Y[:0]) if False else None
         m_same.update(X[:n_same], Y[:n_same])
     gp_same2 = ExactGP(7, 2, noise_std=sn)
     gp_same2.kernel.set_hyperparameters(ls, sf)
@@ -230,6 +244,14 @@ def main(argv: list[str] | None = None) -> dict[str, object]:
         "update_us_mean_hyp": float(tuh.mean()),
         "update_us_p99_hyp": float(np.percentile(tuh, 99)),
         "tick_us_p99_hyp": float(np.percentile(tick_h, 99)),
+        "update_us_mean_hyp_1out": float(tuh1.mean()),
+        "update_us_p99_hyp_1out": float(np.percentile(tuh1, 99)),
+        "tick_us_p99_hyp_1out": float(np.percentile(tph1 + tuh1, 99)),
+        "cpu_us_update_mean": CPU["loggp"][1],
+        "cpu_us_predict_mean": CPU["loggp"][0],
+        "cpu_us_update_mean_hyp": CPU["loggp+rprop"][1],
+        "cpu_us_update_mean_hyp_1out": CPU["loggp+rprop 1 output"][1],
+        "load_avg_1min": float(os.getloadavg()[0]),
         "n_hyp": n_hyp,
         "predict_us_mean": float(tp.mean()),
         "predict_us_p99": float(np.percentile(tp, 99)),

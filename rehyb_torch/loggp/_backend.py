@@ -64,6 +64,9 @@ class NumpyBackend:
     def clip(self, a: np.ndarray, lo: float, hi: float) -> np.ndarray:
         return np.clip(a, lo, hi)
 
+    def clamp_max_(self, a: np.ndarray, hi: float) -> np.ndarray:
+        return np.minimum(a, hi, out=a)
+
     def colmin(self, a: np.ndarray) -> np.ndarray:
         return a.min(0)
 
@@ -133,11 +136,12 @@ class NumpyBackend:
     def chol_inverse_slot(self, s: int, i: int, n: int) -> np.ndarray:
         """``(L L^T)^{-1}`` ``[n, n]`` from the factor stored in slot ``(s, i)`` (LAPACK ``potri``)."""
         potri = scipy.linalg.lapack.dpotri if self.double else scipy.linalg.lapack.spotri
-        inv, info = potri(self.a["L"][s, i, :n, :n], lower=1)  # only the lower triangle is read
+        # the model keeps the strict upper triangle of every slot zero, so potri's output (lower
+        # triangle = inverse, upper untouched = 0) symmetrises without a tril
+        inv, info = potri(self.a["L"][s, i, :n, :n], lower=1)
         if info != 0:  # pragma: no cover - factor came from a successful potrf
             raise np.linalg.LinAlgError(f"potri failed with info={info}")
-        t = np.tril(inv)
-        out = t + t.T
+        out = inv + inv.T
         out.flat[:: n + 1] *= 0.5
         return out
 
@@ -193,6 +197,9 @@ class TorchBackend:
     def clip(self, a: torch.Tensor, lo: float, hi: float) -> torch.Tensor:
         return torch.clamp(a, lo, hi)
 
+    def clamp_max_(self, a: torch.Tensor, hi: float) -> torch.Tensor:
+        return a.clamp_max_(hi)
+
     def colmin(self, a: torch.Tensor) -> torch.Tensor:
         return a.min(0).values
 
@@ -247,38 +254,53 @@ class BlasThreadLimit:
 
     Small dense factorisations (N_bar ~ 100) are many times slower with a multithreaded BLAS on a
     loaded machine (threads spin on shared cores); the LoG-GP wraps its O(N_bar^3) steps with this.
-    Uses ``threadpoolctl`` when installed (a no-op otherwise); about 10 us per use.
+    The libraries are found once with ``threadpoolctl`` (a no-op when it is missing); the
+    ``openblas_get/set_num_threads`` entry points are then called directly through ctypes (about
+    1 us per use; threadpoolctl's own per-call symbol lookup costs ~100 us).
     """
 
     def __init__(self, threads: int | None = 1) -> None:
         self.threads = threads
-        self._libs: list[Any] | None = None
+        self._fns: list[tuple[Any, Any]] | None = None
         self._old: list[int] = []
 
-    def _get_libs(self) -> list[Any]:
-        if self._libs is None:
+    def _get_fns(self) -> list[tuple[Any, Any]]:
+        if self._fns is None:
+            fns: list[tuple[Any, Any]] = []
             try:
                 from threadpoolctl import ThreadpoolController
 
-                self._libs = [c for c in ThreadpoolController().lib_controllers if c.user_api == "blas"]
+                for lib in ThreadpoolController().lib_controllers:
+                    if lib.user_api != "blas":
+                        continue
+                    try:
+                        if lib.internal_api != "openblas" or getattr(lib, "threading_layer", "") == "openmp":
+                            raise AttributeError
+                        prefix, suffix = lib._find_affixes()
+                        get = getattr(lib.dynlib, f"{prefix}openblas_get_num_threads{suffix}")
+                        set_ = getattr(lib.dynlib, f"{prefix}openblas_set_num_threads{suffix}")
+                        fns.append((get, set_))
+                    except Exception:
+                        fns.append((lib.get_num_threads, lib.set_num_threads))
             except Exception:  # pragma: no cover - threadpoolctl missing
-                self._libs = []
-        return self._libs
+                fns = []
+            self._fns = fns
+        return self._fns
 
     def __enter__(self) -> "BlasThreadLimit":
         self._old = []
         if self.threads is None:
             return self
-        for lib in self._get_libs():
-            n = lib.get_num_threads()
+        for get, set_ in self._get_fns():
+            n = get()
             self._old.append(n)
             if n != self.threads:
-                lib.set_num_threads(self.threads)
+                set_(self.threads)
         return self
 
     def __exit__(self, *exc: Any) -> None:
         if self.threads is None:
             return
-        for lib, n in zip(self._get_libs(), self._old):
+        for (get, set_), n in zip(self._get_fns(), self._old):
             if n != self.threads:
-                lib.set_num_threads(n)
+                set_(n)

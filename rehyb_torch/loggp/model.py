@@ -281,7 +281,7 @@ class LoGGP(nn.Module):
         self._xp = self._be.xp
         # single-slot cache of the noise-free kernel matrix (see _hyper_step); not saved
         self._kf_cache = self._be.zeros(self.output_dim, self.n_bar, self.n_bar)
-        self._kf_slot, self._kf_n = -1, 0
+        self._kf = [-1, 0]  # [slot, n] of the cache (a plain list: no nn.Module __setattr__)
 
     def _apply(self, fn: Any, recurse: bool = True) -> "LoGGP":  # type: ignore[override]
         super()._apply(fn, recurse)
@@ -523,13 +523,22 @@ class LoGGP(nn.Module):
         r *= a["sf2"][s][:, None]
         return r
 
-    def _kmat(self, Xs: Any, inv_ls: Any, sf2: float) -> Any:
-        """Noise-free kernel matrix ``[n, n]`` of eq. (2) for one output."""
+    def _kmat(self, Xs: Any, inv_ls: Any, sf2: float, centred: bool = False) -> Any:
+        """Noise-free kernel matrix ``[n, n]`` of eq. (2) for one output.
+
+        ``exp(u_a.u_b - |u_a|^2/2 - |u_b|^2/2)`` with ``u = (x - mean) / l`` (one GEMM, in-place
+        elementwise ops, the exponent clamped at 0).
+        """
         xp = self._xp
-        U = (Xs - Xs.mean(0)) * inv_ls
-        sq = (U * U).sum(1)
-        r2 = self._be.clamp_min(sq[:, None] + sq[None, :] - 2.0 * (U @ U.T), 0.0)
-        return sf2 * xp.exp(-0.5 * r2)
+        U = (Xs if centred else Xs - Xs.mean(0)) * inv_ls
+        hsq = 0.5 * (U * U).sum(1)
+        G = U @ U.T
+        G -= hsq[:, None]
+        G -= hsq[None, :]
+        G = self._be.clamp_max_(G, 0.0)
+        G = xp.exp(G, out=G)
+        G *= sf2
+        return G
 
     def _kcross(self, Xq: Any, Xs: Any, inv_ls: Any, sf2: float) -> Any:
         """Cross kernel ``[m, n]`` (eq. (2))."""
@@ -543,8 +552,8 @@ class LoGGP(nn.Module):
     def _refactor(self, s: int) -> bool:
         """Cholesky of slot ``s`` from scratch for every output (O(n^3)); False if not PD."""
         a, be = self._a, self._be
-        if self._kf_slot == s:
-            self._kf_slot = -1
+        if self._kf[0] == s:
+            self._kf[0] = -1
         n = self._cnt[s]
         if n == 0:
             return True
@@ -559,6 +568,7 @@ class LoGGP(nn.Module):
             facs.append(Lc)
         for i, Lc in enumerate(facs):
             a["L"][s, i, :n, :n] = Lc
+            a["L"][s, i, :n, n:] = 0.0
             a["z"][s, i, :n] = be.solve(s, i, n, a["Y"][s, :n, i])
         return True
 
@@ -575,21 +585,24 @@ class LoGGP(nn.Module):
         c = a["sf2"][s] + a["sn2"][s]  # [p]
         if n == 0:
             dd = xp.sqrt(c)
+            L[s, :, 0, :] = 0.0
             L[s, :, 0, 0] = dd
             z[s, :, 0] = y / dd
         else:
             k = self._kvec(s, n, x)  # [p, n]
-            if self._kf_slot == s and self._kf_n == n:
+            kf = self._kf
+            if kf[0] == s and kf[1] == n:
                 kc = self._kf_cache
                 kc[:, n, :n] = k
                 kc[:, :n, n] = k
                 kc[:, n, n] = a["sf2"][s]
-                self._kf_n = n + 1
+                kf[1] = n + 1
             V = be.solve_all(s, n, k)  # [p, n] (in place on k)
             d2 = c - (V * V).sum(1)
             dd = xp.sqrt(be.maximum(d2, 1e-12 * c))
             L[s, :, n, :n] = V
             L[s, :, n, n] = dd
+            L[s, :, n, n + 1 :] = 0.0  # keep the strict upper triangle zero (stale slot data)
             z[s, :, n] = (y - (V * z[s, :, :n]).sum(1)) / dd
         a["X"][s, n] = x
         a["Y"][s, n] = y
@@ -683,7 +696,7 @@ class LoGGP(nn.Module):
     # ------------------------------------------------------------------------------------------
     # online hyperparameters, eqs. (7)-(8)
     # ------------------------------------------------------------------------------------------
-    def _lml_grad(self, s: int, i: int, Kf: Any = None) -> Any:
+    def _lml_grad(self, s: int, i: int, Kf: Any = None, Xc: Any = None) -> Any:
         """Gradient of eq. (3) w.r.t. theta~ = [log l, log sigma_f, log sigma_n] via eq. (7).
 
         With ``W = alpha alpha^T - K~^{-1}`` and ``A = W o K_f``:
@@ -699,11 +712,11 @@ class LoGGP(nn.Module):
         sf2, sn2 = float(a["sf2"][s, i]), float(a["sn2"][s, i])
         Kinv = be.chol_inverse_slot(s, i, n)
         alpha = be.solve_t(s, i, n, a["z"][s, i, :n])
-        U = (Xs - Xs.mean(0)) * inv_ls
+        if Xc is None:
+            Xc = Xs - Xs.mean(0)
+        U = Xc * inv_ls
         if Kf is None:
-            sq = (U * U).sum(1)
-            r2 = be.clamp_min(sq[:, None] + sq[None, :] - 2.0 * (U @ U.T), 0.0)
-            Kf = sf2 * xp.exp(-0.5 * r2)
+            Kf = self._kmat(Xc, inv_ls, sf2, centred=True)
         W = alpha[:, None] * alpha[None, :] - Kinv  # alpha alpha^T - K~^{-1}
         A = W * Kf
         rs = A.sum(1)
@@ -713,7 +726,7 @@ class LoGGP(nn.Module):
         g[self.input_dim + 1] = sn2 * (W.diagonal().sum())
         return g
 
-    def _hyper_step(self, s: int) -> bool:
+    def _hyper_step(self, s: int) -> bool:  # noqa: C901 - one sequential numerical recipe
         """One RPROP (iRprop-) or steepest-ascent step of the leaf's LML per output, eq. (8).
 
         The leaf is refactorised with the new hyperparameters; if that fails the old
@@ -725,14 +738,16 @@ class LoGGP(nn.Module):
             return False
         d = self.input_dim
         Xs = a["X"][s, :n]
+        Xc = Xs - Xs.mean(0)
         lo, hi = math.log(self.hyper_range[0]), math.log(self.hyper_range[1])
         lo_n = math.log(self.noise_min)
         smin, smax = self.rprop_step_bounds
-        cache = self._kf_cache if (self._kf_slot == s and self._kf_n == n) else None
-        self._kf_slot = -1  # rewritten below once every output has a new factor
+        kf = self._kf
+        cache = self._kf_cache if (kf[0] == s and kf[1] == n) else None
+        kf[0] = -1  # rewritten below once every output has a new factor
         ok_all = True
         for i in range(self.output_dim):
-            g = self._lml_grad(s, i, None if cache is None else cache[i, :n, :n])
+            g = self._lml_grad(s, i, None if cache is None else cache[i, :n, :n], Xc)
             if not be.all_finite(g):
                 ok_all = False
                 continue
@@ -760,7 +775,7 @@ class LoGGP(nn.Module):
             inv_ls = xp.exp(-new[:d])
             sf2 = math.exp(2.0 * float(new[d]))
             sn2 = math.exp(2.0 * float(new[d + 1]))
-            Kf = self._kmat(Xs, inv_ls, sf2)
+            Kf = self._kmat(Xc, inv_ls, sf2, centred=True)
             K = be.copy(Kf)
             be.add_diag_(K, sn2)
             Lc = be.cholesky(K)
@@ -772,6 +787,7 @@ class LoGGP(nn.Module):
                 continue
             self._kf_cache[i, :n, :n] = Kf
             a["L"][s, i, :n, :n] = Lc
+            a["L"][s, i, :n, n:] = 0.0
             a["z"][s, i, :n] = be.solve(s, i, n, a["Y"][s, :n, i])
             a["log_ls"][s, i] = new[:d]
             a["log_sf"][s, i] = new[d]
@@ -786,7 +802,7 @@ class LoGGP(nn.Module):
         if ok_all:
             # noise-free K of this leaf at its new hyperparameters: the next rank-one add extends
             # it by the kernel row it computes anyway, so the next step needs no kernel matrix
-            self._kf_slot, self._kf_n = s, n
+            kf[0], kf[1] = s, n
         return ok_all
 
     # ------------------------------------------------------------------------------------------

@@ -200,8 +200,8 @@ def test_cached_kernel_matrix_path_equals_recomputation() -> None:
     b = _model(100, hyper_update="rprop")
     for j in range(80):
         a.update(torch.tensor(X[j]), torch.tensor(Y[j]))
-        b._kf_slot = -1  # invalidate: b recomputes K_f every time
+        b._kf[0] = -1  # invalidate: b recomputes K_f every time
         b.update(torch.tensor(X[j]), torch.tensor(Y[j]))
-    assert a._kf_slot == 0 and a._kf_n == 80
+    assert a._kf == [0, 80]
     for k in ("log_ls", "log_sf", "log_sn", "L", "z", "rp_step"):
         assert torch.allclose(getattr(a, k), getattr(b, k), atol=1e-10, rtol=0), k

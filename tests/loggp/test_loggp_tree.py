@@ -70,6 +70,13 @@ def test_tree_invariants_and_split_rule() -> None:
     assert len(inner) == len(leaves) - 1
     for n in inner:  # overlap is the configured ratio of a positive extent
         assert t["overlap"][n] > 0
+    # storage invariant used by the potri symmetrisation: rows < count have a zero strict upper part
+    mh = _model(hyper_update="rprop")
+    mh.update(X, Y)
+    for leaf in mh.leaf_ids():
+        sl = int(mh.node_slot[leaf])
+        c = int(mh.count[sl])
+        assert torch.count_nonzero(torch.triu(mh.L[sl, :, :c, :], diagonal=1)) == 0
     # the root split: dimension of largest spread (in length-scale units, isotropic here) at the mean
     ext = X.max(0).values - X.min(0).values
     j = int(ext.argmax())
