@@ -167,10 +167,27 @@ class SEARDKernel(StationaryKernel):
         sf2 = (2.0 * self.raw_log_signal_std).exp().to(x1.dtype)
         if torch.is_grad_enabled():
             return sf2[..., None, None] * torch.exp(-0.5 * scaled_sqdist(z1, z2))
-        # inference path: one n x m buffer, all updates in place
-        K = scaled_sqdist(z1, z2)
-        K.mul_(-0.5).exp_()
-        return K.mul_(sf2[..., None, None])
+        # inference path: one n x m buffer, 3 passes over it after the GEMM:
+        # log k = a.b - |a|^2/2 - |b|^2/2 + log sf^2  (centred as in scaled_sqdist)
+        c = z2.mean(-2, keepdim=True)
+        a = z1 - c
+        b = z2 - c
+        half_an = 0.5 * (a * a).sum(-1, keepdim=True)  # [..., n, 1]
+        log_sf2 = (2.0 * self.raw_log_signal_std).to(x1.dtype)[..., None, None]
+        row = log_sf2 - 0.5 * (b * b).sum(-1, keepdim=True).transpose(-1, -2)  # [..., 1, m]
+        bt = b.transpose(-1, -2)
+        if a.dim() == 2 and bt.dim() == 2 and row.dim() <= 2:
+            K = torch.addmm(row.reshape(1, -1), a, bt)
+        else:
+            shape = torch.broadcast_shapes(a.shape[:-2], bt.shape[:-2], row.shape[:-2])
+            K = torch.baddbmm(
+                row.expand(*shape, 1, bt.shape[-1]).reshape(-1, 1, bt.shape[-1]),
+                a.expand(*shape, *a.shape[-2:]).reshape(-1, *a.shape[-2:]),
+                bt.expand(*shape, *bt.shape[-2:]).reshape(-1, *bt.shape[-2:]),
+            ).reshape(*shape, a.shape[-2], bt.shape[-1])
+        K.sub_(half_an)
+        torch.minimum(K, log_sf2, out=K)  # exponent <= log sf^2 (rounding guard, k <= sf^2)
+        return K.exp_()
 
     def diag(self, x: Tensor) -> Tensor:
         """Prior variance ``k(x, x) = sigma_f^2``, shape ``[*batch, n]`` for ``x [n, d]``."""

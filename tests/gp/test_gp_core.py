@@ -289,3 +289,21 @@ def test_dtype_conversion_refreshes_cache():
     gp = gp.to(torch.float32)
     m32, v32 = gp.predict(Xs.float())
     assert m32.dtype == torch.float32 and (m32.double() - m64).abs().max() < 1e-3
+
+
+@pytest.mark.parametrize(
+    "s1,s2", [((4, 10, 3), (4, 7, 3)), ((10, 3), (4, 7, 3)), ((2, 4, 10, 3), (2, 4, 7, 3)), ((4, 10, 3), (7, 3))]
+)
+def test_kernel_leading_batch_dims_inference_path_matches_autograd_path(s1, s2):
+    g = torch.Generator().manual_seed(2)
+    k = SEARDKernel(3, lengthscale=[0.5, 1.0, 2.0], signal_std=1.5)
+    x1 = torch.randn(*s1, generator=g, dtype=D64)
+    x2 = torch.randn(*s2, generator=g, dtype=D64)
+    with torch.no_grad():
+        fast = k(x1, x2)  # fused in-place path
+    ref = k(x1, x2).detach()  # autograd path
+    diff = (x1.unsqueeze(-2) - x2.unsqueeze(-3)) / torch.tensor([0.5, 1.0, 2.0], dtype=D64)
+    closed = 1.5**2 * torch.exp(-0.5 * (diff**2).sum(-1))
+    assert fast.shape == closed.shape
+    torch.testing.assert_close(fast, closed, rtol=0, atol=1e-13)
+    torch.testing.assert_close(ref, closed, rtol=0, atol=1e-13)
