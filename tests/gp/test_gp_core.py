@@ -307,3 +307,22 @@ def test_kernel_leading_batch_dims_inference_path_matches_autograd_path(s1, s2):
     assert fast.shape == closed.shape
     torch.testing.assert_close(fast, closed, rtol=0, atol=1e-13)
     torch.testing.assert_close(ref, closed, rtol=0, atol=1e-13)
+
+
+def test_full_covariance_and_noisy_predictive_variance():
+    X, Y, Xs = _data(p=2)
+    gp = _make_gp(3, 2, LS, SF, SN).set_data(X, Y)
+    _, cov = gp.predict(Xs, full_cov=True)
+    _, var_n = gp.predict(Xs, include_noise=True)
+    assert cov.shape == (2, 25, 25)
+    for j in range(2):
+        ls = np.array(LS[j])
+
+        def k(A, B):
+            diff = (A.numpy()[:, None] - B.numpy()[None]) / ls
+            return SF[j] ** 2 * np.exp(-0.5 * (diff**2).sum(-1))
+
+        Kt = k(X, X) + SN[j] ** 2 * np.eye(40)
+        ref = k(Xs, Xs) - k(Xs, X) @ np.linalg.solve(Kt, k(X, Xs))
+        np.testing.assert_allclose(cov[j].numpy(), ref, atol=1e-10)
+        np.testing.assert_allclose(var_n[:, j].numpy(), np.diag(ref) + SN[j] ** 2, atol=1e-10)
