@@ -114,7 +114,7 @@ class MapController(nn.Module):
         kp: float = 6.0,
         kd: float = 0.8,
         dt: float = 0.02,
-        stim_max: float = 55.0,
+        stim_max: float = 60.0,
         rate_limit: float = 150.0,
         T_a: float = 0.26,
         T_c: float = 0.08,
@@ -229,7 +229,7 @@ class PIDStimController(nn.Module):
         kd: float = 40.0,
         bias: float = 25.0,
         dt: float = 0.02,
-        stim_max: float = 55.0,
+        stim_max: float = 60.0,
         rate_limit: float = 150.0,
     ) -> None:
         super().__init__()

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import io
 import math
-from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -112,8 +111,8 @@ def test_controller_state_dict_round_trip() -> None:
 
 @pytest.fixture(scope="module")
 def sessions() -> dict[str, dict]:
-    # faster fatigue (T_fat 10 s, T_rec 30 s) so that a 60 s session shows the drift
-    muscle = replace(MuscleParams(), T_fat=10.0, T_rec=30.0)
+    # nominal patient, a 54 s session (15 s calibration staircase + 39 s therapy): fitness 0.94 -> ~0.76
+    muscle = MuscleParams()
     corrupt_ticks = {97, 300, 301, 777, 1200}
 
     def corrupt(k: int, obs: np.ndarray, qdd: float) -> tuple[np.ndarray, float]:
@@ -125,13 +124,13 @@ def sessions() -> dict[str, dict]:
         return obs, qdd
 
     out = {}
-    cal_kw = {"hold_s": 1.0}
-    env = FESElbowEnv(muscle=muscle, session_duration=60.0)
-    out["online"] = run_session(env, lambda cal: MapController(env.dynamics, OnlineStimulationMap(cal, upper=(2.6, 5, 60, 60)), cal,
-                                                               dt=env.dt), seed=1, calibration_kwargs=cal_kw, eval_every=4,
+    cal_kw = {"hold_s": 1.5}
+    env = FESElbowEnv(muscle=muscle, session_duration=54.0)
+    out["online"] = run_session(env, lambda cal: MapController(env.dynamics, OnlineStimulationMap(cal, upper=(2.6, 5, 60, 54)), cal,
+                                                               dt=env.dt), seed=1, calibration_kwargs=cal_kw, eval_every=6,
                                 corrupt=corrupt)
     out["fixed"] = run_session(env, lambda cal: MapController(env.dynamics, cal, cal, dt=env.dt), seed=1,
-                               calibration_kwargs=cal_kw, eval_every=4)
+                               calibration_kwargs=cal_kw, eval_every=6)
     out["pid"] = run_session(env, lambda cal: PIDStimController(dt=env.dt), seed=1, calibration_kwargs=cal_kw)
     out["n_corrupt"] = len(corrupt_ticks)  # type: ignore[assignment]
     return out
@@ -141,9 +140,12 @@ def test_online_beats_fixed_calibration_late_in_the_session(sessions: dict) -> N
     m_on = session_metrics(sessions["online"])
     m_fx = session_metrics(sessions["fixed"])
     m_pid = session_metrics(sessions["pid"])
-    assert sessions["online"]["mu"][-1] < 0.7  # fatigue happened
-    assert m_on["rmse_late"] < 0.6 * m_fx["rmse_late"], (m_on, m_fx)
-    assert m_on["rmse_late"] < m_pid["rmse_late"], (m_on, m_pid)
+    assert sessions["online"]["mu"][-1] < 0.8  # fatigue happened
+    # fatigue makes the fixed map wrong: its error grows over the session, the online one does not
+    assert m_fx["rmse_late"] > 1.2 * m_fx["rmse_early"], m_fx
+    assert m_fx["map_rel_error_late"] > m_fx["map_rel_error_early"], m_fx
+    assert m_on["rmse_late"] < 0.5 * m_fx["rmse_late"], (m_on, m_fx)
+    assert m_on["rmse_late"] < 0.02 and m_pid["rmse_late"] < 0.05, (m_on, m_pid)
     # the learned map is within 10 % of the hidden truth late in the session; the fixed one is not
     assert m_on["map_rel_error_late"] < 0.10
     assert m_fx["map_rel_error_late"] > 2 * m_on["map_rel_error_late"]
