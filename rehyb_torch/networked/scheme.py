@@ -284,7 +284,7 @@ class NetworkedLoGGP(nn.Module):
         """
         x = self._check_x(x)
         w = self.tree.weights(x.tolist())
-        mean, var, missing = aggregate(x, w, self.local.resident, self.hyp)
+        mean, var, missing = aggregate(x, w, self.local.resident, self.hyp, self.p)
         self.last_missing = missing
         self.stats.predictions += 1
         if missing:
@@ -306,7 +306,7 @@ class NetworkedLoGGP(nn.Module):
     def predict_full(self, x: Tensor) -> tuple[Tensor, Tensor]:
         """Full-tree prediction eq. (8) (oracle of Theorem 1): ``x [d] -> mean [p], var []``."""
         x = self._check_x(x)
-        mean, var, _ = aggregate(x, self.tree.weights(x.tolist()), self.all_leaves(), self.hyp)
+        mean, var, _ = aggregate(x, self.tree.weights(x.tolist()), self.all_leaves(), self.hyp, self.p)
         return mean, var
 
     def eta(self, X: Tensor, leaves: dict[int, LeafGP] | None = None, L_f: Tensor | float = 0.0) -> Tensor:
@@ -413,6 +413,8 @@ class NetworkedLoGGP(nn.Module):
             raise ValueError(f"y must be a tensor of shape [{self.p}], got {getattr(y, 'shape', type(y))}")
         if not bool(torch.isfinite(y).all()):
             raise ValueError("y must be finite (no NaN/inf)")
+        if not math.isfinite(t):
+            raise ValueError(f"t must be a finite time in seconds, got {t}")
         y = y.to(self.dtype)
         if self.learning and t > self._stop_at + 1e-12:
             self._stop(self._stop_at, "theorem2")

@@ -379,13 +379,14 @@ class TreeStructure:
         )
 
 
-def aggregate(x: Tensor, weights: dict[int, float], leaves: dict[int, LeafGP], hyp: GPHyper) -> tuple[Tensor, Tensor, list[int]]:
+def aggregate(x: Tensor, weights: dict[int, float], leaves: dict[int, LeafGP], hyp: GPHyper,
+              p: int | None = None) -> tuple[Tensor, Tensor, list[int]]:
     """Generalised product of experts over the leaves present in ``leaves`` (eq. (8) / (13)).
 
     ``x [d]``; ``weights`` maps active leaf id -> omega_l(x). Leaves absent from ``leaves`` are
     skipped (eq. (13) with A-hat = the available leaves). Returns mean ``[p]``, variance
     sigma-tilde^2 ``[]`` and the list of active leaf ids that were missing. With no available
-    active leaf, the prior (mean 0, variance sigma_f^2) is returned.
+    active leaf, the prior (mean 0 ``[p]``, variance sigma_f^2) is returned.
     """
     missing: list[int] = []
     num = None
@@ -400,7 +401,8 @@ def aggregate(x: Tensor, weights: dict[int, float], leaves: dict[int, LeafGP], h
         prec += r
         num = mu * r if num is None else num + mu * r
     if num is None or prec <= 0.0:
-        p = next(iter(leaves.values())).Y.shape[1] if leaves else 1
+        if p is None:
+            p = next(iter(leaves.values())).Y.shape[1] if leaves else 1
         return torch.zeros(p, dtype=x.dtype, device=x.device), torch.tensor(hyp.signal_std**2, dtype=x.dtype), missing
     s2 = 1.0 / prec
     return num * s2, torch.tensor(s2, dtype=x.dtype), missing

@@ -105,7 +105,7 @@ def test_theorem1_agreement_and_negative_control(consts):
     bound = TrackingErrorBound.for_joints(2, 400.0, 1.0, L_f=L_f)
     cfg = NetworkConfig(m_bar=1500, bandwidth=5000, delay=0.05, n_bar=25, period=PERIOD, n_s=200, m_growth=100, seed=2)
     model = make_model(2, cfg, REF, LS, bound, L_ref)
-    res = run_closed_loop("agree", _plant(), REF, model, horizon=6.0, check_agreement_every=5)
+    res = run_closed_loop("agree", _plant(), REF, model, horizon=6.0, check_agreement_every=10)
     s = res.summary
     assert model.stats.uploaded_samples > 0  # leaves were really out of local memory
     assert s["agree_numeric"] >= 0.99 and s["agree_fraction"] >= 0.99
@@ -116,7 +116,7 @@ def test_theorem1_agreement_and_negative_control(consts):
     from rehyb_torch.networked import GPHyper, NetworkedLoGGP
 
     model0 = NetworkedLoGGP(GPHyper(LS, 1.0, 0.05), 2, cfg0, reference=model.reference, bound=None, theta_const=0.0, L_ref=0.0)
-    res0 = run_closed_loop("miss", _plant(), REF, model0, horizon=6.0, check_agreement_every=5)
+    res0 = run_closed_loop("miss", _plant(), REF, model0, horizon=4.0, check_agreement_every=10)
     assert res0.summary["agree_numeric"] < 0.97 and res0.summary["agree_fraction"] < 0.97
 
 

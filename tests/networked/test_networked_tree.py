@@ -160,6 +160,11 @@ def test_state_dict_round_trip_and_bad_input():
             m.observe(bad_x, bad_y, 1.0)
     assert m.n_samples == 60
     torch.testing.assert_close(m.predict(xq)[0], a, rtol=0, atol=0)
+    with pytest.raises(ValueError, match="t must"):
+        m.observe(xq, torch.zeros(2, dtype=torch.float64), float("nan"))
+    # no data yet: the prior, with the right output shape
+    m0, v0 = NetworkedLoGGP(hyp, 2, cfg).predict(xq)
+    assert m0.shape == (2,) and float(m0.abs().max()) == 0.0 and float(v0) == pytest.approx(1.0)
     with pytest.raises(ValueError, match="lengthscale"):
         GPHyper((1.0, -1.0))
     with pytest.raises(ValueError, match="m_bar"):
