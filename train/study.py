@@ -24,7 +24,7 @@ from study_report import LABELS, fmt  # noqa: E402
 
 __all__ = ["build_parser", "config_from_args", "main"]
 
-CONTROLLERS = ("low_gain", "high_gain", "gp", "tuned_pd", "ppo", "sac")
+CONTROLLERS = ("low_gain", "high_gain", "gp", "gp_fixed", "tuned_pd", "ppo", "sac")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -39,7 +39,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--full", action="store_true", help="paper-scale study: 5 repetitions per run, 500k PPO / 100k SAC steps, residual RL variants")
     p.add_argument("--participants", type=int, default=None, help=f"number of study participants (default {d.n_participants})")
     p.add_argument("--repetitions", type=int, default=None, help=f"rounded-rectangle repetitions per run (default {d.repetitions}, --full 5)")
-    p.add_argument("--test-runs", type=int, default=None, help=f"test runs per controller per participant (default {d.test_runs})")
+    p.add_argument("--test-runs", type=int, default=None, help=f"test runs per controller per participant (default {d.test_runs}, --full 4 as the paper)")
     p.add_argument("--train-runs", type=int, default=None, help=f"training runs per controller per participant (default {d.train_runs})")
     p.add_argument("--seed", type=int, default=None, help=f"seed of participants, run order and learners (default {d.seed})")
     p.add_argument("--ppo-timesteps", type=int, default=None, help=f"PPO training timesteps (default {d.ppo_timesteps}, --full 500000)")
@@ -47,6 +47,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rl-train-participants", type=int, default=None, help=f"randomised RL training participants (default {d.rl_train_participants})")
     p.add_argument("--residual-rl", action="store_true", help="also train/evaluate residual PPO/SAC acting on top of CTC + low-gain PD (on in --full)")
     p.add_argument("--controllers", type=str, default=",".join(CONTROLLERS), help="comma-separated subset of " + ",".join(CONTROLLERS))
+    p.add_argument("--lap-time", type=float, default=None, help="lap time of the rounded rectangle [s] (default 10, as the env)")
     p.add_argument("--no-surrogate", action="store_true", help="do not run the session of the surrogate participant")
     p.add_argument("--load-policies", type=Path, default=None, help="folder with saved policies (ppo.zip, sac.zip, ...): evaluate without retraining")
     p.add_argument("--no-progress", action="store_true", help="disable tqdm progress bars")
@@ -71,6 +72,10 @@ def config_from_args(a: argparse.Namespace) -> StudyConfig:
         ctrls = ctrls + tuple(f"{c}_residual" for c in ("ppo", "sac") if c in ctrls)
     kw["controllers"] = ctrls
     kw["include_surrogate"] = not a.no_surrogate
+    if a.lap_time is not None:
+        if not a.lap_time > 0:
+            raise SystemExit(f"--lap-time must be > 0, got {a.lap_time}")
+        kw["lap_time"] = a.lap_time
     if a.load_policies is not None:
         kw["load_policies"] = str(a.load_policies)
     return StudyConfig.full_scale(**kw) if a.full else StudyConfig(**kw)

@@ -29,10 +29,11 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from study_metrics import RunSpec, make_schedule, max_force_norm, sae, summarise, gp_beats_fraction, tuning_cost
+from study_metrics import gp_beats_fraction, gp_beats_fraction_per_tick, make_schedule, max_force_norm, sae, summarise, tuning_cost
 
 __all__ = [
     "StudyConfig",
+    "StageDynamics",
     "PDController",
     "GPController",
     "PolicyController",
@@ -40,6 +41,12 @@ __all__ = [
     "make_study_env",
     "tune_pd",
     "train_rl",
+    "RLEnv",
+    "gp_kwargs",
+    "gp_input_scale",
+    "GP_VARIANTS",
+    "rl_make_env",
+    "obs_scale_for",
     "run_study",
     "ENV_ID",
 ]
@@ -72,20 +79,28 @@ class StudyConfig:
     n_participants: int = 9
     repetitions: int = 1
     train_runs: int = 1
-    test_runs: int = 4
+    test_runs: int = 2
     seed: int = 0
     control_rate: float = 200.0
-    controllers: tuple[str, ...] = ("low_gain", "high_gain", "gp", "tuned_pd", "ppo", "sac")
+    controllers: tuple[str, ...] = ("low_gain", "high_gain", "gp", "gp_fixed", "tuned_pd", "ppo", "sac")
     ppo_timesteps: int = 20_000
-    sac_timesteps: int = 2_000
+    sac_timesteps: int = 3_000
+    lap_time: float = 10.0
     rl_train_participants: int = 16
     rl_episode_repetitions: int = 1
     rl_residual: bool = False
-    tune_kp_grid: tuple[float, ...] = (1.0, 3.0, 10.0, 20.0, 35.0, 60.0, 100.0, 200.0, 600.0)
+    rl_residual_scale: float = 20.0
+    tune_kp_grid: tuple[float, ...] = (1.0, 5.0, 20.0, 35.0, 60.0, 100.0, 200.0, 350.0, 600.0)
     tune_force_weight: float = 1.0
     tune_tolerance: float = 0.05
-    gp_n_bar: int = 100
-    gp_persist: bool = True
+    gp_n_bar: int = 50
+    gp_length_q: float = 0.3
+    gp_length_qd: float = 0.3
+    gp_length_qdd: float = 2.0
+    gp_length_t: float = 1.0
+    gp_signal_std: float = 10.0
+    gp_noise_std: float = 1.0
+    gp_persist: bool = False
     include_surrogate: bool = True
     full: bool = False
     load_policies: str | None = None
@@ -94,7 +109,7 @@ class StudyConfig:
     @staticmethod
     def full_scale(**kw: Any) -> "StudyConfig":
         """Paper-scale study: five repetitions per run, larger RL budgets."""
-        base = dict(repetitions=5, ppo_timesteps=500_000, sac_timesteps=100_000, rl_episode_repetitions=1,
+        base = dict(repetitions=5, test_runs=4, ppo_timesteps=500_000, sac_timesteps=100_000, rl_episode_repetitions=1,
                     rl_residual=True, full=True)
         base.update(kw)
         return StudyConfig(**base)
@@ -102,57 +117,102 @@ class StudyConfig:
 
 # --------------------------------------------------------------------------- environment adapter
 def make_study_env(participant: Any, cfg: StudyConfig, repetitions: int | None = None, **kw: Any) -> gym.Env:
-    """The manipulandum env for one participant, ``repetitions`` references per episode."""
+    """The manipulandum env for one participant, ``repetitions`` laps of the rounded rectangle per run."""
     import rehyb_envs  # noqa: F401  (registers the ids)
+    from rehyb_envs.references import rounded_rectangle
 
-    return gym.make(
-        ENV_ID,
-        participant=participant,
-        control_rate=cfg.control_rate,
-        repetitions=cfg.repetitions if repetitions is None else repetitions,
-        **kw,
-    )
+    reps = cfg.repetitions if repetitions is None else repetitions
+    return gym.make(ENV_ID, participant=participant, control_rate=cfg.control_rate,
+                    reference=rounded_rectangle(lap_time=cfg.lap_time, repetitions=reps), **kw)
 
 
 def _env_state(env: gym.Env) -> tuple[np.ndarray, np.ndarray]:
     """Measured joint position and velocity ``[d], [d]`` of the device."""
     u = env.unwrapped
-    return np.asarray(u.q, float).copy(), np.asarray(u.qd, float).copy()
-
-
-def _force_to_action(env: gym.Env, force: np.ndarray) -> np.ndarray:
-    """Convert a force [N] into the env's action (identity when the action space is in newtons)."""
-    scale = float(getattr(env.unwrapped, "action_scale", 1.0))
-    return (force / scale).astype(env.action_space.dtype)
+    return np.array(u.data.qpos, dtype=float), np.array(u.data.qvel, dtype=float)
 
 
 def _force_limit(env: gym.Env) -> np.ndarray:
-    u = env.unwrapped
-    lim = getattr(u, "u_max", None)
-    if lim is None:
-        lim = env.action_space.high * float(getattr(u, "action_scale", 1.0))
-    return np.broadcast_to(np.asarray(lim, float), (2,)).copy()
+    """Per-axis actuator force limit [N] (the env's action is the force itself)."""
+    return np.asarray(env.unwrapped.u_max, dtype=float).copy()
+
+
+class StageDynamics:
+    """Known model of the manipulandum (paper 1 Assumption 1): two orthogonal linear stages, so
+    ``H = diag(m_x + m_y, m_y)`` is constant, ``C = 0`` and ``g = 0`` (horizontal plane).
+
+    :meth:`from_env` reads ``H`` from the env's torch model and *verifies* the structure at random
+    states (raises ``ValueError`` otherwise); the study then evaluates eqs. (11) and (14) in closed
+    form, far faster than the generic chain model inside the 200 Hz Python loop. Torch methods
+    follow the ``rehyb_torch.dynamics`` contract (``[..., d]`` batched).
+    """
+
+    def __init__(self, H: np.ndarray) -> None:
+        H = np.asarray(H, dtype=float)
+        if H.ndim != 2 or H.shape[0] != H.shape[1] or not np.all(np.isfinite(H)):
+            raise ValueError(f"H must be a finite square matrix, got shape {H.shape}")
+        if not np.allclose(H, H.T) or np.any(np.linalg.eigvalsh(H) <= 0):
+            raise ValueError("H must be symmetric positive definite")
+        self.H = H
+        self.dof = H.shape[0]
+        self._Ht = torch.as_tensor(H, dtype=torch.float64)
+
+    @classmethod
+    def from_env(cls, env: gym.Env, n_checks: int = 4, seed: int = 0, atol: float = 1e-8) -> "StageDynamics":
+        dyn = env.unwrapped.dynamics
+        d = int(env.unwrapped.dof)
+        H = dyn.inertia(torch.zeros(d, dtype=torch.float64)).detach().numpy().astype(float)
+        g = torch.Generator().manual_seed(seed)
+        for _ in range(n_checks):
+            q, qd, qdd = (0.2 * torch.randn(d, generator=g, dtype=torch.float64) for _ in range(3))
+            ref = dyn.inverse_dynamics(q, qd, qdd).detach().numpy()
+            if not np.allclose(ref, H @ qdd.numpy(), atol=atol, rtol=1e-9):
+                raise ValueError("env dynamics is not a constant-inertia stage model (H qdd + C qd + g != H0 qdd)")
+        return cls(H)
+
+    def inertia(self, q: torch.Tensor) -> torch.Tensor:
+        """``H`` ``[..., d, d]``."""
+        return self._Ht.to(q.dtype).expand(*q.shape[:-1], self.dof, self.dof)
+
+    def coriolis(self, q: torch.Tensor, qd: torch.Tensor) -> torch.Tensor:
+        """``C = 0`` ``[..., d, d]``."""
+        return torch.zeros(*q.shape[:-1], self.dof, self.dof, dtype=q.dtype)
+
+    def gravity(self, q: torch.Tensor) -> torch.Tensor:
+        """``g = 0`` ``[..., d]``."""
+        return torch.zeros_like(q)
+
+    def inverse_dynamics(self, q: torch.Tensor, qd: torch.Tensor, qdd: torch.Tensor) -> torch.Tensor:
+        """Eq. (11): ``u_hat = H qdd + C qd + g = H qdd``: ``[..., d]``."""
+        return qdd @ self._Ht.to(qdd.dtype).T
+
+    def ctc(self, q: np.ndarray, qd: np.ndarray, qd_ref: np.ndarray, qdd_ref: np.ndarray) -> np.ndarray:
+        """Eq. (14) in numpy: ``H qdd_ref + C qd_ref + g = H qdd_ref``: ``[d]``."""
+        return self.H @ qdd_ref
 
 
 # --------------------------------------------------------------------------- controllers
 class PDController:
-    """CTC + PD, eqs. (14)-(15), via ``rehyb_torch.control.CTCPD``."""
+    """CTC + PD, eqs. (14)-(15): ``u = H qdd_ref + C qd_ref + g - k_p e - k_d e_dot``, ``e = q - q_ref``.
+
+    Evaluated in numpy with :class:`StageDynamics` (tests check it equals
+    ``rehyb_torch.control.CTCPD`` on the env's torch model).
+    """
 
     learns = False
 
-    def __init__(self, dynamics: Any, kp: float, kd: float) -> None:
-        from rehyb_torch.control import CTCPD
-
+    def __init__(self, dynamics: StageDynamics, kp: float, kd: float) -> None:
+        if not (math.isfinite(kp) and math.isfinite(kd) and kp >= 0 and kd >= 0):
+            raise ValueError(f"kp, kd must be finite and >= 0, got {kp}, {kd}")
+        self.dyn = dynamics
         self.kp, self.kd = float(kp), float(kd)
-        self.ctrl = CTCPD(dynamics, kp, kd)
 
     def begin_run(self) -> None:
         pass
 
     def act(self, q: np.ndarray, qd: np.ndarray, ref: Mapping[str, np.ndarray], t: float, obs: Any) -> np.ndarray:
-        with torch.no_grad():
-            u = self.ctrl(*(torch.as_tensor(v, dtype=torch.float64) for v in (q, qd, ref["q_ref"], ref["qd_ref"], ref["qdd_ref"])))
-        return u.numpy().astype(float)
+        e, ed = q - ref["q_ref"], qd - ref["qd_ref"]
+        return self.dyn.ctc(q, qd, ref["qd_ref"], ref["qdd_ref"]) - self.kp * e - self.kd * ed
 
     def observe(self, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray, t: float, u: np.ndarray) -> None:
         pass
@@ -161,19 +221,23 @@ class PDController:
 class GPController(PDController):
     """CTC + low-gain PD + LoG-GP feedforward, eq. (13), learned online (eqs. (10)-(12)).
 
-    Per tick: the training pair of the previous tick is added, then the feedforward is predicted at
-    ``[q, qd, qdd_ref, t]`` (predict-then-update; see ``rehyb_torch.control.online_learning``).
-    ``update_predict_s`` collects the per-tick wall time of the LoG-GP update + prediction.
+    Per tick: the training pair of the previous tick (its ``q, qd``, the measured mean acceleration
+    of the interval, ``t`` and the applied, saturated ``u``) is added, then the feedforward is
+    predicted at ``[q, qd, qdd_ref, t]`` (predict-then-update; see
+    ``rehyb_torch.control.online_learning``). ``update_predict_s`` collects the per-tick wall time
+    of the LoG-GP update + prediction.
     """
 
     learns = True
 
-    def __init__(self, dynamics: Any, kp: float, kd: float, dof: int, input_scale: torch.Tensor, seed: int,
-                 n_bar: int = 100, persist: bool = True, **gp_kw: Any) -> None:
+    def __init__(self, dynamics: StageDynamics, kp: float, kd: float, input_scale: torch.Tensor, seed: int,
+                 n_bar: int = 50, persist: bool = True, gp_kwargs: Mapping[str, Any] | None = None) -> None:
         super().__init__(dynamics, kp, kd)
         from rehyb_torch.control.online_learning import OnlineResidualLearner
 
-        self._make = lambda: OnlineResidualLearner(dynamics, dof, input_scale=input_scale, n_bar=n_bar, seed=seed, **gp_kw)
+        kw = dict(gp_kwargs or {})
+        self._make = lambda: OnlineResidualLearner(dynamics, dynamics.dof, input_scale=input_scale, n_bar=n_bar,
+                                                   seed=seed, **kw)
         self.learner = self._make()
         self.persist = persist
         self.update_predict_s: list[float] = []
@@ -191,7 +255,7 @@ class GPController(PDController):
         try:
             ff = self.learner.step(q, qd, ref["qdd_ref"], t, prev=self._prev)
         except ValueError:
-            # a rejected measurement is not learned; the model is unchanged, keep controlling
+            # a rejected measurement is not learned (the model is unchanged); keep controlling
             self.rejected += 1
             ff = self.learner.feedforward(q, qd, ref["qdd_ref"], t)
         self.update_predict_s.append(time.perf_counter() - t0)
@@ -203,27 +267,26 @@ class GPController(PDController):
 
 
 class PolicyController:
-    """A stable-baselines3 policy acting on the env's observation (deterministic actions).
-
-    ``residual`` policies act in a wrapped action space: their force is ``base + scale * a``.
-    """
+    """A stable-baselines3 policy (deterministic) acting through :class:`RLEnv`'s conventions:
+    normalised observation in, action ``a in [-1, 1]^d`` out; force ``u_max * a`` (pure RL) or
+    ``CTC + low-gain PD + residual_scale * a`` (residual variant)."""
 
     learns = False
 
-    def __init__(self, model: Any, residual_base: PDController | None = None, residual_scale: float = 0.0) -> None:
-        self.model = model
-        self.base = residual_base
-        self.scale = residual_scale
+    def __init__(self, model: Any, obs_scale: np.ndarray, u_max: np.ndarray, residual_base: PDController | None = None,
+                 residual_scale: float = 20.0) -> None:
+        self.model, self.obs_scale, self.u_max = model, obs_scale, u_max
+        self.base, self.scale = residual_base, float(residual_scale)
 
     def begin_run(self) -> None:
         pass
 
     def act(self, q: np.ndarray, qd: np.ndarray, ref: Mapping[str, np.ndarray], t: float, obs: Any) -> np.ndarray:
-        a, _ = self.model.predict(obs, deterministic=True)
-        a = np.asarray(a, float).reshape(-1)
+        a, _ = self.model.predict((np.asarray(obs, float) / self.obs_scale).astype(np.float32), deterministic=True)
+        a = np.clip(np.asarray(a, float).reshape(-1), -1.0, 1.0)
         if self.base is not None:
-            return self.base.act(q, qd, ref, t, obs) + self.scale * np.clip(a, -1, 1)
-        return a * float(getattr(self, "action_scale", 1.0))
+            return self.base.act(q, qd, ref, t, obs) + self.scale * a
+        return self.u_max * a
 
     def observe(self, *args: Any) -> None:
         pass
@@ -258,7 +321,7 @@ def run_episode(env: gym.Env, controller: Any, seed: int, keep_trace: bool = Fal
         pos.append(q.copy())
         pos_ref.append(ref["q_ref"].copy())
         forces.append(u.copy())
-        obs, r, term, trunc, info = env.step(_force_to_action(env, u))
+        obs, r, term, trunc, info = env.step(u)
         ret += float(r)
         q1, qd1 = _env_state(env)
         qdd = np.asarray(info["qdd"], float) if "qdd" in info else (qd1 - qd) / dt
@@ -270,7 +333,8 @@ def run_episode(env: gym.Env, controller: Any, seed: int, keep_trace: bool = Fal
             break
         ref = _refs(info)
     P, R, U = np.asarray(pos), np.asarray(pos_ref), np.asarray(forces)
-    out = {"sae": sae(P, R), "max_force": max_force_norm(U), "failure": failure, "ticks": k,
+    planned = int(round(float(env.unwrapped.reference.duration) / dt))
+    out = {"sae": sae(P, R), "max_force": max_force_norm(U), "failure": failure, "ticks": k, "ticks_planned": planned,
            "duration_s": k * dt, "return": ret}
     if keep_trace:
         out["trace"] = {"pos": P, "pos_ref": R}
@@ -310,145 +374,161 @@ def tune_pd(env: gym.Env, dynamics: Any, cfg: StudyConfig, seed: int) -> tuple[f
 
 
 # --------------------------------------------------------------------------- RL baselines
-class RandomParticipantEnv(gym.Env):
-    """Training env for RL: each episode runs on a participant drawn at random (seeded) from a
-    pool of freshly generated participants (disjoint seeds from the study's), same reward.
+def obs_scale_for(env: gym.Env) -> np.ndarray:
+    """Fixed observation normaliser of the RL policies ``[5 d + 1]``: workspace limit for
+    positions, 0.5 m/s for velocities, 1 m/s^2 for the reference acceleration, the run duration
+    for ``t`` (``obs = [q, qd, q_ref, qd_ref, qdd_ref, t]``, see ``rehyb_envs.base``)."""
+    u = env.unwrapped
+    d = int(u.dof)
+    lim = float(np.max(u.safety_limits)) if u.safety_limits is not None else 1.0
+    return np.concatenate([np.full(d, lim), np.full(d, 0.5), np.full(d, lim), np.full(d, 0.5), np.full(d, 1.0),
+                           [float(u.reference.duration)]])
 
-    ``residual``: the action ``a in [-1, 1]^d`` is added, scaled by ``residual_scale`` [N], to the
-    CTC + low-gain PD force (the residual variant)."""
+
+class RLEnv(gym.Env):
+    """Training env of the RL baselines: same env and reward as the study, each episode on a
+    participant drawn at random (seeded) from a pool of generated participants whose seeds are
+    disjoint from the study's. Observation normalised by :func:`obs_scale_for` (float32), action
+    ``a in [-1, 1]^d``: force ``u_max * a`` (pure RL) or, with ``residual_base``,
+    ``CTC + low-gain PD + residual_scale * a`` (residual variant), saturated at ``u_max``."""
 
     metadata = {"render_modes": []}
 
     def __init__(self, envs: Sequence[gym.Env], seed: int, residual_base: PDController | None = None,
                  residual_scale: float = 20.0) -> None:
         super().__init__()
+        if not envs:
+            raise ValueError("envs must be non-empty")
         self.envs = list(envs)
         self.rng = np.random.default_rng(seed)
         self.cur = self.envs[0]
-        self.observation_space = self.cur.observation_space
-        self.base = residual_base
-        self.scale = float(residual_scale)
-        if residual_base is None:
-            self.action_space = self.cur.action_space
-        else:
-            d = self.cur.action_space.shape[0]
-            self.action_space = gym.spaces.Box(-1.0, 1.0, (d,), np.float32)
-        self._ref: dict[str, np.ndarray] | None = None
-        self._t = 0
+        d = int(self.cur.unwrapped.dof)
+        self.obs_scale = obs_scale_for(self.cur)
+        self.u_max = _force_limit(self.cur)
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (5 * d + 1,), np.float32)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (d,), np.float32)
+        self.base, self.scale = residual_base, float(residual_scale)
+        self._ref: dict[str, np.ndarray] = {}
+        self._k = 0
 
-    def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[Any, dict]:
+    def _o(self, obs: np.ndarray) -> np.ndarray:
+        return (np.asarray(obs, float) / self.obs_scale).astype(np.float32)
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
+        super().reset(seed=seed)
         if seed is not None:
             self.rng = np.random.default_rng(seed)
         self.cur = self.envs[int(self.rng.integers(len(self.envs)))]
         obs, info = self.cur.reset(seed=int(self.rng.integers(2**31 - 1)), options=options)
-        self._ref = _refs(info)
-        self._t = 0
-        return obs, info
+        self._ref, self._k = _refs(info), 0
+        return self._o(obs), info
 
-    def step(self, action: np.ndarray) -> tuple[Any, float, bool, bool, dict]:
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict]:
+        a = np.clip(np.asarray(action, float).reshape(-1), -1.0, 1.0)
         if self.base is not None:
             q, qd = _env_state(self.cur)
-            dt = 1.0 / float(getattr(self.cur.unwrapped, "control_rate", 200.0))
-            f = self.base.act(q, qd, self._ref, self._t * dt, None) + self.scale * np.clip(np.asarray(action, float), -1, 1)
-            f = np.clip(f, -_force_limit(self.cur), _force_limit(self.cur))
-            action = _force_to_action(self.cur, f)
-        obs, r, term, trunc, info = self.cur.step(action)
-        self._t += 1
-        if not (term or trunc):
-            self._ref = _refs(info)
-        return obs, float(r), bool(term), bool(trunc), info
+            f = self.base.act(q, qd, self._ref, self._k / float(self.cur.unwrapped.control_rate), None) + self.scale * a
+        else:
+            f = self.u_max * a
+        obs, r, term, trunc, info = self.cur.step(np.clip(f, -self.u_max, self.u_max))
+        self._k += 1
+        self._ref = _refs(info)
+        return self._o(obs), float(r), bool(term), bool(trunc), info
 
 
 def _learning_curve(monitor_env: Any) -> dict[str, list[float]]:
     rets = list(map(float, monitor_env.get_episode_rewards()))
     lens = list(map(int, monitor_env.get_episode_lengths()))
-    return {"timesteps": list(np.cumsum(lens).astype(float)), "episode_return": rets}
+    return {"timesteps": [float(x) for x in np.cumsum(lens)], "episode_return": rets}
 
 
-def train_rl(
-    name: str,
-    train_participants: Sequence[Any],
-    dynamics: Any,
-    cfg: StudyConfig,
-    policy_dir: Path,
-) -> tuple[Any, dict[str, Any], dict[str, list[float]]]:
-    """Train (or load, with ``cfg.load_policies``) one SB3 baseline: ``ppo``, ``sac``, ``ppo_residual``,
-    ``sac_residual``. Returns ``(model, info, learning_curve)``; the policy is saved to
-    ``policy_dir / f"{name}.zip"`` and its learning curve next to it as JSON."""
+def rl_make_env(train_participants: Sequence[Any], dynamics: StageDynamics, cfg: StudyConfig, name: str) -> RLEnv:
+    """The (unwrapped) training env of baseline ``name`` (``ppo``, ``sac``, ``*_residual``)."""
+    residual = name.endswith("_residual")
+    envs = [make_study_env(p, cfg, repetitions=cfg.rl_episode_repetitions) for p in train_participants]
+    base = PDController(dynamics, *_TABLE_I["low_gain"]) if residual else None
+    return RLEnv(envs, seed=_rl_seed(cfg, name), residual_base=base, residual_scale=cfg.rl_residual_scale)
+
+
+def _rl_seed(cfg: StudyConfig, name: str) -> int:
+    return cfg.seed + {"ppo": 101, "sac": 202}[name.split("_")[0]] + (7 if name.endswith("_residual") else 0)
+
+
+def train_rl(name: str, train_participants: Sequence[Any], dynamics: StageDynamics, cfg: StudyConfig,
+             policy_dir: Path, progress: bool = False) -> tuple[Any, dict[str, Any], dict[str, list[float]]]:
+    """Train (or, with ``cfg.load_policies``, load) one SB3 baseline ``ppo``, ``sac``,
+    ``ppo_residual`` or ``sac_residual`` with SB3 defaults (``MlpPolicy``). Returns ``(model, info,
+    learning_curve)``; the policy is saved to ``policy_dir / f"{name}.zip"`` with its learning curve
+    and info as JSON next to it."""
     import json
 
     from stable_baselines3 import PPO, SAC
     from stable_baselines3.common.monitor import Monitor
 
     algo = name.split("_")[0]
-    residual = name.endswith("_residual")
     cls = {"ppo": PPO, "sac": SAC}[algo]
     steps = cfg.ppo_timesteps if algo == "ppo" else cfg.sac_timesteps
-    envs = [make_study_env(p, cfg, repetitions=cfg.rl_episode_repetitions) for p in train_participants]
-    base = PDController(dynamics, *_TABLE_I["low_gain"]) if residual else None
-    seed = cfg.seed + {"ppo": 101, "sac": 202}[algo] + (7 if residual else 0)
-    venv = Monitor(RandomParticipantEnv(envs, seed=seed, residual_base=base))
     if cfg.load_policies:
-        path = Path(cfg.load_policies) / f"{name}.zip"
+        src = Path(cfg.load_policies)
+        path = src / f"{name}.zip"
         if not path.exists():
             raise FileNotFoundError(f"--load-policies: {path} not found (expected {name}.zip)")
         model = cls.load(str(path), device="cpu")
-        lc_path = Path(cfg.load_policies) / f"{name}_learning_curve.json"
-        lc = json.loads(lc_path.read_text()) if lc_path.exists() else {"timesteps": [], "episode_return": []}
-        meta_path = Path(cfg.load_policies) / f"{name}_info.json"
-        info = json.loads(meta_path.read_text()) if meta_path.exists() else {"algo": algo.upper(), "timesteps": None}
+        lc_p, info_p = src / f"{name}_learning_curve.json", src / f"{name}_info.json"
+        lc = json.loads(lc_p.read_text()) if lc_p.exists() else {"timesteps": [], "episode_return": []}
+        info = json.loads(info_p.read_text()) if info_p.exists() else {"algo": algo.upper(), "timesteps": None}
         info["loaded"] = True
-    else:
-        kwargs: dict[str, Any] = {"seed": seed, "device": "cpu", "verbose": 0}
-        if algo == "sac":
-            kwargs.update(learning_starts=min(1000, max(steps // 4, 100)))
-        model = cls("MlpPolicy", venv, **kwargs)
-        t0 = time.perf_counter()
-        model.learn(total_timesteps=int(steps), progress_bar=False)
-        wall = time.perf_counter() - t0
-        lc = _learning_curve(venv)
-        info = {"algo": algo.upper(), "timesteps": int(steps), "wall_s": wall, "steps_per_s": steps / wall,
-                "residual": residual, "loaded": False,
-                "final_return": float(np.mean(lc["episode_return"][-3:])) if lc["episode_return"] else float("nan")}
-        policy_dir.mkdir(parents=True, exist_ok=True)
-        model.save(str(policy_dir / f"{name}.zip"))
-        (policy_dir / f"{name}_learning_curve.json").write_text(json.dumps(lc))
-        (policy_dir / f"{name}_info.json").write_text(json.dumps(info))
-    for e in envs:
+        return model, info, lc
+    env = Monitor(rl_make_env(train_participants, dynamics, cfg, name))
+    kwargs: dict[str, Any] = {"seed": _rl_seed(cfg, name), "device": "cpu", "verbose": 0}
+    if algo == "sac":
+        kwargs["learning_starts"] = int(min(1000, max(steps // 4, 100)))
+    else:  # tiny budgets still get several PPO updates
+        n_steps = int(min(2048, max(64, steps // 4)))
+        kwargs.update(n_steps=n_steps, batch_size=int(min(64, n_steps)))
+    model = cls("MlpPolicy", env, **kwargs)
+    t0 = time.perf_counter()
+    model.learn(total_timesteps=int(steps), progress_bar=progress)
+    wall = time.perf_counter() - t0
+    lc = _learning_curve(env)
+    info = {"algo": algo.upper(), "timesteps": int(steps), "wall_s": wall, "steps_per_s": steps / wall,
+            "residual": name.endswith("_residual"), "loaded": False, "episodes": len(lc["episode_return"]),
+            "final_return": float(np.mean(lc["episode_return"][-3:])) if lc["episode_return"] else float("nan")}
+    policy_dir.mkdir(parents=True, exist_ok=True)
+    model.save(str(policy_dir / f"{name}.zip"))
+    (policy_dir / f"{name}_learning_curve.json").write_text(json.dumps(lc))
+    (policy_dir / f"{name}_info.json").write_text(json.dumps(info))
+    for e in env.unwrapped.envs:
         e.close()
     return model, info, lc
 
 
 # --------------------------------------------------------------------------- driver
-def _gp_input_scale(trace: Mapping[str, np.ndarray], duration_s: float) -> torch.Tensor:
-    """Per-dimension GP input scales ``[3 d + 1]`` from a reference trace: the peak absolute value
-    of ``q_ref``, ``qd_ref``, ``qdd_ref`` per axis (floored), and the run duration for ``t``."""
-    parts = []
-    for key, floor in (("q_ref", 1e-3), ("qd_ref", 1e-3), ("qdd_ref", 1e-2)):
-        parts.append(np.maximum(np.abs(trace[key]).max(axis=0), floor))
-    parts.append(np.array([max(duration_s, 1e-3)]))
-    return torch.as_tensor(np.concatenate(parts), dtype=torch.float64)
+GP_VARIANTS = {"gp": "rprop", "gp_fixed": None}
+"""GP controllers: ``gp`` adapts its hyperparameters with one RPROP step per update (paper 1
+Sec. V-B, eq. (8)); ``gp_fixed`` keeps the initial ones (ablation)."""
 
 
-def _reference_trace(env: gym.Env, dynamics: Any, seed: int) -> tuple[dict[str, np.ndarray], float]:
-    """Reference samples of one run (driven by the high-gain PD so the run completes)."""
-    obs, info = env.reset(seed=seed)
-    ctrl = PDController(dynamics, *_TABLE_I["high_gain"])
-    dt = 1.0 / float(getattr(env.unwrapped, "control_rate", 200.0))
-    lim = _force_limit(env)
-    tr: dict[str, list] = {"q_ref": [], "qd_ref": [], "qdd_ref": []}
-    k = 0
-    while True:
-        ref = _refs(info)
-        for key in tr:
-            tr[key].append(ref[key])
-        q, qd = _env_state(env)
-        u = np.clip(ctrl.act(q, qd, ref, k * dt, obs), -lim, lim)
-        obs, r, term, trunc, info = env.step(_force_to_action(env, u))
-        k += 1
-        if term or trunc:
-            break
-    return {k_: np.asarray(v) for k_, v in tr.items()}, k * dt
+def gp_input_scale(cfg: StudyConfig, dof: int = 2) -> torch.Tensor:
+    """Physical initial length scales ``[3 d + 1]`` of ``x = [q, qd, qdd, t]``; the learner divides
+    the inputs by them, so the LoG-GP starts from unit length scales.
+
+    Chosen a priori (not fitted to study outcomes): positions 0.3 m and velocities 0.3 m/s (of the
+    order of the workspace and of the reference speed, so the feedforward varies smoothly with
+    the state and does not cancel the participant's own stiffness), accelerations 2 m/s^2 (the
+    measured finite-difference acceleration is noisy and the query uses ``qdd_ref``), time 1 s
+    (the participant's force along the lap changes within about a second)."""
+    per = [cfg.gp_length_q] * dof + [cfg.gp_length_qd] * dof + [cfg.gp_length_qdd] * dof + [cfg.gp_length_t]
+    return torch.tensor(per, dtype=torch.float64)
+
+
+def gp_kwargs(cfg: StudyConfig, variant: str = "gp") -> dict[str, Any]:
+    """LoG-GP settings of a GP controller (inputs in units of their initial length scales,
+    targets in N): unit initial length scale, signal std ``cfg.gp_signal_std`` (order of the
+    participants' force), noise std ``cfg.gp_noise_std`` (motor noise 0.2-1 N plus activation
+    lag), overlap ratio 0.01 (paper 1 / the authors' code), MoE aggregation (eq. (9))."""
+    return {"lengthscale": 1.0, "signal_std": cfg.gp_signal_std, "noise_std": cfg.gp_noise_std,
+            "hyper_update": GP_VARIANTS[variant], "overlap_ratio": 0.01}
 
 
 def _timing_stats(samples_s: Sequence[float]) -> dict[str, float]:
@@ -469,6 +549,7 @@ def run_study(cfg: StudyConfig, out: Path, progress: bool = True) -> dict[str, A
     from study_report import plot_all, write_json, write_rows_csv, write_summary_md
 
     t_start = time.perf_counter()
+    torch.set_num_threads(1)  # small MLPs and 2 shared cores: more threads only contend
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     gains = dict(_TABLE_I)
@@ -487,13 +568,13 @@ def run_study(cfg: StudyConfig, out: Path, progress: bool = True) -> dict[str, A
 
     # reference, dynamics, tuned-PD search on the surrogate
     sur_env = make_study_env(surrogate, cfg)
-    dynamics = sur_env.unwrapped.dynamics
-    ref_trace, run_T = _reference_trace(sur_env, dynamics, seed=cfg.seed + 999)
-    gp_scale = _gp_input_scale(ref_trace, run_T)
+    dynamics = StageDynamics.from_env(sur_env)
+    gp_scale = gp_input_scale(cfg, int(sur_env.unwrapped.dof))
     kp_t, kd_t, tuning = (gains["tuned_pd"][0], gains["tuned_pd"][1], [])
     if "tuned_pd" in cfg.controllers:
         kp_t, kd_t, tuning = tune_pd(sur_env, dynamics, cfg, seed=cfg.seed + 555)
     gains["tuned_pd"] = (kp_t, kd_t)
+    obs_scale, u_max = obs_scale_for(sur_env), _force_limit(sur_env)
     sur_env.close()
 
     # RL baselines
@@ -504,7 +585,7 @@ def run_study(cfg: StudyConfig, out: Path, progress: bool = True) -> dict[str, A
     if rl_names:
         train_ps = list(make_participants(cfg.rl_train_participants, seed=cfg.seed + 10_000))
         for name in tqdm(rl_names, desc="RL training", disable=not progress):
-            m, info, lc = train_rl(name, train_ps, dynamics, cfg, out / "policies")
+            m, info, lc = train_rl(name, train_ps, dynamics, cfg, out / "policies", progress=False)
             rl_models[name], rl_info[name], curves[name] = m, info, lc
         if cfg.load_policies and Path(cfg.load_policies).resolve() != (out / "policies").resolve():
             (out / "policies").mkdir(parents=True, exist_ok=True)
@@ -515,17 +596,17 @@ def run_study(cfg: StudyConfig, out: Path, progress: bool = True) -> dict[str, A
     def make_controller(name: str, seed: int) -> Any:
         if name in ("low_gain", "high_gain", "tuned_pd"):
             return PDController(dynamics, *gains[name])
-        if name == "gp":
-            return GPController(dynamics, *gains["gp"], dof=2, input_scale=gp_scale, seed=seed, n_bar=cfg.gp_n_bar, persist=cfg.gp_persist)
+        if name in GP_VARIANTS:
+            return GPController(dynamics, *gains["gp"], input_scale=gp_scale, seed=seed, n_bar=cfg.gp_n_bar,
+                                persist=cfg.gp_persist, gp_kwargs=gp_kwargs(cfg, name))
         if name in rl_models:
             base = PDController(dynamics, *gains["low_gain"]) if name.endswith("_residual") else None
-            pc = PolicyController(rl_models[name], base, 20.0)
-            return pc
+            return PolicyController(rl_models[name], obs_scale, u_max, base, cfg.rl_residual_scale)
         raise ValueError(f"unknown controller {name!r}")
 
     rows: list[dict[str, Any]] = []
     traces: dict[str, Any] = {}
-    gp_times: list[float] = []
+    gp_times: dict[str, list[float]] = {}
     gp_rejected = 0
     bar = tqdm(total=len(sessions) * len(cfg.controllers) * (cfg.train_runs + cfg.test_runs), desc="study runs", disable=not progress)
     for pi, (pid, part) in enumerate(sessions):
@@ -538,21 +619,27 @@ def run_study(cfg: StudyConfig, out: Path, progress: bool = True) -> dict[str, A
                 traces[spec.controller] = r.pop("trace")
             rows.append({"participant": pid, "surrogate": pid == sur_id, "controller": spec.controller, "phase": spec.phase,
                          "order": spec.order, "seed": spec.seed, "sae": r["sae"], "max_force": r["max_force"],
-                         "failure": r["failure"], "ticks": r["ticks"], "duration_s": r["duration_s"],
+                         "failure": r["failure"], "ticks": r["ticks"], "ticks_planned": r["ticks_planned"], "duration_s": r["duration_s"],
                          "sae_per_tick": r["sae"] / max(r["ticks"], 1), "return": r["return"]})
             bar.update(1)
             bar.set_postfix(p=pid, c=spec.controller)
-        if "gp" in ctrls:
-            gp_times += ctrls["gp"].update_predict_s
-            gp_rejected += ctrls["gp"].rejected
+        for name in GP_VARIANTS:
+            if name in ctrls:
+                gp_times.setdefault(name, []).extend(ctrls[name].update_predict_s)
+                gp_rejected += ctrls[name].rejected
         env.close()
     bar.close()
 
     study = {c: summarise(rows, c, study_ids) for c in cfg.controllers}
     sur = {c: summarise(rows, c, [sur_id]) for c in cfg.controllers} if cfg.include_surrogate else {}
     frac = gp_beats_fraction(study["gp"], study["low_gain"], study_ids) if "gp" in study and "low_gain" in study else float("nan")
-    timing = _timing_stats(gp_times)
-    notes = [f"tuned PD chosen on the surrogate: k_p = {kp_t:g}, k_d = {kd_t:g} (paper: 35 / 3.5).",
+    frac_tick = (gp_beats_fraction_per_tick(rows, "gp", "low_gain", study_ids)
+                 if "gp" in study and "low_gain" in study else float("nan"))
+    timings = {n: _timing_stats(v) for n, v in gp_times.items()}
+    timing = timings.get("gp", next(iter(timings.values()), _timing_stats([])))
+    notes = [f"per-tick criterion (mean ||e|| over all test runs, failed ones included): GP below low gain for "
+             f"{frac_tick * 100:.0f} % of the study participants.",
+             f"tuned PD chosen on the surrogate: k_p = {kp_t:g}, k_d = {kd_t:g} (paper: 35 / 3.5).",
              f"LoG-GP measurements rejected (non-finite): {gp_rejected}."]
     wall = time.perf_counter() - t_start
     figs = plot_all(out, study, sur, curves, tuning, traces, rows)
@@ -563,7 +650,9 @@ def run_study(cfg: StudyConfig, out: Path, progress: bool = True) -> dict[str, A
         "study": {c: s.as_json() for c, s in study.items()},
         "surrogate": {c: s.as_json() for c, s in sur.items()},
         "gp_beats_low_gain_fraction": frac,
+        "gp_beats_low_gain_fraction_per_tick": frac_tick,
         "gp_update_predict": timing,
+        "gp_update_predict_by_variant": timings,
         "gp_rejected": gp_rejected,
         "tuned_pd": {"kp": kp_t, "kd": kd_t, "search": tuning},
         "rl": rl_info,

@@ -8,6 +8,9 @@ Metrics (per run):
     max_force  maximum applied control-force norm ``max_k ||u_k||_2`` [N] (Fig. 4 bottom).
     failure    the run hit the workspace limit (device shut-down, Sec. V-A).
 Aggregates (per controller, over the test runs of the study participants):
+    sae_per_tick_mean       mean over *all* test runs (failed ones included) of SAE / ticks [m], the
+                            mean tracking error, comparable between short failed and full runs.
+    completed_fraction      mean fraction of the planned run length actually run.
     sae_mean / sae_std      over completed (non-failed) test runs, as in Fig. 4 (failed runs are
                             short and excluded from the SAE analysis there); failures are counted.
     intra_subject_std       mean over participants of the std of their completed test-run SAEs
@@ -32,6 +35,7 @@ __all__ = [
     "ControllerSummary",
     "summarise",
     "gp_beats_fraction",
+    "gp_beats_fraction_per_tick",
     "tuning_cost",
 ]
 
@@ -104,6 +108,8 @@ class ControllerSummary:
     runs: int
     intra_subject_std: float
     inter_subject_std: float
+    sae_per_tick_mean: float = float("nan")
+    completed_fraction: float = float("nan")
     per_participant_sae: dict[str, float] = field(default_factory=dict)
 
     def as_json(self) -> dict[str, Any]:
@@ -145,6 +151,8 @@ def summarise(rows: Iterable[dict[str, Any]], controller: str, participants: Seq
         runs=len(sel),
         intra_subject_std=float(np.mean(intra)) if intra else 0.0,
         inter_subject_std=_nan_std(means),
+        sae_per_tick_mean=float(np.mean([float(r["sae"]) / max(int(r.get("ticks", 1)), 1) for r in sel])) if sel else float("nan"),
+        completed_fraction=float(np.mean([float(r.get("ticks", 1)) / max(float(r.get("ticks_planned", r.get("ticks", 1))), 1.0) for r in sel])) if sel else float("nan"),
         per_participant_sae=per_p,
     )
 
@@ -162,6 +170,22 @@ def gp_beats_fraction(gp: ControllerSummary, base: ControllerSummary, participan
         g, b = gp.per_participant_sae.get(p, float("nan")), base.per_participant_sae.get(p, float("nan"))
         if math.isfinite(g) and (not math.isfinite(b) or g < b):
             wins += 1
+    return wins / len(participants)
+
+
+def gp_beats_fraction_per_tick(rows: Iterable[dict[str, Any]], gp: str, base: str, participants: Sequence[str], phase: str = "test") -> float:
+    """Stricter variant of :func:`gp_beats_fraction` that needs no rule for failed runs: per
+    participant, the mean over *all* its test runs (failed ones included) of ``SAE / ticks`` (the
+    mean tracking-error norm) under ``gp`` is compared with that under ``base``."""
+    if not participants:
+        raise ValueError("participants must be non-empty")
+    rows = list(rows)
+
+    def mean_err(c: str, p: str) -> float:
+        v = [float(r["sae"]) / max(int(r["ticks"]), 1) for r in rows if r["controller"] == c and r["participant"] == p and r["phase"] == phase]
+        return float(np.mean(v)) if v else float("nan")
+
+    wins = sum(1 for p in participants if mean_err(gp, p) < mean_err(base, p))
     return wins / len(participants)
 
 

@@ -27,6 +27,7 @@ LABELS = {
     "low_gain": "low gain",
     "high_gain": "high gain",
     "gp": "GP",
+    "gp_fixed": "GP fixed hyp.",
     "tuned_pd": "tuned PD",
     "ppo": "PPO",
     "sac": "SAC",
@@ -240,15 +241,16 @@ def write_summary_md(
         f"Mode: {'full' if config.get('full') else 'small default'}; wall time {wall_s:.0f} s."
     )
     L += ["", "## Study participants (test runs)", ""]
-    L.append("| controller | SAE mean [m] | SAE std | max force mean [N] | max force std | failures / runs | intra-subject std | inter-subject std |")
-    L.append("|---|---|---|---|---|---|---|---|")
+    L.append("| controller | SAE mean [m] | SAE std | mean error per tick, all runs [mm] | max force mean [N] | max force std | failures / runs | completed fraction | intra-subject std | inter-subject std |")
+    L.append("|---|---|---|---|---|---|---|---|---|---|")
     for n, s in study.items():
         L.append(
-            f"| {LABELS.get(n, n)} | {fmt(s.sae_mean)} | {fmt(s.sae_std)} | {fmt(s.max_force_mean)} | {fmt(s.max_force_std)} | "
-            f"{s.failures} / {s.runs} | {fmt(s.intra_subject_std)} | {fmt(s.inter_subject_std)} |"
+            f"| {LABELS.get(n, n)} | {fmt(s.sae_mean)} | {fmt(s.sae_std)} | {fmt(1e3 * s.sae_per_tick_mean, 2)} | {fmt(s.max_force_mean)} | {fmt(s.max_force_std)} | "
+            f"{s.failures} / {s.runs} | {fmt(s.completed_fraction, 2)} | {fmt(s.intra_subject_std)} | {fmt(s.inter_subject_std)} |"
         )
-    L += ["", "SAE statistics use completed runs only (paper 1 Fig. 4); failed runs (workspace limit) are counted "
-          "in the failures column and are listed in `runs.csv`.", ""]
+    L += ["", "SAE statistics (mean, std, intra/inter-subject std) use completed runs only, as paper 1 Fig. 4 does; "
+          "failed runs (workspace limit) are counted in the failures column, enter the per-tick error and the "
+          "max-force statistics, and are listed in `runs.csv`.", ""]
     L += ["## Surrogate participant (test runs)", "", "| controller | SAE mean [m] | SAE std | max force mean [N] | failures / runs |", "|---|---|---|---|---|"]
     for n, s in surrogate.items():
         L.append(f"| {LABELS.get(n, n)} | {fmt(s.sae_mean)} | {fmt(s.sae_std)} | {fmt(s.max_force_mean)} | {s.failures} / {s.runs} |")
