@@ -331,6 +331,8 @@ def main(argv: list[str] | None = None) -> dict:
     fig2(out / "fig2_eigen.png", raw_lgp, args.grid)
     runs = free_runs(fig_models["L-GP"], args.t_end, args.dt)  # type: ignore[arg-type]
     fig3(out / "fig3_energy.png", fig_models["L-GP"], runs)  # type: ignore[arg-type]
+    runs_x = free_runs(fig_models["L-GP (excited data)"], args.t_end, args.dt)  # type: ignore[arg-type]
+    fig3(out / "fig3b_energy_excited.png", fig_models["L-GP (excited data)"], runs_x)  # type: ignore[arg-type]
     # raw data
     with open(out / "tracking.csv", "w", newline="") as fh:
         w = csv.writer(fh)
@@ -344,17 +346,22 @@ def main(argv: list[str] | None = None) -> dict:
         w.writerow(keys)
         for i in range(len(raw_lgp["q1"])):
             w.writerow([f"{raw_lgp[k][i]:.6g}" for k in keys])
-    drift = {}
+    drift: dict[str, dict] = {"L-GP": {}, "L-GP (excited data)": {}}
     with open(out / "free_trajectories.csv", "w", newline="") as fh:
         w = csv.writer(fh)
-        w.writerow(["a0", "t", "q1", "q2", "E_hat", "E_true", "lambda_min_M_hat"])
-        for a0, r in runs.items():
-            if isinstance(r, str):
-                drift[str(a0)] = r
-                continue
-            drift[str(a0)] = float(np.abs(r["E_hat"] - r["E_hat"][0]).max() / abs(r["E_hat"][0]))
-            for i in range(len(r["t"])):
-                w.writerow([a0] + [f"{r[k][i]:.8g}" for k in ("t", "q1", "q2", "E_hat", "E_true", "lmin")])
+        w.writerow(["model", "a0", "t", "q1", "q2", "E_hat", "E_true", "lambda_min_M_hat"])
+        for mname, rr in (("L-GP", runs), ("L-GP (excited data)", runs_x)):
+            for a0, r in rr.items():
+                if isinstance(r, str):
+                    drift[mname][str(a0)] = r
+                    continue
+                drift[mname][str(a0)] = {
+                    "drift": float(np.abs(r["E_hat"] - r["E_hat"][0]).max() / abs(r["E_hat"][0])),
+                    "min_lambda_min_along_run": float(r["lmin"].min()),
+                    "max_abs_q": float(np.abs(np.stack([r["q1"], r["q2"]])).max()),
+                }
+                for i in range(len(r["t"])):
+                    w.writerow([mname, a0] + [f"{r[k][i]:.8g}" for k in ("t", "q1", "q2", "E_hat", "E_true", "lmin")])
     # aggregate table
     names = list(per_seed[fig_seed].keys())
     names = [n for n in names if not n.startswith("_")]
@@ -393,7 +400,15 @@ def main(argv: list[str] | None = None) -> dict:
            "", "| controller (Fig. 1) | RMS ‖e‖ [rad] | max ‖e‖ [rad] |", "|---|---|---|"]
     for c, rms, mx in trk_rows:
         md.append(f"| {c} | {fmt(rms)} | {fmt(mx)} |")
-    md += ["", f"Free L-GP runs (seed {fig_seed}), max |E_hat(t) - E_hat(0)| / |E_hat(0)|: " + ", ".join(f"a0={k}: {v if isinstance(v, str) else f'{v:.2e}'}" for k, v in drift.items())]
+    md += ["", f"Free runs of the unforced L-GP system (43), seed {fig_seed}, RK4 dt = {args.dt} s, {args.t_end} s "
+           "(drift = max |E_hat(t) - E_hat(0)| / |E_hat(0)|; min λmin(M̂) along the run; max |q|):", ""]
+    for mname, dd in drift.items():
+        parts = []
+        for k, v in dd.items():
+            parts.append(f"a0={k}: {v}" if isinstance(v, str) else
+                         f"a0={k}: drift {v['drift']:.2e}, min λmin {v['min_lambda_min_along_run']:.3f}, max|q| {v['max_abs_q']:.2f}")
+        md.append(f"- {mname}: " + "; ".join(parts))
+    md.append("")
     lg = per_seed[fig_seed]["L-GP"]
     md += [f"L-GP (seed {fig_seed}) fit time {lg['fit_s']:.2f} s, LML {lg['lml']:.2f}, Theorem-1 certified PD fraction of the grid {lg['pd_certified_fraction']:.3f}."]
     (out / "results.md").write_text("\n".join(md) + "\n")

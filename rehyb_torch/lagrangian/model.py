@@ -455,6 +455,29 @@ class LagrangianGP(nn.Module):
             raise ValueError(f"{name} must be finite (NaN/inf never enters the model)")
         return t
 
+    def _check_triplet(self, q: Any, qd: Any, qdd: Any) -> tuple[Tensor, Tensor, Tensor]:
+        """Shape/finiteness check of a torque query with one reduction on the fast path."""
+        ref = self.raw_chol_T
+        ts = []
+        for nm, x in (("q", q), ("qd", qd), ("qdd", qdd)):
+            t = x if isinstance(x, Tensor) and x.dtype == ref.dtype else torch.as_tensor(x, dtype=ref.dtype, device=ref.device)
+            if t.ndim < 1 or t.shape[-1] != self.dof:
+                raise ValueError(f"{nm} must have shape [..., {self.dof}], got {tuple(t.shape)}")
+            ts.append(t)
+        if ts[0].shape == ts[1].shape == ts[2].shape:
+            s = ts[0] + ts[1] + ts[2]
+        else:
+            try:
+                ts = list(torch.broadcast_tensors(*ts))
+            except RuntimeError as err:
+                raise ValueError(f"q, qd, qdd must broadcast to a common shape [..., {self.dof}]: {err}") from err
+            s = ts[0] + ts[1] + ts[2]
+        if not bool(torch.isfinite(s).all()):
+            for nm, t in zip(("q", "qd", "qdd"), ts):
+                if not torch.isfinite(t).all():
+                    raise ValueError(f"{nm} must be finite (NaN/inf never enters the model)")
+        return ts[0], ts[1], ts[2]
+
     def set_data(self, q: Tensor, qd: Tensor, qdd: Tensor, tau: Tensor) -> "LagrangianGP":
         """Store the data set ``D = {Q, Xdot, Y}`` (Sec. II) and factorise the Gram matrix (eq. (20)).
 
@@ -616,9 +639,13 @@ class LagrangianGP(nn.Module):
             [W[:, :1], -2.0 * lam_qd[:, :, None, None] * W[:, 1:2] + lam_a[:, :, None, None] * W[:, 2:3]], 1
         )  # [D, N + 1, N, N]
         Fs = 0.5 * (F + F.transpose(-1, -2))
-        fast = {"W": W, "a": a, "lam_qd": lam_qd, "lam_a": lam_a, "lamT": lamT, "Fs": Fs, "Fs1": Fs[:, 1:].contiguous()}
+        F2 = Fs.reshape(-1, n * n).contiguous()
+        fast = {"W": W, "a": a, "lam_qd": lam_qd, "lam_a": lam_a, "lamT": lamT, "Fs": Fs, "F2": F2, "F2t": F2.T.contiguous()}
+        fast["Lmat"] = lamT.unsqueeze(-1)
         if self.gravity_on:
             lamG = self.lam_G
+            fast["Lmat"] = torch.stack([lamT, 0.5 * lamG], -1)
+            fast["halfG"] = (0.5 * lamG).unsqueeze(-1)
             fast.update(lamG=lamG, lam_aG=lamG * a, sG2=self.sigma_G2, a0=self.alpha[0], ag=self.alpha[1:m0])
             fast["lamG_ag"] = lamG * self.alpha[1:m0]
         self._fast = fast
@@ -676,33 +703,36 @@ class LagrangianGP(nn.Module):
     def _fast_tau(self, q: Tensor, qd: Tensor, qdd: Tensor) -> Tensor:
         """Single-pass eq. (42) correction ``L_{q,qd} (T_hat - m_T) - grad (V_hat - m_G)``, ``[B, N]``.
 
-        Uses the symmetric basis tensor ``Fs`` (eqs. (26)-(27), precomputed): with ``f_i = [1, d_i]``,
-        ``Delta M = sum_ik e_i f_ik Fs_ik`` and ``dDelta M/dq_c = sum_ik 2 e_i (Lambda d_i)_c f_ik Fs_ik
-        - sum_i e_i Fs_i,c+1``; the torque is ``Delta M qdd + Mdot qd - 1/2 grad_q(qd^T Delta M qd)``.
+        With ``f_i = [1, d_i]``, ``w_ik = e_i f_ik`` and the precomputed symmetric basis ``Fs`` of
+        eqs. (26)-(27): ``Delta M = sum_ik w_ik Fs_ik``, ``dDelta M/dq_c = sum_ik 2 e_i (Lambda d_i)_c f_ik
+        Fs_ik - sum_i e_i Fs_i,c+1``, so ``Delta tau = Delta M qdd + A qd - sum_i (sum_k w_ik qd^T Fs_ik qd)
+        Lambda d_i + 1/2 sum_i e_i [qd^T Fs_i,c+1 qd]_c`` with ``A = sum_ik (2 (Lambda d_i . qd) w_ik -
+        e_i [k > 0] qd_(k-1)) Fs_ik``. Everything is two matmuls against ``F2 = Fs [D (N+1), N^2]``.
         """
         f = self._fast
         assert f is not None
+        B, n = q.shape
+        D = self.Q.shape[0]
         d = self.Q - q.unsqueeze(1)  # [B, D, N]
+        ex = torch.exp(-((d * d) @ f["Lmat"]))  # [B, D, 1 or 2]: kinetic and gravity exponents
+        e = ex[..., :1]  # [B, D, 1]
         Ld = d * f["lamT"]
-        e = torch.exp(-(d * Ld).sum(-1))  # [B, D]
-        w = torch.cat([e.unsqueeze(-1), e.unsqueeze(-1) * d], -1)  # e_i f_ik, [B, D, N+1]
-        Fqd = torch.einsum("dkxy,by->bdkx", f["Fs"], qd)  # Fs_ik qd, [B, D, N+1, N]
-        Fqdd = torch.einsum("dkxy,by->bdkx", f["Fs"], qdd)
-        qFq = torch.einsum("bdkx,bx->bdk", Fqd, qd)  # qd^T Fs_ik qd
-        Ldq = (Ld * qd.unsqueeze(1)).sum(-1)  # sum_c (Lambda d_i)_c qd_c, [B, D]
-        # Delta M qdd + sum_c qd_c dM_c qd - 1/2 [qd^T dM_a qd]_a
-        t = torch.einsum("bdk,bdkx->bx", w, Fqdd + 2.0 * Ldq[..., None, None] * Fqd)
-        t = t - torch.einsum("bd,bdkx,bk->bx", e, Fqd[:, :, 1:], qd)
-        t = t - torch.einsum("bdk,bdn->bn", w * qFq, Ld) + 0.5 * torch.einsum("bd,bdn->bn", e, qFq[:, :, 1:])
+        w = torch.cat([e, e * d], -1)  # [B, D, N+1]
+        Ldq = (Ld * qd.unsqueeze(1)).sum(-1, keepdim=True)  # [B, D, 1]
+        alpha = 2.0 * Ldq * w - torch.cat([torch.zeros_like(e), e * qd.unsqueeze(1)], -1)
+        MA = (torch.stack([w, alpha], 1).reshape(B, 2, -1) @ f["F2"]).reshape(B, 2, n, n)
+        qq = (qd.unsqueeze(-1) * qd.unsqueeze(-2)).reshape(B, 1, n * n)
+        qFq = (qq @ f["F2t"]).reshape(B, D, n + 1)
+        sw = (w * qFq).sum(-1, keepdim=True)  # [B, D, 1]
+        t = (MA[:, 0] @ qdd.unsqueeze(-1) + MA[:, 1] @ qd.unsqueeze(-1)).squeeze(-1)
+        t = t + (0.5 * e * qFq[..., 1:] - sw * Ld).sum(1)
         if self.gravity_on:
             lamG = f["lamG"]
-            LGd = d * lamG
-            kG = f["sG2"] * torch.exp(-0.5 * (d * LGd).sum(-1))  # [B, D]
-            u = -(d * f["lam_aG"]).sum(-1)
-            k0 = f["sG2"] * torch.exp(-0.5 * (q * q * lamG).sum(-1))  # [B]
-            wv = f["a0"] + (q * f["lamG_ag"]).sum(-1)
-            t = t + torch.einsum("bd,bdn->bn", kG * u, LGd) + kG @ f["lam_aG"]
-            t = t + k0.unsqueeze(-1) * (f["lamG_ag"] - (lamG * q) * wv.unsqueeze(-1))
+            kG = f["sG2"] * ex[..., 1:]  # [B, D, 1]
+            u = (d * f["lam_aG"]).sum(-1, keepdim=True)  # -dx_i^T Lambda (q - q_i)
+            k0 = f["sG2"] * torch.exp(-((q * q) @ f["halfG"]))  # [B, 1]
+            wv = f["a0"] + q @ f["lamG_ag"].unsqueeze(-1)  # [B, 1]
+            t = t + (kG * (f["lam_aG"] - u * (d * lamG))).sum(1) + k0 * (f["lamG_ag"] - (lamG * q) * wv)
         return t
 
     def _use_fast(self, method: Method) -> bool:
@@ -861,8 +891,7 @@ class LagrangianGP(nn.Module):
         ``K_tau(x, x) - k_*^T K^{-1} k_*`` (eqs. (18)-(20)), ``[..., N, N]`` (autograd path).
         """
         self._require_data()
-        q, qd, qdd = (self._check_points(nm, x) for nm, x in zip(("q", "qd", "qdd"), (q, qd, qdd)))
-        q, qd, qdd = torch.broadcast_tensors(q, qd, qdd)
+        q, qd, qdd = self._check_triplet(q, qd, qdd)
         n = self.dof
         qf, lead = self._flat(q, n)
         qdf, qddf = qd.reshape(-1, n), qdd.reshape(-1, n)
