@@ -58,22 +58,23 @@ def nmse(mu: torch.Tensor, y: torch.Tensor) -> float:
     return float((((mu - y) ** 2).mean(0) / y.var(0)).mean())
 
 
-CPU: dict[str, list[float]] = {}
+CPU: dict[str, tuple[np.ndarray, np.ndarray]] = {}
 
 
 def stream_loop(m: LoGGP, X: torch.Tensor, Y: torch.Tensor, progress: bool, desc: str) -> tuple[np.ndarray, np.ndarray]:
     """Predict-then-update, one sample per tick; returns per-call wall times [us].
 
-    The thread CPU time of the predict and update calls is stored in ``CPU[desc]`` as
-    ``[predict mean, update mean]`` [us] (wall - CPU is time lost to other processes)."""
+    The per-call thread CPU times [us] of predict and update are stored in ``CPU[desc]``
+    (wall - CPU is time the process was descheduled by other load on the machine)."""
     n = X.shape[0]
     t_pred = np.empty(n)
     t_upd = np.empty(n)
+    c_pred = np.empty(n)
+    c_upd = np.empty(n)
     rows_x = list(X.unbind(0))
     rows_y = list(Y.unbind(0))
     clock = time.perf_counter_ns
     cpu = time.thread_time_ns
-    cp = cu = 0
     for j in _bar(range(n), n, desc, progress):
         x, y = rows_x[j], rows_y[j]
         c0 = cpu()
@@ -86,9 +87,9 @@ def stream_loop(m: LoGGP, X: torch.Tensor, Y: torch.Tensor, progress: bool, desc
         c2 = cpu()
         t_pred[j] = (t1 - t0) * 1e-3
         t_upd[j] = (t2 - t1) * 1e-3
-        cp += c1 - c0
-        cu += c2 - c1
-    CPU[desc] = [cp * 1e-3 / n, cu * 1e-3 / n]
+        c_pred[j] = (c1 - c0) * 1e-3
+        c_upd[j] = (c2 - c1) * 1e-3
+    CPU[desc] = (c_pred, c_upd)
     return t_pred, t_upd
 
 
@@ -145,7 +146,7 @@ def main(argv: list[str] | None = None) -> dict[str, object]:
     ap.add_argument("--n-test", type=int, default=2000, help="held-out points")
     ap.add_argument("--exact-subset", type=int, default=4000, help="exact-GP subset size")
     ap.add_argument("--fantasy-n", type=int, default=5000, help="GPyTorch fantasy model size (0: skip)")
-    ap.add_argument("--fantasy-reps", type=int, default=3)
+    ap.add_argument("--fantasy-reps", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--long", action="store_true", help="also stream 1,000,000 samples (memory/latency per 100k)")
     ap.add_argument("--long-n", type=int, default=1_000_000)
@@ -247,10 +248,18 @@ def main(argv: list[str] | None = None) -> dict[str, object]:
         "update_us_mean_hyp_1out": float(tuh1.mean()),
         "update_us_p99_hyp_1out": float(np.percentile(tuh1, 99)),
         "tick_us_p99_hyp_1out": float(np.percentile(tph1 + tuh1, 99)),
-        "cpu_us_update_mean": CPU["loggp"][1],
-        "cpu_us_predict_mean": CPU["loggp"][0],
-        "cpu_us_update_mean_hyp": CPU["loggp+rprop"][1],
-        "cpu_us_update_mean_hyp_1out": CPU["loggp+rprop 1 output"][1],
+        "cpu_us_update_mean": float(CPU["loggp"][1].mean()),
+        "cpu_us_update_p99": float(np.percentile(CPU["loggp"][1], 99)),
+        "cpu_us_predict_mean": float(CPU["loggp"][0].mean()),
+        "cpu_us_predict_p99": float(np.percentile(CPU["loggp"][0], 99)),
+        "cpu_us_update_mean_hyp": float(CPU["loggp+rprop"][1].mean()),
+        "cpu_us_tick_p99_hyp": float(np.percentile(CPU["loggp+rprop"][0] + CPU["loggp+rprop"][1], 99)),
+        "cpu_us_update_mean_hyp_1out": float(CPU["loggp+rprop 1 output"][1].mean()),
+        "cpu_us_tick_p99_hyp_1out": float(np.percentile(CPU["loggp+rprop 1 output"][0] + CPU["loggp+rprop 1 output"][1], 99)),
+        "cpu_us_update_mean_at_1k": float(CPU["loggp"][1][500 : 500 + w].mean()),
+        "cpu_us_update_mean_at_n": float(CPU["loggp"][1][-w:].mean()),
+        "update_us_median_at_1k": float(np.median(tu[500 : 500 + w])),
+        "update_us_median_at_n": float(np.median(tu[-w:])),
         "load_avg_1min": float(os.getloadavg()[0]),
         "n_hyp": n_hyp,
         "predict_us_mean": float(tp.mean()),
@@ -259,6 +268,7 @@ def main(argv: list[str] | None = None) -> dict[str, object]:
         "update_us_mean_at_1k": at_1k,
         "update_us_mean_at_n": at_n,
         "flatness_ratio": at_n / at_1k,
+        "flatness_ratio_cpu": float(CPU["loggp"][1][-w:].mean() / CPU["loggp"][1][500 : 500 + w].mean()),
         "nmse": nmse(mu_moe, Yt),
         "nmse_gpoe": nmse(mu_gpoe, Yt),
         "nmse_exact_gp_subset": nmse(mu_ex, Yt),

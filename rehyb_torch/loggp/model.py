@@ -717,13 +717,15 @@ class LoGGP(nn.Module):
         U = Xc * inv_ls
         if Kf is None:
             Kf = self._kmat(Xc, inv_ls, sf2, centred=True)
-        W = alpha[:, None] * alpha[None, :] - Kinv  # alpha alpha^T - K~^{-1}
-        A = W * Kf
+        tr_w = float(alpha @ alpha) - float(Kinv.diagonal().sum())  # tr(W)
+        A = alpha[:, None] * alpha[None, :]
+        A -= Kinv  # W = alpha alpha^T - K~^{-1}
+        A *= Kf  # A = W o K_f (in place)
         rs = A.sum(1)
         g = be.zeros(self.input_dim + 2)
-        g[: self.input_dim] = (rs[:, None] * U * U).sum(0) - (U * (A @ U)).sum(0)
-        g[self.input_dim] = A.sum()
-        g[self.input_dim + 1] = sn2 * (W.diagonal().sum())
+        g[: self.input_dim] = rs @ (U * U) - (U * (A @ U)).sum(0)
+        g[self.input_dim] = rs.sum()
+        g[self.input_dim + 1] = sn2 * tr_w
         return g
 
     def _hyper_step(self, s: int) -> bool:  # noqa: C901 - one sequential numerical recipe

@@ -139,12 +139,12 @@ def test_export_import_leaf() -> None:
 def test_torch_backend_matches_numpy_backend() -> None:
     """Same seed and data (RPROP on): the pure-torch and numpy/BLAS paths build the same tree,
     factors and hyperparameters, and predict the same."""
-    X, Y = _data(150, seed=3)
-    m_np = _model(backend="numpy")
-    m_t = _model(backend="torch")
+    X, Y = _data(90, seed=3)
+    m_np = _model(backend="numpy", n_bar=20)
+    m_t = _model(backend="torch", n_bar=20)
     m_np.update(X, Y)
     m_t.update(X, Y)
-    assert m_np.leaf_ids() == m_t.leaf_ids()
+    assert m_np.leaf_ids() == m_t.leaf_ids() and m_np.num_leaves >= 4
     sa, sb = m_np.state_dict(), m_t.state_dict()
     for k in sa:
         if sa[k].is_floating_point():
