@@ -9,8 +9,11 @@ the human applies to the device. A :class:`Participant` applies
   participant sees the target, but of their own handle only the *angle* from the origin). The
   participant estimates their own radius by proprioception with a gain error ``radial_gain``
   (``r_hat = rho r``) that they trust with weight ``proprio_weight`` against the assumption
-  "I am at the target's radius": ``r_hat = w rho r + (1 - w) |p_ref|``, ``p_hat = r_hat e_theta``.
-  The command ``K_v (p_ref - p_hat) + D_v (v_ref - v)`` is saturated at ``max_force``, scaled by
+  "I am at the target's radius": ``r_hat = w (rho r + b) + (1 - w) |p_ref|``, ``p_hat = r_hat e_theta``
+  (``b``: proprioceptive drift, below).
+  Without vision of the hand, proprioception drifts: the radial estimate carries an
+  Ornstein-Uhlenbeck drift ``b(t)`` (std ``drift_std``, time constant ``drift_time``),
+  ``r_hat = w (rho r + b) + (1 - w) |p_ref|``. The command ``K_v (p_ref - p_hat) + D_v (v_ref - v)`` is saturated at ``max_force``, scaled by
   the fatigue factor, corrupted by motor noise, and low-pass filtered by first-order muscle
   activation dynamics (time constant ``activation_time``). With ``feedback="full"`` (joint-space
   envs) the participant perceives the true position.
@@ -46,7 +49,15 @@ fatigue a_min / T_fat        0.6 - 0.9 / 60-300 s  gradual loss of volitional ef
 max_force                    20 - 40 N             comfortable planar arm forces
 activation_time              0.04 - 0.08 s         muscle activation dynamics (Winters & Stark 1985)
 noise_std                    0.2 - 1.0 N           signal-independent motor noise
-delay                        0.10 - 0.20 s         visuomotor feedback delay (Miall et al. 1993)
+delay                        0.04 - 0.10 s         latency of the proprioceptive (long-latency,
+                                                   transcortical) feedback loop, 50-100 ms
+                                                   (Pruszynski & Scott 2012); visual loops are
+                                                   slower, but a healthy participant tracking a
+                                                   predictable target does not destabilise a
+                                                   compliant device (with 0.15 s the surrogate does)
+drift_std / drift_time       0.01-0.04 m / 5-20 s  proprioceptive drift of the unseen hand, a
+                             (OU process)          few cm over tens of seconds (Wann & Ibrahim
+                                                   1992; Brown, Rosenbaum & Sainburg 2003)
 arm_mass                     1.0 - 2.5 kg          effective endpoint mass of the arm coupled to
                                                    the handle (order of 1-3 kg, cf. Tsuji 1995)
 ==========================  ====================  ==============================================
@@ -58,6 +69,7 @@ environment's ``np_random`` generator, so seeded episodes are reproducible.
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import asdict, dataclass
 from typing import Literal
 
@@ -70,14 +82,15 @@ __all__ = ["Participant", "HumanState", "make_participants", "surrogate_particip
 @dataclass
 class HumanState:
     """Internal state of a participant during a run: filtered volitional force ``[d]`` and the
-    ring buffer of past perceived states ``[n_delay, 2 d]`` (visuomotor delay)."""
+    queue of the last ``n_delay`` own states ``(q, qd)`` (feedback delay) and the drift ``[1]`` or ``[d]``."""
 
     f_vol: np.ndarray
-    history: np.ndarray | None = None
-    head: int = 0
+    history: deque | None = None
+    drift: np.ndarray | None = None
 
     def copy(self) -> "HumanState":
-        return HumanState(self.f_vol.copy(), None if self.history is None else self.history.copy(), self.head)
+        hist = None if self.history is None else deque((a.copy(), b.copy()) for a, b in self.history)
+        return HumanState(self.f_vol.copy(), hist, None if self.drift is None else self.drift.copy())
 
 
 @dataclass(frozen=True)
@@ -103,8 +116,10 @@ class Participant:
     max_force: float = 30.0
     activation_time: float = 0.06
     noise_std: float = 0.6
-    delay: float = 0.15
+    delay: float = 0.07
     arm_mass: float = 1.75
+    drift_std: float = 0.02
+    drift_time: float = 12.0
     feedback: Literal["angle", "full"] = "angle"
     active: bool = True
 
@@ -117,7 +132,7 @@ class Participant:
             "fatigue_min": 0 < self.fatigue_min <= 1, "fatigue_time": self.fatigue_time > 0,
             "max_force": self.max_force > 0, "activation_time": self.activation_time > 0,
             "noise_std": self.noise_std >= 0, "delay": 0 <= self.delay <= 1.0,
-            "arm_mass": self.arm_mass >= 0,
+            "arm_mass": self.arm_mass >= 0, "drift_std": self.drift_std >= 0, "drift_time": self.drift_time > 0,
         }
         for name, ok in checks.items():
             v = getattr(self, name)
@@ -144,20 +159,24 @@ class Participant:
         return "\n".join(f"{k:>22s}: {v}" for k, v in self.as_dict().items())
 
     def initial_state(self) -> HumanState:
-        return HumanState(np.zeros(self.dof))
+        return HumanState(np.zeros(self.dof), drift=np.zeros(1 if self.feedback == "angle" else self.dof))
 
     def fatigue(self, t: float) -> float:
         """Volitional capacity ``a(t) in [a_min, 1]``."""
         return self.fatigue_min + (1.0 - self.fatigue_min) * math.exp(-t / self.fatigue_time)
 
-    def perceived_position(self, q: np.ndarray, q_ref: np.ndarray) -> np.ndarray:
-        """``p_hat``: what the participant believes their position is, ``[d]``."""
+    def perceived_position(self, q: np.ndarray, q_ref: np.ndarray, drift: np.ndarray | None = None) -> np.ndarray:
+        """``p_hat``: what the participant believes their position is, ``[d]``.
+
+        ``drift`` is the current proprioceptive drift (``[1]`` radial for ``"angle"``, ``[d]`` for
+        ``"full"``; ``None``: none)."""
         if self.feedback == "full":
-            return q
+            return q if drift is None else q + drift
         r = math.hypot(q[0], q[1])
         if r < 1e-9:  # the pointer angle is undefined at the origin: assume "I am where I started"
             return q
-        r_hat = self.proprio_weight * self.radial_gain * r + (1.0 - self.proprio_weight) * math.hypot(q_ref[0], q_ref[1])
+        r_prop = self.radial_gain * r + (0.0 if drift is None else float(drift[0]))
+        r_hat = self.proprio_weight * r_prop + (1.0 - self.proprio_weight) * math.hypot(q_ref[0], q_ref[1])
         return (r_hat / r) * q
 
     def interaction(self, q: np.ndarray, qd: np.ndarray, q_ref: np.ndarray, qd_ref: np.ndarray, t: float,
@@ -171,21 +190,24 @@ class Participant:
         qv, qdv = q, qd
         n_delay = int(round(self.delay / dt))
         if n_delay > 0:  # the volitional loop sees the own state of n_delay control steps ago
-            d = self.dof
-            if state.history is None or state.history.shape[0] != n_delay:
-                state.history = np.tile(np.concatenate([q, qd]), (n_delay, 1))
-                state.head = 0
-            old = state.history[state.head].copy()
-            state.history[state.head, :d] = q
-            state.history[state.head, d:] = qd
-            state.head = (state.head + 1) % n_delay
-            qdv = old[d:]
-            qv = old[:d] + self.delay * qdv  # first-order forward prediction of the own position
-        f_cmd = self.vol_stiffness * (q_ref - self.perceived_position(qv, q_ref)) + self.vol_damping * (qd_ref - qdv)
+            h = state.history
+            if h is None or len(h) != n_delay:
+                state.history = h = deque([(q.copy(), qd.copy())] * n_delay)
+            q_old, qdv = h.popleft()
+            h.append((q.copy(), qd.copy()))
+            qv = q_old + self.delay * qdv  # first-order forward prediction of the own position
+        drift = state.drift if self.drift_std > 0 else None
+        k = 0 if drift is None else drift.shape[0]
+        z = rng.standard_normal(k + self.dof) if (k or self.noise_std > 0) else None
+        if drift is not None:  # Ornstein-Uhlenbeck proprioceptive drift
+            a = dt / self.drift_time
+            drift += -a * drift + self.drift_std * math.sqrt(2.0 * a) * z[:k]  # type: ignore[index]
+        f_cmd = (self.vol_stiffness * (q_ref - self.perceived_position(qv, q_ref, drift))
+                 + self.vol_damping * (qd_ref - qdv))
         n = math.sqrt(float(f_cmd @ f_cmd))
         scale = self.fatigue(t) * (self.max_force / n if n > self.max_force else 1.0)
         if self.noise_std > 0:
-            f_cmd = scale * f_cmd + self.noise_std * rng.standard_normal(self.dof)
+            f_cmd = scale * f_cmd + self.noise_std * z[k:]  # type: ignore[index]
         else:
             f_cmd = scale * f_cmd
         alpha = 1.0 - math.exp(-dt / self.activation_time)
@@ -244,7 +266,9 @@ def make_participants(n: int, seed: int = 0, population: Literal["healthy", "imp
             max_force=_u(g, 20.0, 40.0),
             activation_time=_u(g, 0.04, 0.08),
             noise_std=_u(g, 0.2, 1.0),
-            delay=_u(g, 0.10, 0.20),
+            delay=_u(g, 0.04, 0.10),
+            drift_std=_u(g, 0.01, 0.04),
+            drift_time=_u(g, 5.0, 20.0),
             arm_mass=_u(g, 1.0, 2.5),
             feedback=feedback,
         ))

@@ -126,22 +126,23 @@ def test_learning_label_equals_true_human_force():
 
 
 def test_low_gain_can_fail_high_gain_does_not():
-    """Workspace limit = failure: with almost no assistance a participant may leave the workspace;
-    the run reports it. With Table I high gains the same participant stays inside."""
+    """Workspace limit = failure: a participant who underestimates their radius by 35 % pushes
+    outward to r_ref / 0.65 > 0.20 m under low gains, and the run ends as a failure; with Table I
+    high gains the device holds the same participant on the reference."""
     from rehyb_torch.control import CTCPD, GAINS_TABLE_I
 
+    p = Participant("outward", radial_gain=0.65, proprio_weight=1.0, passive_stiffness=5.0, drift_std=0.0)
     outcomes = {}
     for name in ("low", "high"):
-        env = gym.make("rehyb/Manipulandum-v0", participant=make_participants(9, seed=0)[0])
+        env = gym.make("rehyb/Manipulandum-v0", participant=p)
         u = env.unwrapped
         g = GAINS_TABLE_I[name]
         ctrl = CTCPD(u.dynamics, g.kp, g.kd, u_max=150.0)
         obs, _ = env.reset(seed=0)
         done, steps = False, 0
-        while not done and steps < 2000:
+        while not done and steps < 3000:
             obs, r, term, trunc, info = env.step(ctrl.act(obs))
             done, steps = term or trunc, steps + 1
         outcomes[name] = (info["failure"], float(np.abs(obs[:2]).max()))
     assert outcomes["high"][0] is False and outcomes["high"][1] < 0.2
-    # P01 (seed 0) overshoots radially under low gains (regression check of the seeded model)
     assert outcomes["low"][0] is True and outcomes["low"][1] >= 0.2
