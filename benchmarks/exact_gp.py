@@ -8,7 +8,8 @@ settings (CG / Lanczos above 800 points; reported as ``gpytorch_default_*``). Ac
 (Cholesky mode) is loaded with our fitted hyperparameters and its posterior mean and variance are
 compared with ours.
 
-Prints a table and ends stdout with one JSON line ``{"bench": "exact_gp", ...}``.
+Wall-clock and process CPU times are both reported: on a shared machine the CPU time (one thread)
+is the less load-sensitive measure. Prints a table and ends stdout with one JSON line ``{"bench": "exact_gp", ...}``.
 
     python benchmarks/exact_gp.py [--n 2000] [--d 7] [--steps 30] [--threads 1]
 """
@@ -46,10 +47,10 @@ def ours_fit(X, y, steps, lr):
     gp = ExactGP(X.shape[1], 1, noise_std=0.1)
     gp.kernel.lengthscale = 1.0
     gp.kernel.signal_std = 1.0
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     gp.set_data(X, y)
     res = fit_hyperparameters(gp, method="adam", steps=steps, lr=lr)
-    return gp, time.perf_counter() - t0, res.best_lml
+    return gp, time.perf_counter() - t0, time.process_time() - c0, res.best_lml
 
 
 def gpytorch_model(X, y):
@@ -72,12 +73,13 @@ def gpytorch_model(X, y):
     return model, lik
 
 
-def gpytorch_fit(X, y, steps, lr, exact: bool):
+def gpytorch_fit(X, y, steps, lr, exact: bool, seed: int = 0):
     import gpytorch
 
     model, lik = gpytorch_model(X, y)
     ctx = gpytorch.settings.max_cholesky_size(10**9) if exact else gpytorch.settings.max_cholesky_size(800)
-    t0 = time.perf_counter()
+    torch.manual_seed(seed)  # GPyTorch's default mode draws random probe vectors from the global RNG
+    t0, c0 = time.perf_counter(), time.process_time()
     with ctx:
         model.train(), lik.train()
         mll = gpytorch.mlls.ExactMarginalLogLikelihood(lik, model)
@@ -89,16 +91,17 @@ def gpytorch_fit(X, y, steps, lr, exact: bool):
             opt.step()
         with torch.no_grad():
             lml = (mll(model(X), y) * X.shape[0]).item()
-    return model, lik, time.perf_counter() - t0, lml
+    return model, lik, time.perf_counter() - t0, time.process_time() - c0, lml
 
 
 def time_ours_predict(gp, tests):
     gp.predict(tests[0])  # warm-up (cache already built by the fit)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     for Xs in tests[1:]:
         gp.predict(Xs)
-    dt = time.perf_counter() - t0
-    return dt / sum(t.shape[0] for t in tests[1:]) * 1e6
+    dt, dc = time.perf_counter() - t0, time.process_time() - c0
+    m = sum(t.shape[0] for t in tests[1:])
+    return dt / m * 1e6, dc / m * 1e6
 
 
 def time_gpytorch_predict(model, lik, tests, exact: bool):
@@ -109,12 +112,13 @@ def time_gpytorch_predict(model, lik, tests, exact: bool):
     with torch.no_grad(), ctx:
         out = model(tests[0])  # warm-up: builds GPyTorch's prediction caches
         _ = out.mean, out.variance
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         for Xs in tests[1:]:
             out = model(Xs)
             _ = out.mean, out.variance
-        dt = time.perf_counter() - t0
-    return dt / sum(t.shape[0] for t in tests[1:]) * 1e6
+        dt, dc = time.perf_counter() - t0, time.process_time() - c0
+    m = sum(t.shape[0] for t in tests[1:])
+    return dt / m * 1e6, dc / m * 1e6
 
 
 def main() -> None:
@@ -137,16 +141,17 @@ def main() -> None:
     # untimed warm-up of both libraries (one-off import / first-call costs)
     ours_fit(X[:50], y[:50], 2, args.lr)
     gpytorch_fit(X[:50], y[:50], 2, args.lr, exact=True)
+    gpytorch_fit(X[:900], y[:900], 1, args.lr, exact=False)
 
-    gp, fit_s, lml = ours_fit(X, y, args.steps, args.lr)
-    pred_us = time_ours_predict(gp, tests)
-    gmodel, glik, g_fit_s, g_lml = gpytorch_fit(X, y, args.steps, args.lr, exact=True)
-    g_pred_us = time_gpytorch_predict(gmodel, glik, tests, exact=True)
+    gp, fit_s, fit_c, lml = ours_fit(X, y, args.steps, args.lr)
+    pred_us, pred_c = time_ours_predict(gp, tests)
+    gmodel, glik, g_fit_s, g_fit_c, g_lml = gpytorch_fit(X, y, args.steps, args.lr, exact=True, seed=args.seed)
+    g_pred_us, g_pred_c = time_gpytorch_predict(gmodel, glik, tests, exact=True)
     if not args.skip_gpytorch_default:
-        dmodel, dlik, d_fit_s, d_lml = gpytorch_fit(X, y, args.steps, args.lr, exact=False)
-        d_pred_us = time_gpytorch_predict(dmodel, dlik, tests, exact=False)
+        dmodel, dlik, d_fit_s, d_fit_c, d_lml = gpytorch_fit(X, y, args.steps, args.lr, exact=False, seed=args.seed)
+        d_pred_us, d_pred_c = time_gpytorch_predict(dmodel, dlik, tests, exact=False)
     else:
-        d_fit_s = d_lml = d_pred_us = None
+        d_fit_s = d_fit_c = d_lml = d_pred_us = d_pred_c = None
 
     # accuracy: GPyTorch (exact mode) with our fitted hyperparameters
     cmodel, clik = gpytorch_model(X, y)
@@ -164,27 +169,35 @@ def main() -> None:
     rmse = ((mean[:, 0].detach() - f(Xs)) ** 2).mean().sqrt().item()
 
     rows = [
-        ("rehyb_torch.gp (analytic eq. 7)", fit_s, pred_us, lml),
-        ("GPyTorch, Cholesky", g_fit_s, g_pred_us, g_lml),
-        ("GPyTorch, default (CG/Lanczos)", d_fit_s, d_pred_us, d_lml),
+        ("rehyb_torch.gp (analytic eq. 7)", fit_s, fit_c, pred_us, pred_c, lml),
+        ("GPyTorch, Cholesky", g_fit_s, g_fit_c, g_pred_us, g_pred_c, g_lml),
+        ("GPyTorch, default (CG/Lanczos)", d_fit_s, d_fit_c, d_pred_us, d_pred_c, d_lml),
     ]
     print(f"exact GP benchmark: n={args.n}, d={args.d}, {args.steps} Adam steps (lr {args.lr}), "
           f"{args.m} test points x {args.reps - 1} timed calls, threads={args.threads}, float64, "
           f"1-min load average {load_before:.1f} (shared machine)")
-    print(f"{'library':34s} {'fit [s]':>9s} {'predict [us/pt]':>16s} {'final LML':>12s}")
-    for name, a, b, c in rows:
+    print(f"{'library':34s} {'fit wall [s]':>12s} {'fit CPU [s]':>11s} {'pred wall [us/pt]':>17s} "
+          f"{'pred CPU [us/pt]':>16s} {'final LML':>10s}")
+    for name, a, a2, b, b2, c in rows:
         if a is None:
-            print(f"{name:34s} {'skipped':>9s}")
+            print(f"{name:34s} {'skipped':>12s}")
             continue
-        print(f"{name:34s} {a:9.2f} {b:16.1f} {c:12.2f}")
-    print(f"fit ratio ours/GPyTorch(Cholesky) = {fit_s / g_fit_s:.2f}; "
-          f"predict ratio = {pred_us / g_pred_us:.2f}")
+        print(f"{name:34s} {a:12.2f} {a2:11.2f} {b:17.1f} {b2:16.1f} {c:10.2f}")
+    print(f"ours/GPyTorch(Cholesky): fit wall {fit_s / g_fit_s:.2f}, CPU {fit_c / g_fit_c:.2f}; "
+          f"predict wall {pred_us / g_pred_us:.2f}, CPU {pred_c / g_pred_c:.2f}")
+    if d_fit_s is not None:
+        print(f"ours/GPyTorch(default): fit wall {fit_s / d_fit_s:.2f}, CPU {fit_c / d_fit_c:.2f}; "
+              f"predict wall {pred_us / d_pred_us:.3f}, CPU {pred_c / d_pred_c:.3f}")
     print(f"same hyperparameters: max|mean diff| = {mean_diff:.2e}, max|var diff| = {var_diff:.2e}; "
           f"test RMSE vs noise-free f = {rmse:.4f}")
     out_json = {
         "bench": "exact_gp", "n": args.n, "d": args.d, "steps": args.steps, "threads": args.threads,
         "fit_s": round(fit_s, 4), "predict_us_per_point": round(pred_us, 3),
         "gpytorch_fit_s": round(g_fit_s, 4), "gpytorch_predict_us_per_point": round(g_pred_us, 3),
+        "fit_cpu_s": round(fit_c, 4), "predict_cpu_us_per_point": round(pred_c, 3),
+        "gpytorch_fit_cpu_s": round(g_fit_c, 4), "gpytorch_predict_cpu_us_per_point": round(g_pred_c, 3),
+        "gpytorch_default_fit_cpu_s": None if d_fit_c is None else round(d_fit_c, 4),
+        "gpytorch_default_predict_cpu_us_per_point": None if d_pred_c is None else round(d_pred_c, 3),
         "gpytorch_default_fit_s": None if d_fit_s is None else round(d_fit_s, 4),
         "gpytorch_default_predict_us_per_point": None if d_pred_us is None else round(d_pred_us, 3),
         "max_abs_mean_diff_vs_gpytorch": mean_diff, "max_abs_var_diff_vs_gpytorch": var_diff,
