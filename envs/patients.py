@@ -118,8 +118,8 @@ class Participant:
     noise_std: float = 0.6
     delay: float = 0.07
     arm_mass: float = 1.75
-    drift_std: float = 0.02
-    drift_time: float = 12.0
+    drift_std: float = 0.025
+    drift_time: float = 12.5
     feedback: Literal["angle", "full"] = "angle"
     active: bool = True
 
@@ -283,3 +283,18 @@ def surrogate_participant(dof: int = 2, feedback: Literal["angle", "full"] = "an
 def no_participant(dof: int = 2) -> Participant:
     """A participant who applies no force at all (``f_i = 0``): the robot alone."""
     return Participant(participant_id="none", rest_position=(0.0,) * dof, feedback="full", active=False)
+
+
+def _main() -> None:  # pragma: no cover - printing helper
+    """``python -m rehyb_envs.patients [N] [SEED]``: print every participant's parameters."""
+    import sys
+
+    n = int(sys.argv[1]) if len(sys.argv) > 1 else 9
+    seed = int(sys.argv[2]) if len(sys.argv) > 2 else 0
+    for p in [surrogate_participant(), *make_participants(n, seed=seed)]:
+        print(f"--- {p.participant_id}")
+        print(p.describe())
+
+
+if __name__ == "__main__":  # pragma: no cover
+    _main()
