@@ -10,9 +10,11 @@ Two solvers of the same problem
   iteration linearises ``g`` at the current feasible ``u``; the QP "min 1/2 |v|^2 s.t.
   g + a^T (v - u) <= 0" (one linear constraint) has the closed-form solution
   ``v = 0`` if ``a^T u - g >= 0`` else ``v = (a^T u - g) / |a|^2 a`` (projection of 0 onto a
-  half-space); the step ``u -> u + t (v - u)`` takes the largest ``t`` in ``{1, 1/2, ..., 2^-7}``
-  that keeps ``g <= 0`` and strictly lowers ``|u|`` (all ``t`` evaluated in one batch), so every
-  iterate is feasible and the objective decreases monotonically.
+  half-space). Candidates: ``v`` pulled back onto ``g = 0`` by one Newton step along ``grad g(v)``
+  (second-order correction) and ``u + t (v - u)`` for ``t`` in ``{1, 1/2, 1/4, 1/10}``, all
+  evaluated in one batch; the feasible candidate (``g <= 0``) of smallest norm that lowers
+  ``|u|`` is taken, so every iterate is feasible and the objective decreases monotonically. It
+  stops when no candidate lowers ``|u|^2`` by more than ``tol`` (relative) or after ``max_iter``.
 - ``"slsqp"``: scipy's SLSQP per point (reference, slow), same start.
 """
 
@@ -56,6 +58,7 @@ class StabilisedModel(nn.Module):
         rho: margin of eq. (24) (paper 0.01).
         solver: ``"sqp"`` (batched torch) or ``"slsqp"`` (scipy, per point).
         max_iter: iteration limit of the solver.
+        tol: SQP stops when an iteration lowers ``|u|^2`` by less than this fraction.
     """
 
     def __init__(
@@ -65,7 +68,8 @@ class StabilisedModel(nn.Module):
         candidates: Tensor,
         rho: float = 0.01,
         solver: str = "sqp",
-        max_iter: int = 40,
+        max_iter: int = 20,
+        tol: float = 1e-4,
     ) -> None:
         super().__init__()
         if solver not in ("sqp", "slsqp"):
@@ -80,6 +84,7 @@ class StabilisedModel(nn.Module):
         self.rho = float(rho)
         self.solver = solver
         self.max_iter = int(max_iter)
+        self.tol = float(tol)
         dtype = nominal.X.dtype
         c = torch.cat([torch.zeros(1, d, dtype=dtype, device=candidates.device), candidates.to(dtype)])
         self.register_buffer("candidates", c)
@@ -130,7 +135,7 @@ class StabilisedModel(nn.Module):
     def _sqp(self, mu: Tensor, b: Tensor, u: Tensor) -> tuple[Tensor, int]:
         V = self.lyapunov
         n, d = u.shape
-        ts = 0.5 ** torch.arange(8, dtype=u.dtype, device=u.device)  # [T]
+        ts = torch.tensor([1.0, 0.5, 0.25, 0.1], dtype=u.dtype, device=u.device)  # [T]
         active = torch.ones(n, dtype=torch.bool, device=u.device)
         it = 0
         for it in range(1, self.max_iter + 1):
@@ -138,23 +143,30 @@ class StabilisedModel(nn.Module):
             if ia.numel() == 0:
                 break
             ua, mua, ba = u[ia], mu[ia], b[ia]
+            m = ia.numel()
             val, a = V.value_and_grad(mua + ua)
             g = val - ba
             rhs = (a * ua).sum(-1) - g
             an2 = (a * a).sum(-1)
             coef = torch.where((rhs < 0) & (an2 > 0), rhs / an2.clamp_min(1e-300), torch.zeros_like(rhs))
-            v = coef[:, None] * a
-            step = v - ua  # [m, d]
-            trial = ua[:, None, :] + ts[None, :, None] * step[:, None, :]  # [m, T, d]
-            gv = V(mua[:, None, :] + trial) - ba[:, None]
-            norm_ok = (trial * trial).sum(-1) < (ua * ua).sum(-1, keepdim=True) * (1 - 1e-10) - 1e-30
-            acc = (gv <= 0) & norm_ok
+            v = coef[:, None] * a  # closed-form solution of the linearised QP
+            # second-order correction: one Newton step of g back onto its zero level set
+            gv, av = V.value_and_grad(mua + v)
+            gv = gv - ba
+            avn = (av * av).sum(-1).clamp_min(1e-300)
+            vc = v - torch.where(gv > 0, (gv * (1 + 1e-6) + 1e-15) / avn, torch.zeros_like(gv))[:, None] * av
+            step = v - ua
+            trial = torch.cat([vc[:, None, :], ua[:, None, :] + ts[None, :, None] * step[:, None, :]], 1)  # [m, T+1, d]
+            gt = V(mua[:, None, :] + trial) - ba[:, None]
+            nt = (trial * trial).sum(-1)
+            nu = (ua * ua).sum(-1, keepdim=True)
+            acc = (gt <= 0) & (nt < nu * (1 - 1e-9))
             any_acc = acc.any(-1)
-            first = torch.where(any_acc, acc.float().argmax(-1), torch.zeros_like(any_acc, dtype=torch.long))
-            new_u = trial[torch.arange(ia.numel(), device=u.device), first]
-            moved = (new_u - ua).norm(dim=-1)
+            best = torch.where(acc, nt, torch.full_like(nt, float("inf"))).argmin(-1)
+            new_u = trial[torch.arange(m, device=u.device), best]
+            new_n = nt[torch.arange(m, device=u.device), best]
             u[ia] = torch.where(any_acc[:, None], new_u, ua)
-            done = (~any_acc) | (moved <= 1e-9 * (1 + ua.norm(dim=-1)))
+            done = (~any_acc) | (new_n > nu.squeeze(-1) * (1 - self.tol))
             active[ia[done]] = False
         return u, it
 

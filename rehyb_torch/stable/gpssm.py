@@ -18,6 +18,9 @@ from torch import Tensor, nn
 __all__ = ["se_ard_kernel", "psd_cholesky", "GPSSM", "check_points"]
 
 
+_DIFF_LIMIT = 1 << 20
+
+
 def check_points(name: str, x: Any, dim: int | None = None, min_rows: int = 1) -> Tensor:
     """Validate a ``[N, d]`` point matrix: a finite real tensor with ``d == dim`` and ``N >= min_rows``.
 
@@ -49,14 +52,19 @@ def se_ard_kernel(x1: Tensor, x2: Tensor, lengthscale: Tensor, signal_var: Tenso
         signal_var: ``[...]`` the signal variance ``sigma_f^2``.
 
     Returns:
-        ``[..., n, m]``. Squared distances are computed from explicit differences (no
-        ``|a|^2 + |b|^2 - 2ab`` cancellation), so ``k(x, x) = sigma_f^2`` exactly.
+        ``[..., n, m]``. For blocks up to ``2^20`` entries (all training matrices here) squared
+        distances come from explicit differences (no ``|a|^2 + |b|^2 - 2ab`` cancellation), so
+        ``k(x, x) = sigma_f^2`` exactly; larger prediction blocks use the matmul expansion.
     """
     ls = lengthscale.unsqueeze(-2)
     a = x1 / ls
     b = x2 / ls
-    diff = a.unsqueeze(-2) - b.unsqueeze(-3)
-    sq = (diff * diff).sum(-1)
+    if a.shape[-2] * b.shape[-2] <= _DIFF_LIMIT:
+        diff = a.unsqueeze(-2) - b.unsqueeze(-3)
+        sq = (diff * diff).sum(-1)
+    else:  # large blocks: |a|^2 + |b|^2 - 2 a.b (memory O(n m), ~1e-14 relative error)
+        sq = (a * a).sum(-1, keepdim=True) + (b * b).sum(-1).unsqueeze(-2) - 2.0 * (a @ b.transpose(-1, -2))
+        sq = sq.clamp_min(0.0)
     return signal_var[..., None, None] * torch.exp(-0.5 * sq)
 
 
@@ -119,10 +127,10 @@ class GPSSM(nn.Module):
         state_dim: int = 2,
         regulariser: float = 1e-14,
         fit_noise_var: float = 1e-4,
-        lengthscale: float = 1.5,
+        lengthscale: float | None = None,
         signal_std: float = 1.0,
         prior_mean: str = "identity",
-        lengthscale_bounds: tuple[float, float] = (0.5, 2.5),
+        lengthscale_bounds: tuple[float, float] = (0.25, 1.25),
         dtype: torch.dtype = torch.float64,
     ) -> None:
         super().__init__()
@@ -138,6 +146,8 @@ class GPSSM(nn.Module):
         lo, hi = (float(b) for b in lengthscale_bounds)
         if not (0 < lo < hi and math.isfinite(hi)):
             raise ValueError(f"lengthscale_bounds must be (lo, hi) with 0 < lo < hi, got {lengthscale_bounds!r}")
+        if lengthscale is None:
+            lengthscale = 0.5 * (lo + hi)
         if not (lo < lengthscale < hi and signal_std > 0):
             raise ValueError(f"lengthscale must lie in lengthscale_bounds {lengthscale_bounds} and signal_std > 0")
         self.lengthscale_bounds = (lo, hi)
@@ -211,7 +221,7 @@ class GPSSM(nn.Module):
         x_k: Tensor,
         x_k1: Tensor,
         optimise: bool = True,
-        max_iter: int = 30,
+        max_iter: int = 10,
         add_origin: bool = True,
     ) -> "GPSSM":
         """Condition on the pairs ``(x_k[m], x_k1[m])`` (plus ``(0, 0)``), optionally after fitting

@@ -177,6 +177,23 @@ class WSAQFLyapunov(LyapunovFunction):
             v = v + torch.where(s >= 0, s * s, torch.zeros_like(s))
         return v
 
+    def value_and_grad(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        """Analytic ``V [n]`` and ``dV/dx [n, d]``: ``grad_z V = 2 P0 z + sum_l beta_l 2 s_l
+        P_l (2 z - eps_l)`` with ``s_l = z^T P_l (z - eps_l)``, then ``/ s``."""
+        with torch.no_grad():
+            x = x.to(self.scale.dtype)
+            z = x / self.scale
+            P0 = self.P[0]()
+            v = torch.einsum("ni,ij,nj->n", z, P0, z)
+            g = 2.0 * z @ P0
+            for l in range(self.num_terms):
+                Pl = self.P[l + 1]()
+                s = torch.einsum("ni,ij,nj->n", z, Pl, z - self.eps[l])
+                on = s >= 0
+                v = v + torch.where(on, s * s, torch.zeros_like(s))
+                g = g + torch.where(on, 2.0 * s, torch.zeros_like(s))[:, None] * ((2.0 * z - self.eps[l]) @ Pl)
+            return v, g / self.scale
+
     def fit(
         self,
         x_k: Tensor,
@@ -216,6 +233,23 @@ class SOSLyapunov(LyapunovFunction):
     def _value(self, x: Tensor) -> Tensor:
         m = _monomials_deg2(x / self.scale)
         return torch.einsum("...i,ij,...j->...", m, self.P(), m)
+
+    def value_and_grad(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        """Analytic ``V [n]`` and ``dV/dx [n, d]``: ``grad_z V = 2 J_m(z)^T P0 m(z)``, then ``/ s``."""
+        with torch.no_grad():
+            x = x.to(self.scale.dtype)
+            z = x / self.scale
+            d = z.shape[-1]
+            m = _monomials_deg2(z)
+            pm = m @ self.P()
+            g = 2.0 * pm[:, :d].clone()
+            col = d
+            for i in range(d):
+                for j in range(i, d):
+                    g[:, i] += 2.0 * pm[:, col] * z[:, j]
+                    g[:, j] += 2.0 * pm[:, col] * z[:, i]
+                    col += 1
+            return (m * pm).sum(-1), g / self.scale
 
     def fit(
         self,
@@ -265,13 +299,15 @@ class NonparametricLyapunov(LyapunovFunction):
         state_dim: int = 2,
         regulariser: float = 1e-14,
         floor: float = 0.01,
-        lengthscale: float = 1.5,
+        lengthscale: float | None = None,
         signal_std: float = 1.0,
-        lengthscale_bounds: tuple[float, float] = (0.5, 2.5),
+        lengthscale_bounds: tuple[float, float] = (0.25, 1.25),
         dtype: torch.dtype = torch.float64,
     ) -> None:
         super().__init__(state_dim, dtype)
         lo, hi = (float(b) for b in lengthscale_bounds)
+        if lengthscale is None:
+            lengthscale = 0.5 * (lo + hi)
         if not (0 < lo < lengthscale < hi):
             raise ValueError(f"need 0 < lengthscale_bounds[0] < lengthscale < lengthscale_bounds[1], got {lengthscale}, {lengthscale_bounds}")
         if not (regulariser > 0 and math.isfinite(regulariser)):
@@ -334,13 +370,33 @@ class NonparametricLyapunov(LyapunovFunction):
         k = se_ard_kernel(xf, self.Z, self.lengthscale, self.signal_var)
         return (k @ self.w).reshape(batch)
 
+    def value_and_grad(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        """Analytic ``V [n]`` and ``dV/dx [n, d]`` of eq. (16):
+        ``grad V = 2 P0 z / s + 1[V_inf > V_inf(0)] grad V_inf`` with
+        ``grad V_inf(x) = -sum_j w_j k(x, Z_j) (x - Z_j) / l^2``."""
+        if self.Z.shape[0] == 0:
+            raise RuntimeError("NonparametricLyapunov.fit must be called before evaluation")
+        with torch.no_grad():
+            x = x.to(self.scale.dtype)
+            ls2 = self.lengthscale**2
+            z = x / self.scale
+            P0 = self.P0()
+            l_val = torch.einsum("ni,ij,nj->n", z, P0, z)
+            l_grad = 2.0 * (z @ P0) / self.scale
+            kw = se_ard_kernel(x, self.Z, self.lengthscale, self.signal_var) * self.w  # [n, 2M]
+            vinf = kw.sum(-1)
+            ginf = -(vinf[:, None] * x - kw @ self.Z) / ls2
+            on = vinf > self.v_inf0
+            v = l_val + torch.where(on, vinf - self.v_inf0, torch.zeros_like(vinf))
+            return v, l_grad + on[:, None].to(x.dtype) * ginf
+
     def _value(self, x: Tensor) -> Tensor:
         if self.Z.shape[0] == 0:
             raise RuntimeError("NonparametricLyapunov.fit must be called before evaluation")
         return self.stage_cost(x) + torch.relu(self.v_inf(x) - self.v_inf0)
 
     def fit(
-        self, x_k: Tensor, x_k1: Tensor, optimise: bool = True, max_iter: int = 20
+        self, x_k: Tensor, x_k1: Tensor, optimise: bool = True, max_iter: int = 10
     ) -> "NonparametricLyapunov":
         """Fit ``psi`` and ``P0`` by eq. (18) (L-BFGS), then solve eq. (14) for ``lambda``.
 
