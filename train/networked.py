@@ -8,6 +8,8 @@ law (19), and writes to ``--out``:
 * ``results.md``   -- table: T_s (ours vs paper), max local memory, lost samples, Theorem 1
                       agreement, tracking error, mean update / prediction time;
 * ``fig6_memory.png``, ``fig7_tracking_error.png`` -- local memory and tracking error over time;
+* ``fig_theta_and_dj.png`` -- theta of eq. (22) per Algorithm 1 window and |D_j| per interval
+  against Theorem 2's threshold;
 * ``timeseries.csv`` (t, setting, tracking error, local memory) and ``summary.json`` (all numbers,
   Theorem 3 diagnostics per interval, interval sizes |D_j|).
 
@@ -121,6 +123,26 @@ def main(argv: list[str] | None = None) -> dict:
     ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(os.path.join(args.out, "fig7_tracking_error.png"), dpi=120)
+    plt.close(fig)
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
+    for name, s in results.items():
+        th = [d for d in s.get("theorem3", []) if "theta_max" in d]
+        if th:
+            axes[0].semilogy([d["t1"] for d in th], [d["theta_max"] for d in th], ".-", label=name, ms=3)
+        iv = s.get("intervals", [])
+        if iv:
+            axes[1].plot([d["t_end"] for d in iv], [d["size"] for d in iv], ".-", label=name, ms=3)
+    thr = sorted({s["theorem2_threshold"] for s in results.values() if math.isfinite(s.get("theorem2_threshold", math.inf))})
+    for v in thr:
+        axes[1].axhline(v, color="k", ls="--", lw=0.8, label=f"(M_bar - 2 m_bar)/2 = {v:g}")
+    axes[0].set_xlabel("window start t1 [s]")
+    axes[0].set_ylabel("theta (eq. 22), max over window")
+    axes[1].set_xlabel("end of interval [s]")
+    axes[1].set_ylabel("|D_j| (Theorem 2)")
+    axes[0].legend(fontsize=6)
+    axes[1].legend(fontsize=6)
+    fig.tight_layout()
+    fig.savefig(os.path.join(args.out, "fig_theta_and_dj.png"), dpi=120)
     plt.close(fig)
     # ---- markdown table
     lines = [

@@ -118,8 +118,11 @@ class LeafGP:
             self.L[0, 0] = d_
             self.z[0] = y / d_
         else:
-            b = hyp.kernel(self.X[:n], x.unsqueeze(0)).squeeze(-1)  # [n]
-            l = torch.linalg.solve_triangular(self.L[:n, :n], b.unsqueeze(-1), upper=False).squeeze(-1)
+            cached = self.__dict__.get("_last_v")
+            if cached is not None and cached[0] == self.version and torch.equal(cached[1], x):
+                l = cached[2]  # predict-then-update: v = L^{-1} k(X, x) of the last prediction at x
+            else:
+                l = self._solve_k(x, hyp)
             d2 = c - float(l @ l)
             d_ = math.sqrt(max(d2, 1e-12 * c))
             self.L[n, :n] = l
@@ -159,11 +162,9 @@ class LeafGP:
         var = (hyp.signal_std**2 - v.pow(2).sum(0)).clamp_min(1e-12)
         return mean, var
 
-    def predict_one(self, x: Tensor, hyp: GPHyper) -> tuple[Tensor, float]:
-        """Fast single-input path of :meth:`predict`: ``x [d] -> (mean [p], var float)``."""
+    def _solve_k(self, x: Tensor, hyp: GPHyper) -> Tensor:
+        """v = L^{-1} k(X, x) for one input ``x [d]`` -> ``[n]``."""
         n = self.n
-        if n == 0:
-            return torch.zeros(self.Y.shape[1], dtype=x.dtype, device=x.device), hyp.signal_std**2
         key = (x.dtype, x.device)
         cache = hyp.__dict__.setdefault("_inv_ls2", {})
         w = cache.get(key)
@@ -173,7 +174,19 @@ class LeafGP:
         k = torch.exp((diff * diff) @ w * -0.5)
         if hyp.signal_std != 1.0:
             k = k * hyp.signal_std**2
-        v = torch.linalg.solve_triangular(self.L[:n, :n], k.unsqueeze(-1), upper=False).squeeze(-1)
+        return torch.linalg.solve_triangular(self.L[:n, :n], k.unsqueeze(-1), upper=False).squeeze(-1)
+
+    def predict_one(self, x: Tensor, hyp: GPHyper) -> tuple[Tensor, float]:
+        """Fast single-input path of :meth:`predict`: ``x [d] -> (mean [p], var float)``.
+
+        Keeps ``v = L^{-1} k(X, x)`` so that an :meth:`add` at the same ``x`` right after reuses it
+        (predict-then-update).
+        """
+        n = self.n
+        if n == 0:
+            return torch.zeros(self.Y.shape[1], dtype=x.dtype, device=x.device), hyp.signal_std**2
+        v = self._solve_k(x, hyp)
+        self.__dict__["_last_v"] = (self.version, x.clone(), v)
         var = max(hyp.signal_std**2 - float(v @ v), 1e-12)
         return v @ self.z[:n], var
 

@@ -32,6 +32,10 @@ def test_leaf_rank_one_matches_numpy_and_refactor():
     Y = torch.stack([torch.sin(X[:, 0]) + X[:, 1], torch.cos(X[:, 2])], -1)
     leaf = LeafGP.empty(50, 3, 2)
     for i in range(40):
+        if i % 2:
+            leaf.predict_one(X[i], HYP)  # predict-then-update reuses v = L^{-1} k(X, x)
+        if i % 4 == 3:
+            leaf.predict_one(X[i - 1], HYP)  # a stale cache at another x must not be reused
         leaf.add(X[i], Y[i], i, HYP)
     Xs = torch.rand(7, 3, generator=g, dtype=torch.float64) * 3
     mean, var = leaf.predict(Xs, HYP)
