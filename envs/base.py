@@ -103,6 +103,7 @@ class RehybMujocoEnv(gym.Env):
         self._last_u = np.zeros(self.dof)
         self._ref = self.reference(0.0)
         self._fig = None
+        self._badqacc = int(mujoco.mjtWarning.mjWARN_BADQACC)
 
     # ------------------------------------------------------------------ helpers
     @property
@@ -182,7 +183,8 @@ class RehybMujocoEnv(gym.Env):
         self._last_u = uc
         qdd = (d.qvel - qd_prev) / self.dt
         self._ref = tuple(self._ref_tab[self._k])  # type: ignore[index]
-        finite = math.isfinite(d.qpos.sum() + d.qvel.sum())
+        # MuJoCo resets the state itself when the accelerations blow up: count that as divergence too
+        finite = math.isfinite(d.qpos.sum() + d.qvel.sum()) and d.warning[self._badqacc].number == 0
         failure = not finite or (self.safety_limits is not None and bool((np.abs(d.qpos) >= self.safety_limits).any()))
         truncated = (not failure) and self._k >= self._n_steps
         e = d.qpos - self._ref[0]

@@ -55,8 +55,8 @@ delay                        0.04 - 0.10 s         latency of the proprioceptive
                                                    slower, but a healthy participant tracking a
                                                    predictable target does not destabilise a
                                                    compliant device (with 0.15 s the surrogate does)
-drift_std / drift_time       0.01-0.04 m / 5-20 s  proprioceptive drift of the unseen hand, a
-                             (OU process)          few cm over tens of seconds (Wann & Ibrahim
+drift_std / drift_time       0.01-0.04 m /         proprioceptive drift of the unseen hand, a
+                             30-120 s (OU process) few cm over one to two minutes (Wann & Ibrahim
                                                    1992; Brown, Rosenbaum & Sainburg 2003)
 arm_mass                     1.0 - 2.5 kg          effective endpoint mass of the arm coupled to
                                                    the handle (order of 1-3 kg, cf. Tsuji 1995)
@@ -119,7 +119,7 @@ class Participant:
     delay: float = 0.07
     arm_mass: float = 1.75
     drift_std: float = 0.025
-    drift_time: float = 12.5
+    drift_time: float = 75.0
     feedback: Literal["angle", "full"] = "angle"
     active: bool = True
 
@@ -268,7 +268,7 @@ def make_participants(n: int, seed: int = 0, population: Literal["healthy", "imp
             noise_std=_u(g, 0.2, 1.0),
             delay=_u(g, 0.04, 0.10),
             drift_std=_u(g, 0.01, 0.04),
-            drift_time=_u(g, 5.0, 20.0),
+            drift_time=_u(g, 30.0, 120.0),
             arm_mass=_u(g, 1.0, 2.5),
             feedback=feedback,
         ))

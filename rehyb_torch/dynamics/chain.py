@@ -181,6 +181,8 @@ class ChainDynamics(nn.Module):
             raise ValueError(f"{name} must be a torch.Tensor of shape [..., {self.dof}]")
         if t.shape[-1:] != (self.dof,):
             raise ValueError(f"{name} must have shape [..., {self.dof}], got {tuple(t.shape)}")
+        if not bool(torch.isfinite(t.detach()).all()):
+            raise ValueError(f"{name} must be finite (got NaN or inf)")
         return t.to(dtype=self.mass.dtype, device=self.mass.device)
 
     # ------------------------------------------------------------------ kinematics

@@ -193,6 +193,8 @@ def test_bad_input(models):
         dyn.coriolis(torch.zeros(2, dtype=F64), torch.zeros(5, dtype=F64))
     with pytest.raises(ValueError):
         dyn.inertia(np.zeros(2))
+    with pytest.raises(ValueError, match="finite"):
+        dyn.gravity(torch.tensor([0.0, float("nan")], dtype=F64))
     with pytest.raises(ValueError, match="xml"):
         ChainDynamics("not a model")
     damped = dyn.xml.replace('<joint damping="0"', '<joint damping="0.5"')
