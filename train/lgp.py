@@ -194,16 +194,15 @@ def free_runs(model: LagrangianGP, t_end: float, dt: float) -> dict[float, dict[
             return torch.cat([v, model.forward_dynamics(q, v, torch.zeros_like(v))], -1)[0]
 
         x0 = torch.tensor([a0, a0, 0.0, 0.0], dtype=DT)
-        try:
-            t, X = simulate(f, x0, t_end, dt, progress=True, desc=f"free a0={a0}")
-        except ValueError as err:
-            out[a0] = f"stopped: {err}"
+        t, X = simulate(f, x0, t_end, dt, progress=True, desc=f"free a0={a0}", truncate_on_failure=True)
+        if X.shape[0] < 3:
+            out[a0] = f"stopped at t = {float(t[-1]):.3f} s (M_hat singular / blow-up)"
             continue
         with torch.no_grad():
             E_hat = model.energy(X[:, :2], X[:, 2:])
         E_true = arm.kinetic_energy(X[:, :2], X[:, 2:]) + arm.potential(X[:, :2])
         lmin = torch.linalg.eigvalsh(model.inertia(X[:, :2]))[:, 0]
-        out[a0] = {"t": t.numpy(), "q1": X[:, 0].numpy(), "q2": X[:, 1].numpy(), "E_hat": E_hat.numpy(),
+        out[a0] = {"t_stop": float(t[-1]), "t": t.numpy(), "q1": X[:, 0].numpy(), "q2": X[:, 1].numpy(), "E_hat": E_hat.numpy(),
                    "E_true": E_true.numpy(), "lmin": lmin.numpy()}
     return out
 
@@ -356,6 +355,7 @@ def main(argv: list[str] | None = None) -> dict:
                     drift[mname][str(a0)] = r
                     continue
                 drift[mname][str(a0)] = {
+                    "t_end": r["t_stop"],
                     "drift": float(np.abs(r["E_hat"] - r["E_hat"][0]).max() / abs(r["E_hat"][0])),
                     "min_lambda_min_along_run": float(r["lmin"].min()),
                     "max_abs_q": float(np.abs(np.stack([r["q1"], r["q2"]])).max()),
@@ -406,7 +406,7 @@ def main(argv: list[str] | None = None) -> dict:
         parts = []
         for k, v in dd.items():
             parts.append(f"a0={k}: {v}" if isinstance(v, str) else
-                         f"a0={k}: drift {v['drift']:.2e}, min λmin {v['min_lambda_min_along_run']:.3f}, max|q| {v['max_abs_q']:.2f}")
+                         f"a0={k}: ran to t={v['t_end']:.2f} s, drift {v['drift']:.2e}, min λmin {v['min_lambda_min_along_run']:.3f}, max|q| {v['max_abs_q']:.2f}")
         md.append(f"- {mname}: " + "; ".join(parts))
     md.append("")
     lg = per_seed[fig_seed]["L-GP"]

@@ -53,23 +53,14 @@ __all__ = [
 
 ENV_ID = "rehyb/Manipulandum-v0"
 
-# Paper 1 Table I, used when rehyb_torch.control.GAINS_TABLE_I is not importable under that name.
-_TABLE_I = {"low_gain": (1.0, 0.1), "high_gain": (600.0, 60.0), "gp": (1.0, 0.1), "tuned_pd": (35.0, 3.5)}
+_TABLE_I_KEYS = {"low_gain": "low", "high_gain": "high", "gp": "gp", "tuned_pd": "tuned"}
 
 
 def table_i_gains() -> dict[str, tuple[float, float]]:
-    """(k_p, k_d) per controller from ``rehyb_torch.control.GAINS_TABLE_I`` (paper 1 Table I)."""
+    """(k_p, k_d) per study controller from ``rehyb_torch.control.GAINS_TABLE_I`` (paper 1 Table I)."""
     from rehyb_torch.control import GAINS_TABLE_I
 
-    out = {}
-    for name in _TABLE_I:
-        g = GAINS_TABLE_I[name]
-        kp = getattr(g, "kp", None)
-        kd = getattr(g, "kd", None)
-        if kp is None:
-            kp, kd = g[0], g[1]
-        out[name] = (float(kp), float(kd))
-    return out
+    return {name: (float(GAINS_TABLE_I[k].kp), float(GAINS_TABLE_I[k].kd)) for name, k in _TABLE_I_KEYS.items()}
 
 
 @dataclass
@@ -231,8 +222,12 @@ class GPController(PDController):
     learns = True
 
     def __init__(self, dynamics: StageDynamics, kp: float, kd: float, input_scale: torch.Tensor, seed: int,
-                 n_bar: int = 50, persist: bool = True, gp_kwargs: Mapping[str, Any] | None = None) -> None:
+                 n_bar: int = 50, persist: bool = True, gp_kwargs: Mapping[str, Any] | None = None,
+                 query_state: str = "measured") -> None:
         super().__init__(dynamics, kp, kd)
+        if query_state not in ("measured", "reference"):
+            raise ValueError(f"query_state must be 'measured' or 'reference', got {query_state!r}")
+        self.query_state = query_state
         from rehyb_torch.control.online_learning import OnlineResidualLearner
 
         kw = dict(gp_kwargs or {})
@@ -251,13 +246,14 @@ class GPController(PDController):
 
     def act(self, q: np.ndarray, qd: np.ndarray, ref: Mapping[str, np.ndarray], t: float, obs: Any) -> np.ndarray:
         u = super().act(q, qd, ref, t, obs)
+        qq, qqd = (q, qd) if self.query_state == "measured" else (ref["q_ref"], ref["qd_ref"])
         t0 = time.perf_counter()
         try:
-            ff = self.learner.step(q, qd, ref["qdd_ref"], t, prev=self._prev)
+            ff = self.learner.step(qq, qqd, ref["qdd_ref"], t, prev=self._prev)
         except ValueError:
             # a rejected measurement is not learned (the model is unchanged); keep controlling
             self.rejected += 1
-            ff = self.learner.feedforward(q, qd, ref["qdd_ref"], t)
+            ff = self.learner.feedforward(qq, qqd, ref["qdd_ref"], t)
         self.update_predict_s.append(time.perf_counter() - t0)
         self._prev = None
         return u + ff.numpy()
@@ -342,7 +338,7 @@ def run_episode(env: gym.Env, controller: Any, seed: int, keep_trace: bool = Fal
 
 
 # --------------------------------------------------------------------------- tuned PD (Sec. V-C)
-def tune_pd(env: gym.Env, dynamics: Any, cfg: StudyConfig, seed: int) -> tuple[float, float, list[dict[str, Any]]]:
+def tune_pd(env: gym.Env, dynamics: Any, cfg: StudyConfig, seed: int, progress: bool = True) -> tuple[float, float, list[dict[str, Any]]]:
     """Documented gain search on the surrogate participant (paper 1 Sec. V-C).
 
     Grid over ``k_p`` (``cfg.tune_kp_grid``) with ``k_d = k_p / 10`` (the ratio of every column of
@@ -356,7 +352,7 @@ def tune_pd(env: gym.Env, dynamics: Any, cfg: StudyConfig, seed: int) -> tuple[f
     Returns ``(k_p, k_d, table)``.
     """
     table = []
-    for kp in tqdm(cfg.tune_kp_grid, desc="tuned-PD search (surrogate)", leave=False):
+    for kp in tqdm(cfg.tune_kp_grid, desc="tuned-PD search (surrogate)", leave=False, disable=not progress):
         r = run_episode(env, PDController(dynamics, kp, kp / 10.0), seed)
         table.append({"kp": float(kp), "kd": float(kp) / 10.0, "sae": r["sae"], "max_force": r["max_force"], "failure": r["failure"]})
     ok = [t for t in table if not t["failure"]]
@@ -446,7 +442,7 @@ def rl_make_env(train_participants: Sequence[Any], dynamics: StageDynamics, cfg:
     """The (unwrapped) training env of baseline ``name`` (``ppo``, ``sac``, ``*_residual``)."""
     residual = name.endswith("_residual")
     envs = [make_study_env(p, cfg, repetitions=cfg.rl_episode_repetitions) for p in train_participants]
-    base = PDController(dynamics, *_TABLE_I["low_gain"]) if residual else None
+    base = PDController(dynamics, *table_i_gains()["low_gain"]) if residual else None
     return RLEnv(envs, seed=_rl_seed(cfg, name), residual_base=base, residual_scale=cfg.rl_residual_scale)
 
 
@@ -552,11 +548,7 @@ def run_study(cfg: StudyConfig, out: Path, progress: bool = True) -> dict[str, A
     torch.set_num_threads(1)  # small MLPs and 2 shared cores: more threads only contend
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    gains = dict(_TABLE_I)
-    try:
-        gains.update({k: v for k, v in table_i_gains().items() if k != "tuned_pd"})
-    except Exception:  # GAINS_TABLE_I with another layout: keep the paper's numbers
-        pass
+    gains = table_i_gains()
     gen = torch.Generator().manual_seed(cfg.seed)
     study_ps = list(make_participants(cfg.n_participants, seed=cfg.seed))
     surrogate = surrogate_participant()
@@ -572,7 +564,7 @@ def run_study(cfg: StudyConfig, out: Path, progress: bool = True) -> dict[str, A
     gp_scale = gp_input_scale(cfg, int(sur_env.unwrapped.dof))
     kp_t, kd_t, tuning = (gains["tuned_pd"][0], gains["tuned_pd"][1], [])
     if "tuned_pd" in cfg.controllers:
-        kp_t, kd_t, tuning = tune_pd(sur_env, dynamics, cfg, seed=cfg.seed + 555)
+        kp_t, kd_t, tuning = tune_pd(sur_env, dynamics, cfg, seed=cfg.seed + 555, progress=progress)
     gains["tuned_pd"] = (kp_t, kd_t)
     obs_scale, u_max = obs_scale_for(sur_env), _force_limit(sur_env)
     sur_env.close()

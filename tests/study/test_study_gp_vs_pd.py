@@ -1,0 +1,69 @@
+"""On a seeded participant the GP controller (low gains + online LoG-GP feedforward, RPROP) tracks
+better after learning than the same low-gain PD without the GP; the numpy CTC+PD equals
+``rehyb_torch.control.CTCPD`` on the env's torch model."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "train"))
+
+from study_lib import (GPController, PDController, StageDynamics, StudyConfig, gp_input_scale, gp_kwargs,  # noqa: E402
+                       make_study_env, run_episode, table_i_gains)
+
+
+@pytest.fixture(scope="module")
+def setup():
+    from rehyb_envs.patients import make_participants
+
+    cfg = StudyConfig()
+    env = make_study_env(make_participants(3, seed=0)[2], cfg)  # P03 of the default study seed
+    return cfg, env, StageDynamics.from_env(env)
+
+
+def test_stage_model_and_numpy_ctcpd_match_torch_ctcpd(setup):
+    from rehyb_torch.control import CTCPD
+
+    cfg, env, dyn = setup
+    torch_dyn = env.unwrapped.dynamics
+    g = torch.Generator().manual_seed(1)
+    for kp, kd in [(1.0, 0.1), (35.0, 3.5), (600.0, 60.0)]:
+        ref = CTCPD(torch_dyn, kp, kd)
+        mine = PDController(dyn, kp, kd)
+        for _ in range(3):
+            q, qd, qr, qdr, qddr = (0.1 * torch.randn(2, generator=g, dtype=torch.float64) for _ in range(5))
+            u_ref = ref(q, qd, qr, qdr, qddr).detach().numpy()
+            u = mine.act(q.numpy(), qd.numpy(), {"q_ref": qr.numpy(), "qd_ref": qdr.numpy(), "qdd_ref": qddr.numpy()}, 0.0, None)
+            np.testing.assert_allclose(u, u_ref, rtol=1e-9, atol=1e-9)
+
+
+def test_stage_model_rejects_non_stage_dynamics():
+    import gymnasium as gym
+    import rehyb_envs  # noqa: F401
+
+    arm = gym.make("rehyb/TwoLinkArm-v0")
+    with pytest.raises(ValueError, match="constant-inertia"):
+        StageDynamics.from_env(arm)
+
+
+def test_gp_tracks_better_than_same_low_gain_pd(setup):
+    cfg, env, dyn = setup
+    kp, kd = table_i_gains()["gp"]
+    assert (kp, kd) == table_i_gains()["low_gain"]
+    low = run_episode(env, PDController(dyn, kp, kd), seed=11, keep_trace=True)
+    gp = GPController(dyn, kp, kd, input_scale=gp_input_scale(cfg), seed=0, n_bar=cfg.gp_n_bar, gp_kwargs=gp_kwargs(cfg, "gp"))
+    res = run_episode(env, gp, seed=11, keep_trace=True)
+    assert gp.learner.num_updates.item() == res["ticks"] - 1 and gp.rejected == 0
+    err_gp = np.linalg.norm(res["trace"]["pos"] - res["trace"]["pos_ref"], axis=1)
+    err_low = np.linalg.norm(low["trace"]["pos"] - low["trace"]["pos_ref"], axis=1)
+    # the GP run completes, runs at least as long as the low-gain run, and after learning (second
+    # half of the run, same ticks for both) its error is below the low-gain PD's
+    assert not res["failure"] and res["ticks"] >= low["ticks"]
+    h = min(len(err_gp), len(err_low)) // 2
+    assert err_gp[h:len(err_low)].mean() < err_low[h:].mean()
+    assert res["sae"] / res["ticks"] < low["sae"] / low["ticks"]
