@@ -14,6 +14,10 @@ calibration staircase), measured side by side in this run:
   ``update_predict_us_p99_wall``); ``control_tick_us_p99``: p99 wall time of a whole online control
   tick (update + secant inverse + error bound) measured in the loop.
 
+Learner peer, side by side on the online session's own sample stream (prequential: predict each
+sample before learning it): the LoG-GP map vs an exact GP (``rehyb_torch.gp.ExactGP``) on the
+last ``--window`` samples, refactorised every update, same prior, scaling and hyperparameters.
+
 Usage: ``python benchmarks/fes.py [--duration 180] [--patients 0] [--seed 0]``; ``--patients N``
 adds N sampled patients (``sample_muscle_params``) to the nominal one and reports means.
 The last stdout line is the JSON record.
@@ -74,11 +78,92 @@ def time_update_predict(log: dict, n: int = 2000) -> dict[str, float]:
             "wall_p99": float(np.percentile(w, 99)), "wall_median": float(np.median(w))}
 
 
+def sample_stream(log: dict) -> list[tuple[torch.Tensor, ...]]:
+    """The (q, qd, I_f, t, tau_hat) samples the online controller learned from, in order."""
+    dyn = log["controller"].dynamics
+    T64 = torch.float64
+    out = []
+    n = len(log["t"])
+    for k in range(n - 1):
+        if log["rejected"][k + 1]:
+            continue
+        q, qd, s, tk, a = (torch.tensor(float(v), dtype=T64) for v in
+                           (log["q"][k], log["qd"][k], log["stim_filt"][k + 1], log["t"][k], log["qdd"][k]))
+        out.append((q, qd, s, tk, dyn.inverse_dynamics(q, qd, a)))
+    return out
+
+
+class WindowExactGP:
+    """Learner peer: exact GP (rehyb_torch.gp.ExactGP, paper eqs. (4)-(5)) on the last ``window``
+    samples, refactorised every update, with the same calibration prior, input scaling and
+    hyperparameters as the LoG-GP map."""
+
+    def __init__(self, omap: OnlineStimulationMap, window: int) -> None:
+        from rehyb_torch.gp import ExactGP, SEARDKernel
+
+        g = omap.gp
+        self.omap, self.window = omap, window
+        ls = g.init_log_ls.exp()[0]
+        kern = SEARDKernel(4, lengthscale=ls, signal_std=float(g.init_log_sf.exp()[0]))
+        self.gp = ExactGP(4, 1, kernel=kern, noise_std=float(g.init_log_sn.exp()[0]))
+        self.X: list[torch.Tensor] = []
+        self.Y: list[float] = []
+
+    def update(self, q, qd, s, t, tau) -> None:  # noqa: ANN001
+        self.X.append(self.omap._features(q, qd, s, t)[0])
+        self.Y.append(float(tau - self.omap.calibration(q, qd, s)))
+        self.X, self.Y = self.X[-self.window:], self.Y[-self.window:]
+        self.gp.set_data(torch.stack(self.X), torch.tensor(self.Y, dtype=torch.float64)[:, None])
+
+    def predict(self, q, qd, s, t) -> torch.Tensor:  # noqa: ANN001
+        prior = self.omap.calibration(q, qd, s)
+        if not self.X:
+            return prior
+        mean, _ = self.gp.predict(self.omap._features(q, qd, s, t))
+        return prior + mean[0, 0]
+
+
+def learner_peers(log: dict, window: int = 300) -> dict[str, dict[str, float]]:
+    """Prequential comparison on the session's own sample stream: predict each sample's torque
+    before learning it; RMSE [N m] over the last third and update + predict time (thread CPU)."""
+    stream = sample_stream(log)
+    n = len(stream)
+    late0 = int(n * 2 / 3)
+    cal = log["calibration_map"]
+    upper = (2.6, 5.0, 60.0, float(log["session_end"]))
+    res: dict[str, dict[str, float]] = {}
+    for name in ("loggp", "exact_window"):
+        omap = OnlineStimulationMap(cal, upper=upper)
+        learner: object = omap if name == "loggp" else WindowExactGP(omap, window)
+        start = 0 if name == "loggp" else max(0, late0 - window)  # a window model only needs its window
+        err, cpu = [], []
+        for k in range(start, n):
+            q, qd, s, t, tau = stream[k]
+            tic = time.thread_time()
+            if name == "loggp":
+                pred = omap.predict(q.reshape(1), qd.reshape(1), s.reshape(1), t.reshape(1))[0][0]
+                omap.update(q, qd, s, t, tau)
+            else:
+                pred = learner.predict(q, qd, s, t)  # type: ignore[attr-defined]
+                learner.update(q, qd, s, t, tau)  # type: ignore[attr-defined]
+            if k >= late0:
+                cpu.append(time.thread_time() - tic)
+                err.append(float(pred - tau))
+        taus = np.array([float(x[4]) for x in stream[late0:]])
+        e = np.asarray(err)
+        c = np.asarray(cpu) * 1e6
+        res[name] = {"prequential_rmse_Nm": float(np.sqrt(np.mean(e**2))),
+                     "prequential_rel": float(np.linalg.norm(e) / np.linalg.norm(taus)),
+                     "update_predict_us_median": float(np.median(c)), "update_predict_us_p99": float(np.percentile(c, 99))}
+    return res
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--duration", type=float, default=180.0, help="therapy session length incl. calibration [s]")
     ap.add_argument("--patients", type=int, default=0, help="extra sampled patients besides the nominal one")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--window", type=int, default=300, help="sample window of the exact-GP learner peer (= LoG-GP n_bar)")
     args = ap.parse_args()
     torch.set_num_threads(1)
 
@@ -88,6 +173,7 @@ def main() -> None:
     up_us: list[dict[str, float]] = []
     tick_us: list[float] = []
     tick_med: list[float] = []
+    peers: list[dict[str, dict[str, float]]] = []
     for pname, muscle in patients:
         env = FESElbowEnv(muscle=muscle, session_duration=args.duration)  # type: ignore[arg-type]
         for cname, mk in controllers(env).items():
@@ -98,6 +184,7 @@ def main() -> None:
             per[cname].append(m)
             if cname == "online":
                 up_us.append(time_update_predict(log))
+                peers.append(learner_peers(log, args.window))
                 tick_us.append(m["step_us_p99"])
                 tick_med.append(m["step_us_median"])
             rows.append((pname, cname, m, wall))
@@ -116,6 +203,14 @@ def main() -> None:
           f"wall median {up['wall_median']:.0f}, wall p99 {up['wall_p99']:.0f}; online control tick wall p99 "
           f"{np.mean(tick_us):.0f} us, median {np.mean(tick_med):.0f} us")
 
+    print(f"\nlearner peers on the online session's sample stream (prequential: predict, then learn; last third; "
+          f"exact GP on the last {args.window} samples, refactorised per update):")
+    print(f"{'learner':<13} {'rmse [N m]':>10} {'rel':>8} {'upd+pred med [us]':>18} {'p99 [us]':>10}")
+    peer = {n: {k: float(np.mean([p[n][k] for p in peers])) for k in peers[0][n]} for n in peers[0]}
+    for n, v in peer.items():
+        print(f"{n:<13} {v['prequential_rmse_Nm']:>10.4f} {v['prequential_rel']:>8.4f} {v['update_predict_us_median']:>18.0f} "
+              f"{v['update_predict_us_p99']:>10.0f}")
+
     def mean(c: str, k: str) -> float:
         return float(np.mean([m[k] for m in per[c]]))
 
@@ -130,6 +225,7 @@ def main() -> None:
         "control_tick_us_p99": float(np.mean(tick_us)),
         "rmse_early": {c: mean(c, "rmse_early") for c in ("online", "fixed", "pid")},
         "mu_end": mean("online", "mu_end"),
+        "learner_peers": peer,
         "duration_s": args.duration,
         "patients": len(patients),
         "seed": args.seed,
