@@ -145,9 +145,10 @@ class CTCPD(_PolicyMixin, nn.Module):
                 raise ValueError(f"{name} must have shape [..., {self.dof}], got {tuple(v.shape)}")
         dt = self.Kp.dtype
         q, qd, q_ref, qd_ref, qdd_ref = (v.to(dt) for v in (q, qd, q_ref, qd_ref, qdd_ref))
-        H = self.dynamics.inertia(q)
-        u = (H @ qdd_ref.unsqueeze(-1)).squeeze(-1) + (self.dynamics.coriolis(q, qd) @ qd_ref.unsqueeze(-1)).squeeze(-1)
-        u = u + self.dynamics.gravity(q)  # eq. (14)
+        H = self.dynamics.inertia(q).to(dt)
+        C = self.dynamics.coriolis(q, qd).to(dt)
+        u = (H @ qdd_ref.unsqueeze(-1)).squeeze(-1) + (C @ qd_ref.unsqueeze(-1)).squeeze(-1)
+        u = u + self.dynamics.gravity(q).to(dt)  # eq. (14)
         e, ed = q - q_ref, qd - qd_ref
         u = u - e @ self.Kp.T - ed @ self.Kd.T  # eq. (15)
         if self.feedforward is not None:  # eq. (13)
@@ -235,7 +236,7 @@ class FeedbackLinearization(_PolicyMixin, nn.Module):
         dt = self.kc.dtype
         q, qd, q_ref, qd_ref, qdd_ref = (v.to(dt) for v in (q, qd, q_ref, qd_ref, qdd_ref))
         nu = -self.kc * (self.lam * (q - q_ref) + (qd - qd_ref))
-        H = self.dynamics.inertia(q)
+        H = self.dynamics.inertia(q).to(dt)
         a = nu + qdd_ref
         if self.model is not None:
             if x_feat is None:
@@ -245,7 +246,8 @@ class FeedbackLinearization(_PolicyMixin, nn.Module):
             a = a - mu
         u = (H @ a.unsqueeze(-1)).squeeze(-1)
         if self.nominal:  # -H mu_nominal = C qd + g
-            u = u + (self.dynamics.coriolis(q, qd) @ qd.unsqueeze(-1)).squeeze(-1) + self.dynamics.gravity(q)
+            C = self.dynamics.coriolis(q, qd).to(dt)
+            u = u + (C @ qd.unsqueeze(-1)).squeeze(-1) + self.dynamics.gravity(q).to(dt)
         return saturate(u, self.u_max)
 
     def act(self, obs: np.ndarray) -> np.ndarray:

@@ -188,6 +188,19 @@ def test_feedforward_compensates_a_known_disturbance():
     assert abs(with_ff - float(np.mean(nominal))) < 0.02 * float(np.mean(nominal))
 
 
+def test_float32_controller_on_float64_model():
+    from rehyb_envs.base import ASSETS
+    from rehyb_torch.dynamics import ChainDynamics
+
+    dyn = ChainDynamics.from_xml_path(f"{ASSETS}/two_link_arm.xml")
+    g = torch.Generator().manual_seed(3)
+    x = [torch.randn(4, 2, generator=g, dtype=F64) for _ in range(5)]
+    u64 = CTCPD(dyn, 35.0, 3.5)(*x)
+    u32 = CTCPD(dyn, 35.0, 3.5).float()(*(v.float() for v in x))
+    assert u32.dtype == torch.float32
+    torch.testing.assert_close(u32.double(), u64, rtol=1e-5, atol=1e-4)
+
+
 def test_state_dict_and_bad_input():
     dyn = PlanarTwoLink(TWO_LINK_PARAMS)
     a = CTCPD(dyn, 35.0, 3.5, u_max=10.0, dof=2)
