@@ -185,6 +185,13 @@ def main(argv: list[str] | None = None) -> dict[str, object]:
         t0 = time.perf_counter()
         m.predict(Xt)
         t_batch = (time.perf_counter() - t0) * 1e6 / args.n_test
+        # clustered queries (a 10 s window of the trajectory, as in the active-model sampling
+        # around a reference of paper 3 Algorithm 1, or a plot of one motion)
+        t_w = max(t_max - 10.0, 0.0)
+        Xw = gen.at(t_w + torch.rand(args.n_test, generator=torch.Generator().manual_seed(9), dtype=torch.float64) * min(10.0, t_max))[0]
+        t0 = time.perf_counter()
+        m.predict(Xw)
+        t_batch_w = (time.perf_counter() - t0) * 1e6 / args.n_test
         n_hyp = min(args.n_hyp, args.n)
         mh = LoGGP(7, 2, hyper_update="rprop", **kw)  # type: ignore[arg-type]
         tph, tuh = stream_loop(mh, X[:n_hyp], Y[:n_hyp], prog, "loggp+rprop")
@@ -265,6 +272,7 @@ def main(argv: list[str] | None = None) -> dict[str, object]:
         "predict_us_mean": float(tp.mean()),
         "predict_us_p99": float(np.percentile(tp, 99)),
         "predict_batch_us_per_point": t_batch,
+        "predict_batch_us_per_point_window": t_batch_w,
         "update_us_mean_at_1k": at_1k,
         "update_us_mean_at_n": at_n,
         "flatness_ratio": at_n / at_1k,

@@ -113,6 +113,14 @@ class NumpyBackend:
     def maximum(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
         return np.maximum(a, b)
 
+    def solve_rows_(self, s: int, i: int, n: int, B: np.ndarray) -> None:
+        """In-place :meth:`solve_rows` on a C-contiguous ``B`` ``[m, n]``."""
+        if self.fast and B.flags["C_CONTIGUOUS"] and B.dtype == self.dtype:
+            if n and B.shape[0]:
+                _blas.trsm_lower(self.l_base + s * self.slot_stride + i * self.out_stride, self.nb, n, B, self.double)
+        else:
+            B[...] = self.solve_rows(s, i, n, B)
+
     def solve_rows(self, s: int, i: int, n: int, B: np.ndarray) -> np.ndarray:
         """``(L_{s,i}[:n,:n]^{-1} B^T)^T`` for ``B`` ``[m, n]`` (returns a new ``[m, n]`` array)."""
         V = np.array(B, dtype=self.dtype, copy=True, order="C")
@@ -222,6 +230,9 @@ class TorchBackend:
 
     def maximum(self, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
         return torch.maximum(a, b)
+
+    def solve_rows_(self, s: int, i: int, n: int, B: torch.Tensor) -> None:
+        B.copy_(self.solve_rows(s, i, n, B))
 
     def solve_rows(self, s: int, i: int, n: int, B: torch.Tensor) -> torch.Tensor:
         if n == 0 or B.shape[0] == 0:

@@ -540,14 +540,31 @@ class LoGGP(nn.Module):
         G *= sf2
         return G
 
-    def _kcross(self, Xq: Any, Xs: Any, inv_ls: Any, sf2: float) -> Any:
-        """Cross kernel ``[m, n]`` (eq. (2))."""
-        xp = self._xp
+    def _leaf_batch(self, s: int, n: int, Xq: Any) -> tuple[Any, Any]:
+        """Mean and latent variance ``[p, m]`` of leaf slot ``s`` (n > 0) at ``Xq`` ``[m, d]``.
+
+        All outputs at once: ``r[i] = -1/2 sum_j (q_j - x_j)^2 / l_ij^2`` by expanding the square
+        around the leaf's data mean (three GEMMs), then one ``dtrsm`` per output.
+        """
+        a, be, xp = self._a, self._be, self._xp
+        Xs = a["X"][s, :n]
         c = Xs.mean(0)
-        Uq = (Xq - c) * inv_ls
-        Us = (Xs - c) * inv_ls
-        r2 = self._be.clamp_min((Uq * Uq).sum(1)[:, None] + (Us * Us).sum(1)[None, :] - 2.0 * (Uq @ Us.T), 0.0)
-        return sf2 * xp.exp(-0.5 * r2)
+        Q = Xq - c
+        Xc = Xs - c
+        w = a["nhil2"][s]  # [p, d], = -1/(2 l^2)
+        r = (Q[None, :, :] * w[:, None, :]) @ Xc.T  # [p, m, n]
+        r *= -2.0
+        r += ((Q * Q) @ w.T).T[:, :, None]
+        r += ((Xc * Xc) @ w.T).T[:, None, :]
+        r = be.clamp_max_(r, 0.0)
+        r = xp.exp(r, out=r)
+        r *= a["sf2"][s][:, None, None]
+        V = r
+        for i in range(self.output_dim):
+            be.solve_rows_(s, i, n, V[i])
+        mu = (V * a["z"][s, :, None, :n]).sum(-1)
+        vv = a["sf2"][s][:, None] - (V * V).sum(-1)
+        return mu, vv
 
     def _refactor(self, s: int) -> bool:
         """Cholesky of slot ``s`` from scratch for every output (O(n^3)); False if not PD."""
@@ -911,6 +928,9 @@ class LoGGP(nn.Module):
         sub = None if leaves is None else self._leaf_set(leaves)
         M = xa.shape[0]
         be = self._be
+        if M == 0:
+            e = torch.zeros(0, self.output_dim, dtype=self.X.dtype, device=self.X.device)
+            return e, e.clone()
         if M <= 4:
             rows = [self._predict_vec(xa[r], sub, agg) for r in range(M)]
             if single:
@@ -988,26 +1008,24 @@ class LoGGP(nn.Module):
         bounds = np.flatnonzero(np.diff(Nd)) + 1
         starts = np.concatenate([[0], bounds]) if P.size else np.zeros(0, dtype=np.int64)
         ends = np.concatenate([bounds, [P.size]]) if P.size else np.zeros(0, dtype=np.int64)
-        nodeslot = self._t["node_slot"]
+        ns, cnt = self._ns, self._cnt
         for st, en in zip(starts.tolist(), ends.tolist()):
-            s = int(nodeslot[int(Nd[st])])
-            n = int(a["count"][s])
+            s = ns[int(Nd[st])]
+            n = cnt[s]
             idx = P[st:en]
             qi = xa[idx] if be.is_numpy else xa[torch.as_tensor(idx, device=xa.device)]
-            for i in range(p):
-                f = float(a["sf2"][s, i])
-                f_e[st:en, i] = f
-                if n == 0:
-                    var_e[st:en, i] = f
-                    continue
-                Kq = self._kcross(qi, a["X"][s, :n], a["inv_ls"][s, i], f)
-                V = be.solve_rows(s, i, n, Kq)
-                mu = V @ a["z"][s, i, :n]
-                vv = f - (V * V).sum(1)
-                if not be.is_numpy:
-                    mu, vv = mu.cpu().numpy(), vv.cpu().numpy()
-                mu_e[st:en, i] = mu
-                var_e[st:en, i] = np.maximum(vv, 0.0)
+            sf2 = a["sf2"][s]
+            if n == 0:
+                f = sf2 if be.is_numpy else sf2.cpu().numpy()
+                f_e[st:en] = f
+                var_e[st:en] = f
+                continue
+            mu, vv = self._leaf_batch(s, n, qi)
+            if not be.is_numpy:
+                mu, vv, sf2 = mu.cpu().numpy(), vv.cpu().numpy(), sf2.cpu().numpy()
+            f_e[st:en] = sf2
+            mu_e[st:en] = mu.T
+            var_e[st:en] = np.maximum(vv.T, 0.0)
         return P, Nd, W, mu_e, var_e, f_e
 
     def _predict_batch(self, xa: Any, sub: set[int] | None, agg: str) -> tuple[Tensor, Tensor]:

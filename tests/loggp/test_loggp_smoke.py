@@ -21,3 +21,13 @@ def test_update_predict_shapes_and_leaves() -> None:
     assert np.abs((mean - Y[:7]).numpy()).max() < 0.2
     leaves = m.active_leaves(X[0])
     assert leaves and set(leaves) <= set(m.leaf_ids())
+
+
+def test_empty_model_and_empty_query() -> None:
+    m = LoGGP(2, 1, n_bar=10, signal_std=2.0)
+    mu, var = m.predict(torch.zeros(2, dtype=torch.float64))
+    assert mu.item() == 0.0 and abs(var.item() - 4.0) < 1e-12  # prior
+    e_mu, e_var = m.predict(torch.zeros(0, 2, dtype=torch.float64))
+    assert e_mu.shape == (0, 1) and e_var.shape == (0, 1)
+    mb, vb = m.predict(torch.zeros(6, 2, dtype=torch.float64))
+    assert torch.all(mb == 0) and torch.allclose(vb, torch.full((6, 1), 4.0, dtype=torch.float64))
