@@ -10,11 +10,13 @@ Two solvers of the same problem
   iteration linearises ``g`` at the current feasible ``u``; the QP "min 1/2 |v|^2 s.t.
   g + a^T (v - u) <= 0" (one linear constraint) has the closed-form solution
   ``v = 0`` if ``a^T u - g >= 0`` else ``v = (a^T u - g) / |a|^2 a`` (projection of 0 onto a
-  half-space). Candidates: ``v`` pulled back onto ``g = 0`` by one Newton step along ``grad g(v)``
-  (second-order correction) and ``u + t (v - u)`` for ``t`` in ``{1, 1/2, 1/4, 1/10}``, all
+  half-space). Candidates: ``v`` pulled back onto ``g = -tau`` (tau = 1e-9 (1 + |b|)) by one and by two
+  Newton steps along ``grad g`` (second-order correction) and ``u + t (v - u)`` for ``t`` in ``{1, 1/2, 1/4, 1/10}``, all
   evaluated in one batch; the feasible candidate (``g <= 0``) of smallest norm that lowers
-  ``|u|`` is taken, so every iterate is feasible and the objective decreases monotonically. It
-  stops when no candidate lowers ``|u|^2`` by more than ``tol`` (relative) or after ``max_iter``.
+  ``|u|`` is taken, so every iterate is feasible and the objective decreases monotonically. When no
+  candidate is accepted the step factor shrinks 20-fold (it doubles back towards 1 on success). It
+  stops when a full-length iteration lowers ``|u|^2`` by less than ``tol`` (relative), when the
+  step factor falls below 1e-7, or after ``max_iter``.
 - ``"slsqp"``: scipy's SLSQP per point (reference, slow), same start.
 """
 
@@ -137,12 +139,13 @@ class StabilisedModel(nn.Module):
         n, d = u.shape
         ts = torch.tensor([1.0, 0.5, 0.25, 0.1], dtype=u.dtype, device=u.device)  # [T]
         active = torch.ones(n, dtype=torch.bool, device=u.device)
+        radius = torch.ones(n, dtype=u.dtype, device=u.device)  # step-length factor (shrinks on failure)
         it = 0
         for it in range(1, self.max_iter + 1):
             ia = active.nonzero().squeeze(-1)
             if ia.numel() == 0:
                 break
-            ua, mua, ba = u[ia], mu[ia], b[ia]
+            ua, mua, ba, ra = u[ia], mu[ia], b[ia], radius[ia]
             m = ia.numel()
             val, a = V.value_and_grad(mua + ua)
             g = val - ba
@@ -150,13 +153,20 @@ class StabilisedModel(nn.Module):
             an2 = (a * a).sum(-1)
             coef = torch.where((rhs < 0) & (an2 > 0), rhs / an2.clamp_min(1e-300), torch.zeros_like(rhs))
             v = coef[:, None] * a  # closed-form solution of the linearised QP
-            # second-order correction: one Newton step of g back onto its zero level set
-            gv, av = V.value_and_grad(mua + v)
-            gv = gv - ba
-            avn = (av * av).sum(-1).clamp_min(1e-300)
-            vc = v - torch.where(gv > 0, (gv * (1 + 1e-6) + 1e-15) / avn, torch.zeros_like(gv))[:, None] * av
+            # second-order correction: two Newton steps of g onto the level set g = -tau (slightly
+            # inside, so that convex constraints, where Newton stays outside, are met)
+            tau = 1e-9 * (1.0 + ba.abs())
+            corr = []
+            vc = v
+            for _ in range(2):
+                gv, av = V.value_and_grad(mua + vc)
+                gv = gv - ba
+                avn = (av * av).sum(-1).clamp_min(1e-300)
+                vc = vc - torch.where(gv > -tau, (gv + 2.0 * tau) / avn, torch.zeros_like(gv))[:, None] * av
+                corr.append(vc[:, None, :])
             step = v - ua
-            trial = torch.cat([vc[:, None, :], ua[:, None, :] + ts[None, :, None] * step[:, None, :]], 1)  # [m, T+1, d]
+            tt = ra[:, None] * ts[None, :]  # [m, T]
+            trial = torch.cat([*corr, ua[:, None, :] + tt[:, :, None] * step[:, None, :]], 1)  # [m, T+2, d]
             gt = V(mua[:, None, :] + trial) - ba[:, None]
             nt = (trial * trial).sum(-1)
             nu = (ua * ua).sum(-1, keepdim=True)
@@ -166,7 +176,9 @@ class StabilisedModel(nn.Module):
             new_u = trial[torch.arange(m, device=u.device), best]
             new_n = nt[torch.arange(m, device=u.device), best]
             u[ia] = torch.where(any_acc[:, None], new_u, ua)
-            done = (~any_acc) | (new_n > nu.squeeze(-1) * (1 - self.tol))
+            radius[ia] = torch.where(any_acc, (ra * 2.0).clamp_max(1.0), ra * 0.05)
+            converged = any_acc & (ra >= 1.0) & (new_n > nu.squeeze(-1) * (1 - self.tol))
+            done = converged | (radius[ia] < 1e-7)
             active[ia[done]] = False
         return u, it
 
