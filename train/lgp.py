@@ -190,6 +190,8 @@ def free_runs(model: LagrangianGP, t_end: float, dt: float) -> dict[float, dict[
     for a0 in (0.1, 0.5, 1.0):
 
         def f(t: float, x: torch.Tensor) -> torch.Tensor:
+            if float(x.abs().max()) > 20.0:
+                raise ValueError("state left |x| <= 20 (unstable L-GP dynamics)")
             q, v = x[None, :2], x[None, 2:]
             return torch.cat([v, model.forward_dynamics(q, v, torch.zeros_like(v))], -1)[0]
 
@@ -354,8 +356,13 @@ def main(argv: list[str] | None = None) -> dict:
                 if isinstance(r, str):
                     drift[mname][str(a0)] = r
                     continue
+                inside = r["lmin"] > 0
+                k_in = int(np.argmin(inside)) if not inside.all() else len(inside)  # first step outside Xi
+                seg = slice(0, max(k_in, 1))
                 drift[mname][str(a0)] = {
                     "t_end": r["t_stop"],
+                    "t_inside_xi": float(r["t"][k_in - 1]) if k_in > 0 else 0.0,
+                    "drift_inside_xi": float(np.abs(r["E_hat"][seg] - r["E_hat"][0]).max() / abs(r["E_hat"][0])) if k_in > 0 else None,
                     "drift": float(np.abs(r["E_hat"] - r["E_hat"][0]).max() / abs(r["E_hat"][0])),
                     "min_lambda_min_along_run": float(r["lmin"].min()),
                     "max_abs_q": float(np.abs(np.stack([r["q1"], r["q2"]])).max()),
@@ -406,7 +413,9 @@ def main(argv: list[str] | None = None) -> dict:
         parts = []
         for k, v in dd.items():
             parts.append(f"a0={k}: {v}" if isinstance(v, str) else
-                         f"a0={k}: ran to t={v['t_end']:.2f} s, drift {v['drift']:.2e}, min λmin {v['min_lambda_min_along_run']:.3f}, max|q| {v['max_abs_q']:.2f}")
+                         f"a0={k}: ran to t={v['t_end']:.2f} s, inside Xi (M̂ > 0) until t={v['t_inside_xi']:.2f} s, drift there "
+                         + (f"{v['drift_inside_xi']:.2e}" if v["drift_inside_xi"] is not None else "n/a (starts outside Xi)")
+                         + f", drift whole run {v['drift']:.2e}, min λmin {v['min_lambda_min_along_run']:.3f}, max|q| {v['max_abs_q']:.2f}")
         md.append(f"- {mname}: " + "; ".join(parts))
     md.append("")
     lg = per_seed[fig_seed]["L-GP"]

@@ -69,9 +69,19 @@ def rk4(f: Callable[[float, Tensor], Tensor], x: Tensor, t: float, dt: float) ->
 
 
 def simulate(
-    f: Callable[[float, Tensor], Tensor], x0: Tensor, t_end: float, dt: float, progress: bool = False, desc: str = "sim"
+    f: Callable[[float, Tensor], Tensor],
+    x0: Tensor,
+    t_end: float,
+    dt: float,
+    progress: bool = False,
+    desc: str = "sim",
+    truncate_on_failure: bool = False,
 ) -> tuple[Tensor, Tensor]:
-    """Fixed-step RK4 integration from ``x0 [n]``: returns ``t [K+1]``, ``x [K+1, n]``."""
+    """Fixed-step RK4 integration from ``x0 [n]``: returns ``t [K+1]``, ``x [K+1, n]``.
+
+    If the right-hand side raises ValueError or the state becomes non-finite, the error is re-raised,
+    or with ``truncate_on_failure=True`` the trajectory up to the last good step is returned.
+    """
     if dt <= 0 or t_end <= 0:
         raise ValueError(f"dt and t_end must be positive, got dt={dt}, t_end={t_end}")
     steps = int(round(t_end / dt))
@@ -83,11 +93,16 @@ def simulate(
 
         it = tqdm(it, desc=desc, leave=False)
     for k in it:
-        x = rk4(f, x, k * dt, dt)
-        if not torch.isfinite(x).all():
-            raise ValueError(f"simulation diverged at t = {k * dt:.3f}")
+        try:
+            x = rk4(f, x, k * dt, dt)
+            if not torch.isfinite(x).all():
+                raise ValueError(f"simulation diverged at t = {k * dt:.3f}")
+        except ValueError:
+            if not truncate_on_failure:
+                raise
+            break
         xs.append(x)
-    t = torch.arange(steps + 1, dtype=x0.dtype) * dt
+    t = torch.arange(len(xs), dtype=x0.dtype) * dt
     return t, torch.stack(xs)
 
 
