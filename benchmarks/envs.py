@@ -11,8 +11,9 @@ Measures, in one run and on one core (``torch.set_num_threads(1)``):
   env at 200 Hz control with the CTC+PD policy (Table I tuned gains) and the surrogate participant
   over a full five-lap run (target >= 20);
 * ``dynamics_evals_per_s``: batched inverse-dynamics evaluations ``u_hat = H qdd + C qd + g``
-  (paper 1 eq. (11)) per second of ``ChainDynamics`` (C by Christoffel symbols via autograd), side
-  by side with the closed-form ``PlanarTwoLink`` peer and a MuJoCo ``mj_rne`` loop peer.
+  (paper 1 eq. (11)) per second of ``ChainDynamics`` (C by Christoffel symbols, dH/dq by autograd
+  and by the analytic screw derivatives), side by side with the closed-form ``PlanarTwoLink`` peer
+  and a MuJoCo ``mj_rne`` loop peer (one state per call).
 
 Clock: the machine is shared, so by default every rate is measured in *process CPU time*
 (``time.process_time``; one core: torch and the env are single-threaded here), which removes the
@@ -111,7 +112,9 @@ def bench_dynamics(batch: int, min_time: float) -> dict[str, float]:
         dyn = ChainDynamics.from_xml_path(path)
         q, qd, qdd = (torch.randn(batch, dyn.dof, generator=gen, dtype=torch.float64) for _ in range(3))
         with torch.no_grad():
-            out[f"ChainDynamics/{name}"] = batch * _rate(lambda: dyn.inverse_dynamics(q, qd, qdd), min_time)
+            out[f"ChainDynamics(autograd C)/{name}"] = batch * _rate(lambda: dyn.inverse_dynamics(q, qd, qdd), min_time)
+            out[f"ChainDynamics(analytic C)/{name}"] = batch * _rate(
+                lambda: dyn.inverse_dynamics(q, qd, qdd, "analytic"), min_time)
         m = mujoco.MjModel.from_xml_path(path)
         d = mujoco.MjData(m)
         qn, qdn, qddn = q.numpy(), qd.numpy(), qdd.numpy()

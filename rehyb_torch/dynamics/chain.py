@@ -16,7 +16,9 @@ is built from the same MJCF file that MuJoCo simulates:
   ``H(q) = sum_b m_b Jv_b^T Jv_b + Jw_b^T R_b I_b R_b^T Jw_b`` (+ MuJoCo's rotor ``armature``).
 * ``C(q, qd)`` from the Christoffel symbols of the first kind,
   ``C_ij = sum_k 1/2 (dH_ij/dq_k + dH_ik/dq_j - dH_jk/dq_i) qd_k``, with ``dH/dq`` by forward-mode
-  autograd (``torch.func.jvp``) through the kinematics; ``H' - 2C`` is skew-symmetric.
+  autograd (``torch.func.jvp``) through the kinematics (default), or optionally
+  (``method="analytic"``) from closed-form screw derivatives of the Jacobians, 3-4x faster;
+  ``H' - 2C`` is skew-symmetric.
 * ``g(q) = dV/dq`` with the potential ``V(q) = -sum_b m_b gravity . c_b(q)``; the chain rule gives
   ``g = -sum_b m_b Jv_b^T gravity`` (checked against ``torch.autograd.grad`` of ``potential``).
 * Inverse dynamics ``u_hat(x) = H qdd + C qd + g``, paper 1 eq. (11).
@@ -86,6 +88,13 @@ class ChainDynamics(nn.Module):
                 for j in range(m.body_jntadr[a], m.body_jntadr[a] + m.body_jntnum[a]):
                     mask[i, m.jnt_dofadr[j]] = 1.0
                 a = int(m.body_parentid[a])
+        proper = np.zeros((self.dof, self.dof))  # proper[k, j] = 1: dof k lies strictly above dof j
+        for j in range(m.njnt):
+            a = int(m.body_parentid[m.jnt_bodyid[j]])
+            while a > 0:
+                for k in range(m.body_jntadr[a], m.body_jntadr[a] + m.body_jntnum[a]):
+                    proper[m.jnt_dofadr[k], m.jnt_dofadr[j]] = 1.0
+                a = int(m.body_parentid[a])
         inertia_local = []
         for b in bodies:
             R = np.zeros(9)
@@ -101,6 +110,7 @@ class ChainDynamics(nn.Module):
         self.register_buffer("axes", torch.tensor(m.jnt_axis.copy(), **kw))
         self.register_buffer("is_revolute", torch.tensor(m.jnt_type == mujoco.mjtJoint.mjJNT_HINGE))
         self.register_buffer("ancestor_mask", torch.tensor(mask, **kw))
+        self.register_buffer("proper_ancestor", torch.tensor(proper, **kw))
         self.register_buffer("armature", torch.tensor(m.dof_armature.copy(), **kw))
         self.chain = chain.to(dtype=dtype, device=device)
         self.constant_inertia: bool = bool((m.jnt_type == mujoco.mjtJoint.mjJNT_SLIDE).all())
@@ -191,16 +201,10 @@ class ChainDynamics(nn.Module):
         th = q.reshape(-1, self.dof)[:, self.perm]
         return self.chain.forward_kinematics_tensor(th, analytical_grad=False)
 
-    def com_jacobians(self, q: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-        """CoM positions, linear and angular Jacobians and body rotations.
-
-        Args:
-            q: ``[..., d]``.
-        Returns:
-            ``com [..., nb, 3]``, ``Jv [..., nb, 3, d]``, ``Jw [..., nb, 3, d]``, ``R [..., nb, 3, 3]``.
-        """
-        q = self._check("q", q)
-        batch = q.shape[:-1]
+    def _geometry(self, q: Tensor) -> tuple[Tensor, ...]:
+        """Kinematic quantities in the internal layout (``B = prod(batch)``): ``com [nb, B, 3]``,
+        joint axes ``z [d, B, 3]`` and anchors ``p [d, B, 3]``, ``R [nb, B, 3, 3]``,
+        ``lever = com - p [nb, d, B, 3]``, Jacobian columns ``jv, jw [nb, d, B, 3]``."""
         T = self._frames(q)
         Tb = T[self._body_frame_idx]  # [nb, B, 4, 4]
         R = Tb[..., :3, :3]
@@ -214,7 +218,19 @@ class ChainDynamics(nn.Module):
         jv = torch.where(rev, torch.cross(zz, lever, dim=-1), zz)
         jw = torch.where(rev, zz, torch.zeros_like(zz))
         mask = self.ancestor_mask.view(*self.ancestor_mask.shape, 1, 1)
-        jv, jw = jv * mask, jw * mask  # [nb, d, B, 3]
+        return com, z, pj, R, lever, jv * mask, jw * mask
+
+    def com_jacobians(self, q: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """CoM positions, linear and angular Jacobians and body rotations.
+
+        Args:
+            q: ``[..., d]``.
+        Returns:
+            ``com [..., nb, 3]``, ``Jv [..., nb, 3, d]``, ``Jw [..., nb, 3, d]``, ``R [..., nb, 3, 3]``.
+        """
+        q = self._check("q", q)
+        batch = q.shape[:-1]
+        com, _, _, R, _, jv, jw = self._geometry(q)
         nb = com.shape[0]
         Jv = jv.permute(2, 0, 3, 1).reshape(*batch, nb, 3, self.dof)
         Jw = jw.permute(2, 0, 3, 1).reshape(*batch, nb, 3, self.dof)
@@ -237,25 +253,73 @@ class ChainDynamics(nn.Module):
         H = H + torch.einsum("...nid,...nij,...nje->...de", Jw, Iw, Jw)
         return H + torch.diag_embed(self.armature)
 
-    def inertia_derivative(self, q: Tensor) -> Tensor:
-        """``dH[..., i, j, k] = dH_ij / dq_k`` by forward-mode autograd: ``[..., d] -> [..., d, d, d]``."""
+    def inertia_derivative(self, q: Tensor, method: str = "autograd") -> Tensor:
+        """``dH[..., i, j, k] = dH_ij / dq_k``: ``[..., d] -> [..., d, d, d]``.
+
+        ``method="autograd"`` (default): forward-mode autograd (``torch.func.jvp``) of
+        :meth:`inertia` through the kinematics, one pass per joint. ``method="analytic"``: the same
+        derivative from the screw derivatives of the Jacobians (a revolute dof k moves every
+        downstream point x by ``z_k x (x - p_k)`` and turns every downstream axis u by
+        ``z_k x u``; a prismatic dof translates by ``z_k``), 3-4x faster at batch 1024 on CPU
+        (``benchmarks/envs.py``); both agree to rounding (tested).
+        """
         q = self._check("q", q)
+        if method == "analytic":
+            return self._inertia_derivative_analytic(q)
+        if method != "autograd":
+            raise ValueError(f"method must be 'autograd' or 'analytic', got {method!r}")
         eye = torch.eye(self.dof, dtype=q.dtype, device=q.device)
         cols = [torch.func.jvp(self.inertia, (q,), (eye[k].expand_as(q),))[1] for k in range(self.dof)]
         return torch.stack(cols, dim=-1)
 
-    def christoffel(self, q: Tensor) -> Tensor:
+    def _inertia_derivative_analytic(self, q: Tensor) -> Tensor:
+        batch = q.shape[:-1]
+        com, z, pj, R, lever, jv, jw = self._geometry(q)
+        d, nb = self.dof, com.shape[0]
+        B = z.shape[1]
+        revk = self.is_revolute.view(d, 1, 1, 1)
+        A = self.proper_ancestor.view(d, d, 1, 1)  # [k, j]
+        zk = z.unsqueeze(1).expand(d, d, B, 3)  # [k, j, B, 3] holds z_k
+        zj = z.unsqueeze(0).expand(d, d, B, 3)  # holds z_j
+        dz = A * torch.where(revk, torch.cross(zk, zj, dim=-1), torch.zeros_like(zk))  # d z_j / d q_k
+        dp = A * torch.where(revk, torch.cross(zk, pj.unsqueeze(0) - pj.unsqueeze(1), dim=-1), zk)  # d p_j / d q_k
+        zkb = z.unsqueeze(1).expand(d, nb, B, 3)
+        maskT = self.ancestor_mask.T.reshape(d, nb, 1, 1)  # [k, b]
+        dc = maskT * torch.where(revk, torch.cross(zkb, com.unsqueeze(0) - pj.unsqueeze(1), dim=-1), zkb)  # d c_b / d q_k
+        revj = self.is_revolute.view(1, 1, d, 1, 1)
+        mask_bj = self.ancestor_mask.view(1, nb, d, 1, 1)
+        dzb = dz.unsqueeze(1).expand(d, nb, d, B, 3)  # [k, b, j, B, 3]
+        t1 = torch.cross(dzb, lever.unsqueeze(0).expand_as(dzb), dim=-1)
+        t2 = torch.cross(z.view(1, 1, d, B, 3).expand_as(dzb), dc.unsqueeze(2) - dp.unsqueeze(1), dim=-1)
+        dJv = mask_bj * torch.where(revj, t1 + t2, dzb)  # [k, b, j, B, 3]
+        dJw = mask_bj * torch.where(revj, dzb, torch.zeros_like(dzb))
+        Iw = R @ self.inertia_local.unsqueeze(1) @ R.transpose(-1, -2)  # [nb, B, 3, 3]
+        zx, zy, zz = z.unbind(-1)
+        o = torch.zeros_like(zx)
+        S = torch.stack([torch.stack([o, -zz, zy], -1), torch.stack([zz, o, -zx], -1),
+                         torch.stack([-zy, zx, o], -1)], -2)  # skew(z_k) [d, B, 3, 3]
+        dIw = (maskT.unsqueeze(-1) * revk.unsqueeze(-1)
+               * (S.unsqueeze(1) @ Iw.unsqueeze(0) - Iw.unsqueeze(0) @ S.unsqueeze(1)))  # [k, b, B, 3, 3]
+        tv = torch.einsum("n,knibx,njbx->bijk", self.mass, dJv, jv)
+        tw = torch.einsum("knibx,nbxy,njby->bijk", dJw, Iw, jw)
+        dH = tv + tv.transpose(1, 2) + tw + tw.transpose(1, 2) + torch.einsum("nibx,knbxy,njby->bijk", jw, dIw, jw)
+        return dH.reshape(*batch, d, d, d)
+
+    def christoffel(self, q: Tensor, method: str = "autograd") -> Tensor:
         """Christoffel symbols of the first kind ``c[..., i, j, k]``: ``[..., d] -> [..., d, d, d]``."""
-        dH = self.inertia_derivative(q)  # [i, j, k] = dH_ij/dq_k
+        dH = self.inertia_derivative(q, method)  # [i, j, k] = dH_ij/dq_k
         return 0.5 * (dH + dH.transpose(-1, -2) - dH.permute(*range(dH.dim() - 3), -1, -3, -2))
 
-    def coriolis(self, q: Tensor, qd: Tensor) -> Tensor:
-        """Coriolis/centrifugal matrix ``C(q, qd)`` from Christoffel symbols: ``[..., d] x 2 -> [..., d, d]``."""
+    def coriolis(self, q: Tensor, qd: Tensor, method: str = "autograd") -> Tensor:
+        """Coriolis/centrifugal matrix ``C(q, qd)`` from Christoffel symbols: ``[..., d] x 2 -> [..., d, d]``.
+
+        ``method``: how ``dH/dq`` is obtained, ``"autograd"`` (default) or ``"analytic"``
+        (see :meth:`inertia_derivative`)."""
         qd = self._check("qd", qd)
         if self.constant_inertia:
             q = self._check("q", q)
             return torch.zeros(*torch.broadcast_shapes(q.shape, qd.shape), self.dof, dtype=qd.dtype, device=qd.device)
-        return torch.einsum("...ijk,...k->...ij", self.christoffel(q), qd)
+        return torch.einsum("...ijk,...k->...ij", self.christoffel(q, method), qd)
 
     def potential(self, q: Tensor) -> Tensor:
         """Gravitational potential ``V(q) = -sum_b m_b gravity . c_b(q)``: ``[..., d] -> [...]``."""
@@ -267,14 +331,14 @@ class ChainDynamics(nn.Module):
         _, Jv, _, _ = self.com_jacobians(q)
         return -torch.einsum("...n,...nid,i->...d", self.mass, Jv, self.gravity_vec)
 
-    def bias(self, q: Tensor, qd: Tensor) -> Tensor:
+    def bias(self, q: Tensor, qd: Tensor, method: str = "autograd") -> Tensor:
         """``C(q, qd) qd + g(q)`` (MuJoCo's ``qfrc_bias``): ``[..., d] x 2 -> [..., d]``."""
-        return (self.coriolis(q, qd) @ qd.unsqueeze(-1)).squeeze(-1) + self.gravity(q)
+        return (self.coriolis(q, qd, method) @ qd.unsqueeze(-1)).squeeze(-1) + self.gravity(q)
 
-    def inverse_dynamics(self, q: Tensor, qd: Tensor, qdd: Tensor) -> Tensor:
+    def inverse_dynamics(self, q: Tensor, qd: Tensor, qdd: Tensor, method: str = "autograd") -> Tensor:
         """``u_hat(x) = H(q) qdd + C(q, qd) qd + g(q)``, paper 1 eq. (11): ``[..., d] x 3 -> [..., d]``."""
         qdd = self._check("qdd", qdd)
-        return (self.inertia(q) @ qdd.unsqueeze(-1)).squeeze(-1) + self.bias(q, self._check("qd", qd))
+        return (self.inertia(q) @ qdd.unsqueeze(-1)).squeeze(-1) + self.bias(q, self._check("qd", qd), method)
 
     def forward_dynamics(self, q: Tensor, qd: Tensor, u: Tensor) -> Tensor:
         """``qdd = H^{-1} (u - C qd - g)`` by a Cholesky solve: ``[..., d] x 3 -> [..., d]``."""

@@ -103,6 +103,17 @@ def test_christoffel_properties(models, fname):
         torch.testing.assert_close(dH[..., k], fd, rtol=0, atol=1e-6)
 
 
+@pytest.mark.parametrize("fname", FILES)
+def test_analytic_inertia_derivative_equals_autograd(models, fname):
+    dyn = models[fname]
+    q, qd, qdd = _states(5, dyn.dof, 11)
+    torch.testing.assert_close(dyn.inertia_derivative(q, "analytic"), dyn.inertia_derivative(q), rtol=1e-10, atol=1e-12)
+    torch.testing.assert_close(dyn.inverse_dynamics(q, qd, qdd, "analytic"), dyn.inverse_dynamics(q, qd, qdd),
+                               rtol=1e-10, atol=1e-12)
+    with pytest.raises(ValueError, match="method"):
+        dyn.inertia_derivative(q, "symbolic")
+
+
 @pytest.mark.parametrize("fname", ["two_link_arm.xml", "exo_arm.xml"])
 def test_gravity_is_gradient_of_potential(models, fname):
     dyn = models[fname]
