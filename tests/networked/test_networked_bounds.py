@@ -145,3 +145,38 @@ def test_local_store_hard_budget():
     assert st.used == 9
     with pytest.raises(ValueError, match="capacity"):
         LocalStore(0)
+
+
+def test_algorithm1_covers_the_tube():
+    """Theorem 1's core: every leaf active at a state within theta of x_ref(t), t in the window, is in A-hat."""
+    import math as _m
+
+    from rehyb_torch.networked import GPHyper, NetworkConfig, NetworkedLoGGP, active_models
+
+    hyp = GPHyper((1.0, 1.0), 1.0, 0.05)
+    m = NetworkedLoGGP(hyp, 1, NetworkConfig(m_bar=_m.inf, n_bar=10, overlap_ratio=0.05, seed=0))
+    g = torch.Generator().manual_seed(0)
+
+    def ref(ts):
+        return torch.stack([torch.cos(ts), 0.5 * torch.sin(ts)], -1)
+
+    ts = torch.rand(400, generator=g, dtype=torch.float64) * 2 * _m.pi
+    X = ref(ts) + 0.05 * torch.randn(400, 2, generator=g, dtype=torch.float64)
+    for i in range(400):
+        m.observe(X[i], X[i, :1], 0.0)
+    assert len(m.tree.leaf_ids()) >= 40
+    theta, zeta, dt, L_ref = 0.08, 0.01, 0.05, 1.0
+    a_hat, xi = active_models(m.tree, ref, 1.0, 2.0, dt, 400, lambda t, x: torch.full_like(t, theta), zeta, L_ref,
+                              torch.Generator().manual_seed(1))
+    assert torch.allclose(xi, torch.full_like(xi, 2 * zeta + L_ref * dt / 2 + theta))
+    # states in the tube: |x - x_ref(t)| <= theta for t in [1, 2]
+    tt = 1.0 + torch.rand(3000, generator=g, dtype=torch.float64)
+    d = torch.randn(3000, 2, generator=g, dtype=torch.float64)
+    d = d / d.norm(dim=-1, keepdim=True) * theta * torch.rand(3000, 1, generator=g, dtype=torch.float64).sqrt()
+    visited = m.tree.active_leaves_batch(ref(tt) + d)
+    assert visited <= a_hat
+    assert len(a_hat) < len(m.tree.leaf_ids())  # the window does not need the whole tree
+    # the whole tree with an infinite radius
+    all_, _ = active_models(m.tree, ref, 1.0, 2.0, dt, 10, lambda t, x: torch.full_like(t, math.inf), zeta, L_ref,
+                            torch.Generator().manual_seed(1))
+    assert all_ == set(m.tree.leaf_ids())
