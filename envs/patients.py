@@ -76,7 +76,8 @@ from typing import Literal
 import numpy as np
 import torch
 
-__all__ = ["Participant", "HumanState", "make_participants", "surrogate_participant", "no_participant"]
+__all__ = ["Participant", "HumanState", "make_participants", "make_joint_participants", "surrogate_participant",
+           "no_participant"]
 
 
 @dataclass
@@ -272,6 +273,44 @@ def make_participants(n: int, seed: int = 0, population: Literal["healthy", "imp
             arm_mass=_u(g, 1.0, 2.5),
             feedback=feedback,
         ))
+    return out
+
+
+def make_joint_participants(n: int, dof: int, seed: int = 0,
+                            population: Literal["healthy", "impaired"] = "healthy") -> list[Participant]:
+    """``n`` seeded joint-space participants (``feedback="full"``, units N m and rad) for the arm envs.
+
+    Ranges (uniform; documented assumptions): volitional stiffness 2-10 N m/rad with damping
+    (0.15-0.30) x stiffness s; passive joint stiffness 0.5-2 N m/rad healthy / 2-6 N m/rad impaired
+    and damping 0.05-0.3 N m s/rad (elbow values of the order reported with the NeuroFlexor,
+    Lindberg et al. 2011); spasticity 0-0.1 N m s/rad above 2-3 rad/s healthy / 0.5-3 N m s/rad
+    above 0.3-1.0 rad/s impaired (velocity-dependent, Lance 1980); fatigue as in
+    :func:`make_participants`; max volitional torque 5-20 N m; noise 0.05-0.2 N m; delay
+    0.04-0.10 s; joint-angle drift 0.005-0.02 rad over 30-120 s; rest posture N(0, 0.1) rad.
+    The segments' masses are in the MJCF already (``arm_mass = 0``).
+    """
+    if n < 1:
+        raise ValueError(f"n must be >= 1, got {n}")
+    if dof < 1:
+        raise ValueError(f"dof must be >= 1, got {dof}")
+    if population not in ("healthy", "impaired"):
+        raise ValueError(f"population must be 'healthy' or 'impaired', got {population!r}")
+    g = torch.Generator().manual_seed(int(seed))
+    out = []
+    for i in range(n):
+        kv = _u(g, 2.0, 10.0)
+        if population == "healthy":
+            kp, ks, vth = _u(g, 0.5, 2.0), _u(g, 0.0, 0.1), _u(g, 2.0, 3.0)
+        else:
+            kp, ks, vth = _u(g, 2.0, 6.0), _u(g, 0.5, 3.0), _u(g, 0.3, 1.0)
+        out.append(Participant(
+            participant_id=f"J{i + 1:02d}", vol_stiffness=kv, vol_damping=_u(g, 0.15, 0.30) * kv,
+            passive_stiffness=kp, passive_damping=_u(g, 0.05, 0.3),
+            rest_position=tuple(_n(g, 0.0, 0.1, -0.3, 0.3) for _ in range(dof)),
+            spasticity_gain=ks, spasticity_threshold=vth, fatigue_min=_u(g, 0.6, 0.9), fatigue_time=_u(g, 60.0, 300.0),
+            max_force=_u(g, 5.0, 20.0), activation_time=_u(g, 0.04, 0.08), noise_std=_u(g, 0.05, 0.2),
+            delay=_u(g, 0.04, 0.10), arm_mass=0.0, drift_std=_u(g, 0.005, 0.02), drift_time=_u(g, 30.0, 120.0),
+            feedback="full"))
     return out
 
 

@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 import rehyb_envs  # noqa: F401
-from rehyb_envs.patients import Participant, make_participants, no_participant, surrogate_participant
+from rehyb_envs.patients import (Participant, make_joint_participants, make_participants, no_participant,
+                                 surrogate_participant)
 from rehyb_envs.references import SineReference, rounded_rectangle, rounded_rectangle_path
 
 
@@ -146,3 +147,30 @@ def test_low_gain_can_fail_high_gain_does_not():
         outcomes[name] = (info["failure"], float(np.abs(obs[:2]).max()))
     assert outcomes["high"][0] is False and outcomes["high"][1] < 0.2
     assert outcomes["low"][0] is True and outcomes["low"][1] >= 0.2
+
+
+def test_joint_space_participants_on_the_exo_arm():
+    """Joint-space participants perturb the exo arm; feedback linearisation without a model of
+    the human then tracks worse than without a human, impaired (spastic, stiffer) worse still."""
+    from rehyb_torch.control import FeedbackLinearization
+
+    ps = make_joint_participants(3, dof=4, seed=0)
+    assert len({p.vol_stiffness for p in ps}) == 3 and all(p.feedback == "full" and p.arm_mass == 0 for p in ps)
+    imp = make_joint_participants(3, dof=4, seed=0, population="impaired")
+    assert min(p.passive_stiffness for p in imp) >= 2.0 > max(p.passive_stiffness for p in ps)
+
+    def err(p):
+        env = gym.make("rehyb/ExoArm4-v0", participant=p, repetitions=1, control_rate=500.0)
+        u = env.unwrapped
+        ctrl = FeedbackLinearization(u.dynamics, 100.0, 1.0, u_max=u.u_max)
+        obs, _ = env.reset(seed=0)
+        e, done = [], False
+        while not done:
+            obs, _, term, trunc, info = env.step(ctrl.act(obs))
+            e.append(info["tracking_error"])
+            done = term or trunc
+        assert not info["failure"]
+        return float(np.mean(e[1000:]))
+
+    base, healthy, impaired = err(None), err(ps[0]), err(imp[0])
+    assert base < healthy < impaired
