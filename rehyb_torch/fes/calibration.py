@@ -7,7 +7,8 @@ curve (Veltink et al. 1992: zero below threshold, linear above) plus a linear pa
 
     f_cal(q, qd, I) = A relu(I - theta) + c0 + c1 q            [N m]
 
-``theta`` by a grid search, ``(A, c0, c1)`` by linear least squares at each grid point (A >= 0).
+``theta`` by a grid search, ``(A, c0[, c1])`` by linear least squares at each grid point (A > 0);
+by default ``c1 = 0`` (the classical torque-vs-stimulation recruitment curve, see :meth:`fit`).
 This map is the fixed-calibration baseline of issue 9 and the prior mean of the online map.
 """
 
@@ -45,8 +46,14 @@ class RecruitmentCurveMap(nn.Module):
         self.register_buffer("fitted", torch.tensor(False))
 
     @torch.no_grad()
-    def fit(self, stim: Tensor, q: Tensor, tau: Tensor, grid: int = 241) -> "RecruitmentCurveMap":
+    def fit(
+        self, stim: Tensor, q: Tensor, tau: Tensor, grid: int = 241, posture_term: bool = False
+    ) -> "RecruitmentCurveMap":
         """Least-squares fit to calibration samples ``stim, q, tau: [N]`` (N >= 4, finite).
+
+        ``posture_term=False`` (default) fits the classical recruitment curve ``A relu(I - theta) + c0``
+        (c1 = 0): on a staircase the equilibrium angle rises with the stimulation, so ``q`` and
+        ``relu(I - theta)`` are nearly collinear and a free ``c1`` absorbs the recruitment slope.
 
         Raises ``ValueError`` (map unchanged) on wrong shapes, non-finite values, too few samples
         or no sample above threshold.
@@ -74,7 +81,10 @@ class RecruitmentCurveMap(nn.Module):
             if int((r > 0).sum()) < 2:
                 continue
             X = torch.stack([r, torch.ones_like(I), qq], dim=-1)
-            sol = torch.linalg.lstsq(X, y[:, None]).solution[:, 0]
+            if posture_term:
+                sol = torch.linalg.lstsq(X, y[:, None]).solution[:, 0]
+            else:
+                sol = torch.cat([torch.linalg.lstsq(X[:, :2], y[:, None]).solution[:, 0], torch.zeros(1, dtype=dt)])
             if sol[0] <= 0:
                 continue
             sse = float(((X @ sol - y) ** 2).sum())

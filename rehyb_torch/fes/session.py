@@ -5,7 +5,8 @@ A session on ``rehyb/FESElbow-v0`` (or any env with its observation layout and `
 1. ``reset(seed)``; **calibration**: a stimulation staircase (:func:`staircase_levels`), each
    level held ``hold_s`` seconds; the steady torque at each level is estimated from the measured
    motion through the known inverse dynamics (paper eq. (11)) over the last ``avg_s`` seconds.
-   The staircase stops early when the arm passes ``q_safe`` (no flexion beyond ~100 deg).
+   The staircase stops at the first level where the arm passes ``q_safe`` (~77 deg); levels where
+   the arm did not settle are no equilibrium and are left out of the fit.
 2. a :class:`RecruitmentCurveMap` is fitted to the staircase samples;
 3. **therapy**: ``make_controller(calibration)`` runs until the env truncates. Every tick logs
    time, tracking error, stimulation, fallback, and (for map controllers) the controller's map
@@ -36,8 +37,13 @@ def run_calibration(
     hold_s: float = 1.5,
     avg_s: float = 0.5,
     q_safe: float = 1.35,
+    qd_rest: float = 0.15,
 ) -> tuple[RecruitmentCurveMap, dict[str, np.ndarray], Any, dict]:
-    """Reset ``env`` with ``seed`` and run the staircase; returns (fitted map, samples, obs, info)."""
+    """Reset ``env`` with ``seed`` and run the staircase; returns (fitted map, samples, obs, info).
+
+    A level enters the fit only if the arm settled there (mean |qd| < ``qd_rest`` over the
+    averaging window) below ``q_safe``; the first level past ``q_safe`` ends the staircase.
+    """
     u = env.unwrapped
     dyn = u.dynamics
     levels = staircase_levels() if levels is None else list(levels)
@@ -46,7 +52,7 @@ def run_calibration(
     obs, info = env.reset(seed=seed)
     S, Q, T = [], [], []
     for level in levels:
-        taus, qs = [], []
+        taus, qs, qds = [], [], []
         for k in range(n_hold):
             obs, _, _, truncated, info = env.step(np.array([level]))
             if k >= n_hold - n_avg:
@@ -55,13 +61,17 @@ def run_calibration(
                                            torch.tensor(info["qdd"], dtype=torch.float64))
                 taus.append(float(tau))
                 qs.append(float(obs[0]))
+                qds.append(abs(float(obs[1])))
             if truncated:
                 raise ValueError("session_duration is too short for the calibration staircase")
+        q_mean = float(np.mean(qs))
+        if q_mean > q_safe:
+            break  # past the safe posture: not a stable equilibrium, stop the staircase
+        if float(np.mean(qds)) > qd_rest:
+            continue  # not settled yet: no equilibrium sample at this level
         S.append(level)
-        Q.append(float(np.mean(qs)))
+        Q.append(q_mean)
         T.append(float(np.mean(taus)))
-        if Q[-1] > q_safe:
-            break
     cal = RecruitmentCurveMap().fit(torch.tensor(S), torch.tensor(Q), torch.tensor(T))
     samples = {"stim": np.array(S), "q": np.array(Q), "tau": np.array(T)}
     return cal, samples, obs, info

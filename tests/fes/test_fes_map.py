@@ -18,7 +18,7 @@ def _cal(gain: float = 0.08, th: float = 22.0, c0: float = 0.1, c1: float = 0.5)
     I = torch.linspace(15.0, 48.0, 12, dtype=T64)
     q = torch.rand(12, generator=g, dtype=T64) * 1.4
     tau = gain * torch.relu(I - th) + c0 + c1 * q
-    return RecruitmentCurveMap().fit(I, q, tau, grid=331)
+    return RecruitmentCurveMap().fit(I, q, tau, grid=331, posture_term=True)
 
 
 def test_calibration_recovers_closed_form_parameters() -> None:
@@ -29,6 +29,15 @@ def test_calibration_recovers_closed_form_parameters() -> None:
     q = torch.tensor([0.3, 1.0], dtype=T64)
     I = torch.tensor([30.0, 45.0], dtype=T64)
     torch.testing.assert_close(cal.inverse(q, q, cal(q, q, I)), I)
+
+
+def test_default_calibration_is_the_classical_recruitment_curve() -> None:
+    I = torch.linspace(15.0, 48.0, 12, dtype=T64)
+    q = torch.linspace(0.1, 1.3, 12, dtype=T64)
+    cal = RecruitmentCurveMap().fit(I, q, 0.12 * torch.relu(I - 25.0) + 0.2, grid=331)
+    assert float(cal.c1) == 0.0
+    assert float(cal.gain) == pytest.approx(0.12, rel=1e-8) and float(cal.threshold) == pytest.approx(25.0, abs=1e-9)
+    assert float(cal.c0) == pytest.approx(0.2, abs=1e-9)
 
 
 def test_calibration_bad_input_leaves_map_unchanged() -> None:
