@@ -96,7 +96,7 @@ class RehybMujocoEnv(gym.Env):
         self.dynamics = ChainDynamics.from_xml_path(self.xml_path)
         self._t = 0.0
         self._k = 0
-        self._n_steps = int(math.floor(self.reference.duration / self.dt + 1e-9))
+        self._n_steps = max(1, int(math.floor(self.reference.duration / self.dt + 1e-9)))
         self._ref_tab: np.ndarray | None = None  # [n_steps + 1, 3, d], filled on first reset
         self._done = True
         self._human = self.participant.initial_state()
