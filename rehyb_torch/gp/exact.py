@@ -279,6 +279,67 @@ class ExactGP(nn.Module):
         self._cache = c
         return self
 
+    def add_data(self, Xn: Tensor, Yn: Tensor) -> "ExactGP":
+        """Append ``B`` samples, extending the Cholesky factor by a block update in ``O(N^2 B)``.
+
+        With ``L L^T = K + sigma^2 I`` for the current data, the new factor is
+        ``[[L, 0], [V^T, L_22]]`` with ``V = L^{-1} k(X, Xn)`` and
+        ``L_22 L_22^T = k(Xn, Xn) + sigma^2 I - V^T V`` (the rank-``B`` update used for streaming data,
+        paper 1 Sec. II-B); ``alpha`` is then re-solved by two triangular solves. Falls back to a
+        full :meth:`set_data` when the Schur complement needs more jitter than the existing factor.
+
+        Args:
+            Xn: ``[B, d]`` new inputs; Yn: ``[B, p]`` new targets (``[B]`` for ``p = 1``).
+
+        Raises ``ValueError`` on bad input; the model is then unchanged.
+        """
+        if not isinstance(Xn, Tensor):
+            raise ValueError(f"Xn must be a torch.Tensor of shape [B, {self.input_dim}], got {type(Xn).__name__}")
+        if Xn.dim() == 1:
+            Xn = Xn.unsqueeze(0) if self.input_dim > 1 or Xn.shape[0] == 1 else Xn.unsqueeze(-1)
+        check_matrix(Xn, "Xn", cols=self.input_dim, min_rows=1)
+        Xn = Xn.to(dtype=self.dtype, device=self.device)
+        if isinstance(Yn, Tensor) and Yn.dim() == 1 and Xn.shape[0] == 1 and self.output_dim > 1:
+            Yn = Yn.unsqueeze(0)
+        if not isinstance(Yn, Tensor):
+            raise ValueError(f"Yn must be a torch.Tensor of shape [{Xn.shape[0]}, {self.output_dim}], got {type(Yn).__name__}")
+        try:
+            Yn = self._as_targets(Yn, Xn.shape[0])
+        except ValueError as e:
+            raise ValueError(str(e).replace("Y must", "Yn must").replace("Y contains", "Yn contains")) from None
+        if self.num_data == 0:
+            return self.set_data(Xn, Yn)
+        with torch.no_grad():
+            c = self._ensure_cache()
+            L, jit = c["L"], c["jitter"]  # [p, N, N], [p]
+            n, b = L.shape[-1], Xn.shape[0]
+            Rn = (Yn - self._prior_mean(Xn)).transpose(0, 1)  # [p, B]
+            K12 = self.kernel(self.train_X, Xn)
+            K22 = self.kernel(Xn, Xn)
+            if K12.dim() == 2:
+                K12 = K12.expand(self.output_dim, n, b)
+                K22 = K22.expand(self.output_dim, b, b)
+            noise_var = (2.0 * self.raw_log_noise_std).exp()
+            V = torch.linalg.solve_triangular(L, K12, upper=False)  # [p, N, B]
+            S = K22 - V.transpose(-1, -2) @ V
+            S.diagonal(dim1=-2, dim2=-1).add_((noise_var + jit)[:, None])
+            L22, info = torch.linalg.cholesky_ex(S)
+            if bool((info != 0).any()) or not torch.isfinite(L22.diagonal(dim1=-2, dim2=-1)).all():
+                return self.set_data(torch.cat([self.train_X, Xn]), torch.cat([self.train_Y, Yn]))
+            Lnew = L.new_zeros(self.output_dim, n + b, n + b)
+            Lnew[:, :n, :n] = L
+            Lnew[:, n:, :n] = V.transpose(-1, -2)
+            Lnew[:, n:, n:] = L22
+            R = torch.cat([c["R"], Rn], dim=-1)
+            alpha = torch.cholesky_solve(R.unsqueeze(-1), Lnew).squeeze(-1)
+            if not torch.isfinite(alpha).all():
+                raise ValueError("posterior weights alpha are not finite after add_data: the Gram matrix is too ill-conditioned")
+        new_cache = {"L": Lnew, "alpha": alpha, "R": R, "jitter": jit, "key": c["key"], "mean_id": c["mean_id"]}
+        self.train_X = torch.cat([self.train_X, Xn.detach()])
+        self.train_Y = torch.cat([self.train_Y, Yn.detach()])
+        self._cache = new_cache
+        return self
+
     def predict(
         self, Xs: Tensor, include_noise: bool = False, full_cov: bool = False
     ) -> tuple[Tensor, Tensor]:

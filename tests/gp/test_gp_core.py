@@ -326,3 +326,42 @@ def test_full_covariance_and_noisy_predictive_variance():
         ref = k(Xs, Xs) - k(Xs, X) @ np.linalg.solve(Kt, k(X, Xs))
         np.testing.assert_allclose(cov[j].numpy(), ref, atol=1e-10)
         np.testing.assert_allclose(var_n[:, j].numpy(), np.diag(ref) + SN[j] ** 2, atol=1e-10)
+
+
+def test_add_data_block_update_matches_refactorisation():
+    X, Y, Xs = _data(n=40, p=2)
+    gp = _make_gp(3, 2, LS, SF, SN).set_data(X[:10], Y[:10])
+    gp.add_data(X[10], Y[10])  # one point ([d], [p])
+    gp.add_data(X[11:20], Y[11:20])  # a block
+    gp.kernel.lengthscale = torch.tensor(LS, dtype=D64) * 1.1  # hyperparameters change in between
+    gp.add_data(X[20:40], Y[20:40])
+    ref = ExactGP(3, 2, noise_std=torch.tensor(SN, dtype=D64))
+    ref.kernel.lengthscale = torch.tensor(LS, dtype=D64) * 1.1
+    ref.kernel.signal_std = torch.tensor(SF, dtype=D64)
+    ref.set_data(X, Y)
+    m1, v1 = gp.predict(Xs)
+    m2, v2 = ref.predict(Xs)
+    torch.testing.assert_close(m1, m2, rtol=0, atol=1e-10)
+    torch.testing.assert_close(v1, v2, rtol=0, atol=1e-10)
+    assert gp.num_data == 40
+    torch.testing.assert_close(gp.log_marginal_likelihood(), ref.log_marginal_likelihood(), rtol=0, atol=1e-8)
+    # bad input leaves the model unchanged
+    before = gp.predict(Xs)
+    with pytest.raises(ValueError, match="Yn contains NaN or inf"):
+        gp.add_data(X[:2], torch.full((2, 2), float("nan"), dtype=D64))
+    with pytest.raises(ValueError, match=r"Xn must have shape \[n, 3\]"):
+        gp.add_data(X[:2, :2], Y[:2])
+    assert gp.num_data == 40 and torch.equal(gp.predict(Xs)[0], before[0])
+    # empty model: add_data acts as set_data
+    e = _make_gp(3, 2, LS, SF, SN).add_data(X, Y)
+    torch.testing.assert_close(e.predict(Xs)[0], _make_gp(3, 2, LS, SF, SN).set_data(X, Y).predict(Xs)[0])
+
+
+def test_add_data_duplicate_with_tiny_noise_falls_back_to_jitter():
+    X, Y, Xs = _data(n=20, p=1)
+    gp = ExactGP(3, 1, noise_std=1e-9).set_data(X, Y)
+    assert gp.jitter_added.item() == 0
+    gp.add_data(X[:5], Y[:5])  # exact duplicates: Schur complement ~ 0 -> full refactorisation
+    assert gp.num_data == 25 and gp.jitter_added.item() > 0
+    ref = ExactGP(3, 1, noise_std=1e-9).set_data(torch.cat([X, X[:5]]), torch.cat([Y, Y[:5]]))
+    torch.testing.assert_close(gp.predict(Xs)[0], ref.predict(Xs)[0], rtol=0, atol=1e-12)
