@@ -402,6 +402,8 @@ def main(argv: list[str] | None = None) -> dict:
     ]
     for n, rin, rout, lmax, lmin, mine, pdf in rows:
         md.append(f"| {n} | {fmt(rin)} | {fmt(rout)} | {fmt(lmax)} | {fmt(lmin)} | {fmt(mine)} | {fmt(pdf)} |")
+    md += ["", "Per seed, L-GP min λ(M̂) on the grid: " + ", ".join(
+        f"seed {sd}: {per_seed[sd]['L-GP']['eig']['min_eig_M_hat']:.3f} (PD fraction {per_seed[sd]['L-GP']['eig']['pd_fraction']:.2f})" for sd in args.seeds)]
     md += ["", "True min eigenvalue of M on the grid: "
            f"{float(torch.linalg.eigvalsh(paper_true_arm().inertia(torch.zeros(1, 2, dtype=DT)))[0, 0]):.3f} (at q2 = 0).",
            "", "| controller (Fig. 1) | RMS ‖e‖ [rad] | max ‖e‖ [rad] |", "|---|---|---|"]
