@@ -116,10 +116,12 @@ def summarise(rows: list[dict], names: list[str]) -> dict:
             continue
         shapes = sorted({x["shape"] for x in r})
         per_shape = [np.mean([x["area"] for x in r if x["shape"] == s]) for s in shapes]
+        per_shape_full = [np.mean([x["area_full_demo"] for x in r if x["shape"] == s]) for s in shapes]
         tt = [x["t_test_ms"] for x in r if x["demo"] == 0 and not math.isnan(x["t_test_ms"])]
         ts = [x["t_test_single_ms"] for x in r if x["demo"] == 0 and not math.isnan(x["t_test_single_ms"])]
         out[m] = {
             "delta_rep": float(np.mean(per_shape)),
+            "delta_rep_full_demo": float(np.mean(per_shape_full)),
             "t_train_s": float(np.mean([x["t_train_s"] for x in r if x["demo"] == 0])),
             "t_test_ms": float(np.mean(tt)) if tt else float("nan"),
             "t_test_single_ms": float(np.mean(ts)) if ts else float("nan"),
@@ -136,8 +138,10 @@ def table_md(summ_all: dict, summ_single: dict, delta_s: dict, meta: dict) -> st
         "",
         f"Run: {meta['run']}",
         "",
-        "Delta_rep: area between each training trajectory and its simulated reproduction (integral of the",
-        "absolute winding number of demo + reversed reproduction), mean over demos and shapes, data units.",
+        "Delta_rep: area between each training trajectory (truncated at its first state inside the target",
+        "ball ||x|| <= r, where the simulation stops) and its simulated reproduction (integral of the absolute",
+        "winding number of demo + reversed reproduction), mean over demos and shapes, data units.",
+        "summary.json also has `delta_rep_full_demo` (whole demo down to the origin).",
         "Paper numbers are from the old 24-motion release (about 50x larger areas): compare the ratios.",
         "",
         "| V(x) | Delta_rep S | Delta_rep all 30 | Delta_rep 26 single | t_train [s] | t_test grid [ms] | t_test single [ms] | converged | paper Delta_rep S | paper Delta_rep all | paper t_train [s] | paper t_test [ms] |",
@@ -205,13 +209,14 @@ def main(argv: list[str] | None = None) -> dict:
             extra[name][f"{m}_violating_pairs"] = mr.violations
             extra[name][f"{m}_grid_nontrivial"] = mr.nontrivial_grid
             extra[name][f"{m}_grid_infeasible"] = mr.infeasible_grid
-            for i, (a, c) in enumerate(zip(mr.areas, mr.converged)):
+            for i, (a, af, c) in enumerate(zip(mr.areas, mr.areas_full, mr.converged)):
                 rows.append(
                     {
                         "shape": name,
                         "method": m,
                         "demo": i,
                         "area": a,
+                        "area_full_demo": af,
                         "converged": bool(c),
                         "steps": int(mr.trajectories[i].shape[0] - 1),
                         "t_train_s": mr.t_train_s,

@@ -92,24 +92,27 @@ def make_pairs(demos: Tensor) -> tuple[Tensor, Tensor]:
     return demos[:, :-1].reshape(-1, d), demos[:, 1:].reshape(-1, d)
 
 
-def thin_trajectories(demos: Tensor, min_separation: float) -> list[Tensor]:
+def thin_trajectories(demos: Tensor, min_separation: float, start_separation: float = 0.25) -> list[Tensor]:
     """Drop states that lie closer than ``min_separation`` to an already kept state.
 
     LASA demonstrations of one shape nearly coincide in places (starts, crossings, the slow approach
     to the origin) while their velocities differ, which violates the no-repeated-input assumption of
-    Lemma 1 / Remark 1 and makes the noise-free kernel matrices numerically singular. States are
-    visited demo by demo in time order; the origin counts as kept from the start, the last state of
-    each demonstration (the origin) is always kept. Each thinned demonstration is still a chain that
+    Lemma 1 / Remark 1 and makes the noise-free kernel matrices numerically singular. The origin and
+    then the initial states of all demonstrations are kept first (they are where reproductions
+    start), then the other states are visited demo by demo in time order; the last state of each
+    demonstration (the origin) is always kept. Each thinned demonstration is still a chain that
     ends at the origin, so consecutive kept states remain valid training pairs ``(x_k, x_{k+1})``
     (a skipped state merges two steps into one) and the Bellman chain of eq. (12) is unbroken.
 
     Args:
         demos: ``[D, T, d]`` demonstrations ending at the origin.
         min_separation: minimum distance between kept inputs (``0`` keeps everything).
+        start_separation: initial states are kept if at least ``start_separation * min_separation``
+            away from the origin and the initial states kept before them.
 
     Returns:
         list of ``D`` tensors ``[T_j, d]``, the thinned trajectories (first state kept unless it is
-        within ``min_separation`` of an earlier kept state).
+        within ``start_separation * min_separation`` of another demonstration's initial state).
     """
     if demos.dim() != 3:
         raise ValueError(f"demos must have shape [D, T, d], got {tuple(demos.shape)}")
@@ -118,10 +121,17 @@ def thin_trajectories(demos: Tensor, min_separation: float) -> list[Tensor]:
     d = demos.shape[-1]
     kept = torch.zeros(demos.shape[0] * demos.shape[1] + 1, d, dtype=demos.dtype, device=demos.device)
     n_kept = 1
+    start_kept = []
+    for dm in demos:  # the initial states first: they are where reproductions start
+        ok = float((kept[:n_kept] - dm[0]).norm(dim=1).min()) >= start_separation * min_separation
+        if ok:
+            kept[n_kept] = dm[0]
+            n_kept += 1
+        start_kept.append(ok)
     out: list[Tensor] = []
-    for dm in demos:
-        rows = []
-        for p in dm[:-1]:
+    for dm, s_ok in zip(demos, start_kept):
+        rows = [dm[0]] if s_ok else []
+        for p in dm[1:-1]:
             if float((kept[:n_kept] - p).norm(dim=1).min()) >= min_separation:
                 kept[n_kept] = p
                 n_kept += 1

@@ -14,7 +14,7 @@ from rehyb_torch.stable.control import StabilisedModel
 from rehyb_torch.stable.data import load_lasa_shape, pairs_from_trajectories, thin_trajectories
 from rehyb_torch.stable.gpssm import GPSSM
 from rehyb_torch.stable.lyapunov import LyapunovFunction, NonparametricLyapunov, SOSLyapunov, WSAQFLyapunov
-from rehyb_torch.stable.metrics import area_between_curves
+from rehyb_torch.stable.metrics import area_between_curves, truncate_at_ball
 
 __all__ = ["METHODS", "MethodResult", "ShapeResult", "make_lyapunov", "evaluate_shape", "grid_box"]
 
@@ -36,9 +36,15 @@ def make_lyapunov(
 
 @dataclass
 class MethodResult:
-    """Per-method results on one shape (areas per demonstration, times, trajectories)."""
+    """Per-method results on one shape.
+
+    ``areas``: Delta_rep per demonstration, the demonstration truncated at its first state inside
+    the target ball (where the simulation stops too); ``areas_full``: against the whole
+    demonstration down to the origin (adds a method-independent tail area).
+    """
 
     areas: list[float]
+    areas_full: list[float]
     converged: list[bool]
     t_train_s: float
     t_test_ms: float
@@ -125,7 +131,8 @@ def evaluate_shape(
             violations = int((V(x_k1) >= V(x_k)).sum())
         model = StabilisedModel(nominal, V, x_k, rho=rho)
         trajs, conv = model.simulate(demos[:, 0], target_radius, max_steps)
-        areas = [area_between_curves(demos[i], trajs[i]) for i in range(demos.shape[0])]
+        areas = [area_between_curves(truncate_at_ball(demos[i], target_radius), trajs[i]) for i in range(demos.shape[0])]
+        areas_full = [area_between_curves(demos[i], trajs[i]) for i in range(demos.shape[0])]
         t_test, t_single, n_nt, n_inf = float("nan"), float("nan"), 0, 0
         idx = torch.zeros(0, dtype=torch.long)
         if time_grid:
@@ -143,6 +150,7 @@ def evaluate_shape(
             t_single = 1e3 * (time.perf_counter() - t2) / idx.numel()
         res.methods[method] = MethodResult(
             areas=areas,
+            areas_full=areas_full,
             converged=[bool(c) for c in conv],
             t_train_s=V.train_seconds,
             t_test_ms=t_test,

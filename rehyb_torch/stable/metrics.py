@@ -22,7 +22,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-__all__ = ["closed_polygon", "winding_area", "area_between_curves"]
+__all__ = ["closed_polygon", "winding_area", "area_between_curves", "truncate_at_ball"]
 
 
 def _as_np(c: Tensor | np.ndarray, name: str) -> np.ndarray:
@@ -96,3 +96,14 @@ def area_between_curves(demo: Tensor | np.ndarray, reproduction: Tensor | np.nda
     """Delta_rep between a training trajectory ``demo [n, 2]`` and a simulated ``reproduction
     [m, 2]``: :func:`winding_area` of :func:`closed_polygon` (see the module docstring)."""
     return winding_area(closed_polygon(demo, reproduction))
+
+
+def truncate_at_ball(curve: Tensor, radius: float) -> Tensor:
+    """``curve [n, d]`` up to and including its first state with ``||x|| <= radius`` (whole curve
+    if it never enters the ball): the part of a demonstration a reproduction stopped at the same
+    target ball is compared with."""
+    if curve.dim() != 2:
+        raise ValueError(f"curve must have shape [n, d], got {tuple(curve.shape)}")
+    inside = (curve.norm(dim=-1) <= radius).nonzero()
+    end = int(inside[0]) + 1 if inside.numel() else curve.shape[0]
+    return curve[:end]

@@ -35,7 +35,15 @@ def test_thinning_keeps_chains_ending_at_origin(sshape):
         assert torch.equal(t[-1], torch.zeros(2, dtype=t.dtype))
     inputs = torch.cat([torch.zeros(1, 2, dtype=x_k.dtype), x_k])
     D = torch.cdist(inputs, inputs) + torch.eye(inputs.shape[0], dtype=x_k.dtype) * 1e9
-    assert float(D.min()) >= 1.0
+    assert float(D.min()) >= 0.25  # initial states: start_separation * min_separation
+    is_start = torch.zeros(inputs.shape[0], dtype=torch.bool)
+    for t in thinned:
+        is_start |= (inputs == t[0]).all(-1)
+    rest = inputs[~is_start]
+    Dr = torch.cdist(rest, rest) + torch.eye(rest.shape[0], dtype=x_k.dtype) * 1e9
+    assert float(Dr.min()) >= 1.0
+    for i, t in enumerate(thinned):  # every demonstration starts on its own training chain here
+        assert torch.equal(t[0], demos[i, 0])
     assert len(thin_trajectories(demos, 0.0)[0]) == demos.shape[1]
 
 
