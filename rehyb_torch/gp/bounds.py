@@ -82,6 +82,10 @@ class UniformErrorBound(nn.Module):
             :func:`sample_lipschitz_bound` with ``delta_lipschitz``.
         delta_lipschitz: share of ``delta`` spent on ``L_f`` (default ``delta / 2``; only when
             ``lipschitz_f`` is None).
+        covering: ``"cube"`` - covering number of eq. (11), ``(sqrt(d) r_inf / (2 tau))^d`` for the
+            cube enclosing the box; ``"box"`` - ``prod_i ceil(sqrt(d) (upper_i - lower_i) / (2 tau))``,
+            the number of cubes of edge ``2 tau / sqrt(d)`` (each inside a ``tau``-ball) that tile
+            the box: smaller for elongated boxes.
         union_over_outputs: if True, ``delta`` is split evenly over the ``p`` outputs (union bound),
             so that all outputs are bounded simultaneously with probability ``>= 1 - delta``;
             otherwise each output separately holds with ``>= 1 - delta``.
@@ -103,6 +107,7 @@ class UniformErrorBound(nn.Module):
         lipschitz_f: float | Tensor | None = None,
         delta_lipschitz: float | None = None,
         union_over_outputs: bool = False,
+        covering: str = "cube",
     ) -> None:
         super().__init__()
         if not isinstance(gp, ExactGP):
@@ -118,6 +123,9 @@ class UniformErrorBound(nn.Module):
             raise ValueError("lower and upper must be finite with lower < upper in every dimension")
         if not (0.0 < float(delta) < 1.0):
             raise ValueError(f"delta must lie in (0, 1), got {delta}")
+        if covering not in ("cube", "box"):
+            raise ValueError(f"covering must be 'cube' or 'box', got {covering!r}")
+        self.covering = covering
         self.delta_total = float(delta)
         if union_over_outputs:
             delta = float(delta) / gp.output_dim
@@ -150,9 +158,14 @@ class UniformErrorBound(nn.Module):
     # ------------------------------------------------------------------ constants
     def _beta(self, tau: Tensor, delta_beta: float) -> Tensor:
         d = self.gp.input_dim
-        r_inf = float((self.upper - self.lower).max())
+        edges = (self.upper - self.lower).to(dtype=torch.float64, device="cpu")
+        r_inf = float(edges.max())
         tau = tau.to(dtype=torch.float64, device="cpu")
-        log_cover = d * torch.log(math.sqrt(d) * r_inf / (2.0 * tau)).clamp_min(0.0)  # M(tau) >= 1
+        if self.covering == "cube":
+            log_cover = d * torch.log(math.sqrt(d) * r_inf / (2.0 * tau)).clamp_min(0.0)  # M(tau) >= 1
+        else:
+            cells = torch.ceil(math.sqrt(d) * edges / (2.0 * tau.unsqueeze(-1)))  # [..., d]
+            log_cover = torch.log(cells).sum(-1)
         return 2.0 * log_cover - 2.0 * math.log(delta_beta)
 
     def _compute(self) -> None:

@@ -174,3 +174,15 @@ def test_union_over_outputs_splits_delta():
     single = UniformErrorBound(gp2, [0, 0], [1, 1], delta=0.02, tau=1e-4, lipschitz_f=1.0)
     joint = UniformErrorBound(gp2, [0, 0], [1, 1], delta=0.02, tau=1e-4, lipschitz_f=1.0, union_over_outputs=True)
     torch.testing.assert_close(joint.beta - single.beta, torch.full((4,), 2 * math.log(4), dtype=D64))
+
+
+def test_box_covering_number_for_elongated_domain():
+    gp, _ = _bound(tau=1e-3, lipschitz_f=1.0)
+    lo, hi = torch.zeros(2), torch.tensor([1.0, 0.01])
+    cube = UniformErrorBound(gp, lo, hi, delta=0.01, tau=1e-3, lipschitz_f=1.0)
+    box = UniformErrorBound(gp, lo, hi, delta=0.01, tau=1e-3, lipschitz_f=1.0, covering="box")
+    cells = math.ceil(math.sqrt(2) * 1.0 / 2e-3) * math.ceil(math.sqrt(2) * 0.01 / 2e-3)
+    assert abs(box.beta.item() - 2 * math.log(cells / 0.01)) < 1e-10
+    assert box.beta.item() < cube.beta.item()
+    with pytest.raises(ValueError, match="covering must be"):
+        UniformErrorBound(gp, lo, hi, covering="ball")
