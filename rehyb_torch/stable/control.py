@@ -11,7 +11,7 @@ Two solvers of the same problem
   g + a^T (v - u) <= 0" (one linear constraint) has the closed-form solution
   ``v = 0`` if ``a^T u - g >= 0`` else ``v = (a^T u - g) / |a|^2 a`` (projection of 0 onto a
   half-space). Candidates: ``v`` pulled back onto ``g = -tau`` (tau = 1e-9 (1 + |b|)) by one and by two
-  Newton steps along ``grad g`` (second-order correction) and ``u + t (v - u)`` for ``t`` in ``{1, 1/2, 1/4, 1/10}``, all
+  Newton steps along ``grad g`` (second-order correction) and ``u + t (v - u)`` for ``t`` in ``{1, 1/4}`` (times the step factor), all
   evaluated in one batch; the feasible candidate (``g <= 0``) of smallest norm that lowers
   ``|u|`` is taken, so every iterate is feasible and the objective decreases monotonically. When no
   candidate is accepted the step factor shrinks 20-fold (it doubles back towards 1 on success). It
@@ -137,7 +137,7 @@ class StabilisedModel(nn.Module):
     def _sqp(self, mu: Tensor, b: Tensor, u: Tensor) -> tuple[Tensor, int]:
         V = self.lyapunov
         n, d = u.shape
-        ts = torch.tensor([1.0, 0.5, 0.25, 0.1], dtype=u.dtype, device=u.device)  # [T]
+        ts = torch.tensor([1.0, 0.25], dtype=u.dtype, device=u.device)  # [T]
         active = torch.ones(n, dtype=torch.bool, device=u.device)
         radius = torch.ones(n, dtype=u.dtype, device=u.device)  # step-length factor (shrinks on failure)
         it = 0

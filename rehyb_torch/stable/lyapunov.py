@@ -320,8 +320,8 @@ class NonparametricLyapunov(LyapunovFunction):
         self.raw_lengthscale = nn.Parameter(torch.full((state_dim,), math.log(u / (1 - u)), dtype=dtype))
         self.log_signal_std = nn.Parameter(torch.full((), math.log(signal_std), dtype=dtype))
         self.P0 = PDMatrix(state_dim, floor, 1.0, dtype)
-        self.register_buffer("Z", torch.zeros(0, state_dim, dtype=dtype))  # [2M, d] = [X_k; X_{k+1}]
-        self.register_buffer("w", torch.zeros(0, dtype=dtype))  # [2M] = [lambda; -lambda]
+        self.register_buffer("Z", torch.zeros(0, state_dim, dtype=dtype))  # [U, d] unique rows of [X_k; X_{k+1}]
+        self.register_buffer("w", torch.zeros(0, dtype=dtype))  # [U] merged [lambda; -lambda]
         self.register_buffer("v_inf0", torch.zeros((), dtype=dtype))
         self.register_buffer("jitter", torch.zeros((), dtype=dtype))
 
@@ -447,8 +447,13 @@ class NonparametricLyapunov(LyapunovFunction):
         lam = torch.cholesky_solve(self.stage_cost(x_k1).unsqueeze(-1), L).squeeze(-1)
         if not bool(torch.isfinite(lam).all()):
             raise ValueError("eq. (14) produced non-finite weights; check for repeated pairs")
-        self.Z = torch.cat([x_k, x_k1]).clone()
-        self.w = torch.cat([lam, -lam])
+        # V_inf(x) = sum_j w_j k(x, Z_j) over Z = [X_k; X_{k+1}], w = [lambda; -lambda]; along chains
+        # x_{k+1}^(m) = x_k^(m+1), so equal rows are merged (weights summed): same function, half
+        # the kernel evaluations
+        Zu, inv = torch.unique(torch.cat([x_k, x_k1]), dim=0, return_inverse=True)
+        wu = torch.zeros(Zu.shape[0], dtype=lam.dtype, device=lam.device).index_add_(0, inv, torch.cat([lam, -lam]))
+        self.Z = Zu
+        self.w = wu
         self.jitter = jit
         zero = torch.zeros(1, self.state_dim, dtype=x_k.dtype, device=x_k.device)
         self.v_inf0 = self.v_inf(zero)[0]
