@@ -215,6 +215,13 @@ class StabilisedModel(nn.Module):
             total += int(res.nit)
         return out, total
 
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):  # type: ignore[override]
+        for name in ("candidates", "candidate_values"):
+            key = prefix + name
+            if key in state_dict:
+                setattr(self, name, torch.empty_like(state_dict[key]).to(getattr(self, name)))
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
     @torch.no_grad()
     def forward(self, x: Tensor) -> Tensor:
         """Eq. (2): ``f_hat(x) = mu(x) + u*(x)`` for ``x [n, d]`` -> ``[n, d]``."""

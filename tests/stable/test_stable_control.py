@@ -113,3 +113,26 @@ def test_control_validation(fitted, sshape):
         model.control(torch.zeros(3, dtype=torch.float64))
     with pytest.raises(ValueError, match="target_radius"):
         model.simulate(x_k[:2], target_radius=0.0)
+
+
+def test_stabilised_model_round_trip_weights_only(fitted, sshape):
+    """The whole stabilised model (GP-SSM + V + warm-start set) survives torch.save/torch.load."""
+    import io
+
+    from rehyb_torch.stable.gpssm import GPSSM
+    from rehyb_torch.stable.lyapunov import NonparametricLyapunov, WSAQFLyapunov
+
+    nominal, V = fitted
+    _, _, x_k, x_k1 = sshape
+    W = WSAQFLyapunov().fit(x_k, x_k1, steps=20, restarts=1)
+    for lyap, fresh_lyap in ((V, NonparametricLyapunov(2, lengthscale_bounds=V.lengthscale_bounds)), (W, WSAQFLyapunov())):
+        model = StabilisedModel(nominal, lyap, x_k)
+        buf = io.BytesIO()
+        torch.save(model.state_dict(), buf)
+        buf.seek(0)
+        fresh_nom = GPSSM(2, lengthscale_bounds=nominal.lengthscale_bounds)
+        fresh_lyap.load_state_dict(lyap.state_dict())  # fitted state needed before the constructor
+        fresh = StabilisedModel(fresh_nom, fresh_lyap, torch.zeros(1, 2, dtype=torch.float64))
+        fresh.load_state_dict(torch.load(buf, weights_only=True))
+        x = x_k[:20] + 2.0
+        torch.testing.assert_close(fresh(x), model(x), rtol=0, atol=0)
