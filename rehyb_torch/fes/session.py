@@ -38,6 +38,7 @@ def run_calibration(
     avg_s: float = 0.5,
     q_safe: float = 1.35,
     qd_rest: float = 0.15,
+    posture_term: bool = False,
 ) -> tuple[RecruitmentCurveMap, dict[str, np.ndarray], Any, dict]:
     """Reset ``env`` with ``seed`` and run the staircase; returns (fitted map, samples, obs, info).
 
@@ -72,7 +73,7 @@ def run_calibration(
         S.append(level)
         Q.append(q_mean)
         T.append(float(np.mean(taus)))
-    cal = RecruitmentCurveMap().fit(torch.tensor(S), torch.tensor(Q), torch.tensor(T))
+    cal = RecruitmentCurveMap().fit(torch.tensor(S), torch.tensor(Q), torch.tensor(T), posture_term=posture_term)
     samples = {"stim": np.array(S), "q": np.array(Q), "tau": np.array(T)}
     return cal, samples, obs, info
 

@@ -77,7 +77,7 @@ class OnlineStimulationMap(nn.Module):
         n_bar: int = 300,
         lengthscale: float | tuple[float, ...] = (1.0, 0.6, 0.375, 1.5),
         signal_std: float = 0.5,
-        noise_std: float = 0.05,
+        noise_std: float = 0.02,
         hyper_update: str | None = None,
         overlap_ratio: float = 0.2,
         seed: int = 0,
