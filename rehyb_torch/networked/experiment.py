@@ -62,7 +62,7 @@ PAPER_T_S: dict[str, float | None] = {
 class MujocoPlant:
     """A MuJoCo model driven by joint torques (``qfrc_applied``), contacts/limits as in the XML.
 
-    ``state() -> (q [n], qd [n])``, ``mass_and_f() -> (M [n, n], f [n])`` at the current state,
+    ``state() -> (q [n], qd [n])``, ``mass() -> M [n, n]``, ``mass_and_f() -> (M [n, n], f [n])`` at the current state,
     ``step(u [n]) -> qdd [n]`` (one ``mj_step``; returns the acceleration used in the step).
     """
 
@@ -85,6 +85,13 @@ class MujocoPlant:
 
     def state(self) -> tuple[np.ndarray, np.ndarray]:
         return self.data.qpos.copy(), self.data.qvel.copy()
+
+    def mass(self) -> np.ndarray:
+        """M(q) ``[n, n]`` at the current state."""
+        self.data.qfrc_applied[:] = 0.0
+        self._mj.mj_forward(self.model, self.data)
+        self._mj.mj_fullM(self.model, self._M, self.data.qM)
+        return self._M.copy()
 
     def mass_and_f(self) -> tuple[np.ndarray, np.ndarray]:
         mj = self._mj
@@ -205,7 +212,7 @@ def run_closed_loop(name: str, plant: MujocoPlant, reference: Any, model: Networ
         else:
             qm, qdm = q, qd
         x = torch.from_numpy(np.concatenate([qm, qdm]))
-        M, _ = plant.mass_and_f()
+        M = plant.mass()
         if model is not None:
             model.tick(t)
             t0 = time.perf_counter()
@@ -225,10 +232,11 @@ def run_closed_loop(name: str, plant: MujocoPlant, reference: Any, model: Networ
         if model is not None and k % every == 0:
             y = qdd - np.linalg.solve(M, u) + noise_y * torch.randn(n, generator=gen, dtype=torch.float64).numpy()
             model.observe(x, torch.from_numpy(y), t)
+        used = model.local.used if model is not None else 0
         if model is not None:
-            max_mem = max(max_mem, model.local.used)
+            max_mem = max(max_mem, used)
             if check_invariants:
-                assert model.local.used <= model.cfg.m_bar, f"memory {model.local.used} > M_bar at t={t}"
+                assert used <= model.cfg.m_bar, f"memory {used} > M_bar at t={t}"
             if check_invariants and model.events != last_events:  # data only moves at events
                 last_events = model.events
                 loc = model.sample_locations()
@@ -237,7 +245,7 @@ def run_closed_loop(name: str, plant: MujocoPlant, reference: Any, model: Networ
         if k % record_every == 0:
             ts.append(t)
             errs.append(float(np.linalg.norm(q - q_ref)))
-            mems.append(model.local.used if model is not None else 0)
+            mems.append(used)
         if progress is not None:
             progress(1)
     summary: dict[str, Any] = {"name": name, "horizon_s": horizon}

@@ -171,7 +171,6 @@ def active_models(
 @dataclass
 class _Stats:
     update_s: list[float] = field(default_factory=list)
-    memory: list[tuple[float, int]] = field(default_factory=list)
     intervals: list[dict[str, float]] = field(default_factory=list)
     late_downloads: int = 0
     download_shortfall: int = 0
@@ -180,6 +179,8 @@ class _Stats:
     theorem3: list[dict[str, float]] = field(default_factory=list)
     uploaded_samples: int = 0
     downloaded_samples: int = 0
+    events: int = 0  # bumped whenever stored data changes place (observe, boundary, delivery)
+    last_missing: list[int] = field(default_factory=list)
 
 
 class NetworkedLoGGP(nn.Module):
@@ -253,6 +254,11 @@ class NetworkedLoGGP(nn.Module):
             math.ceil(max(config.period, self.q * self.interval) / config.tau - 1e-9)
             if math.isfinite(self.interval) else math.ceil(config.period / config.tau - 1e-9))
         self.threshold = theorem2_threshold(config.m_bar, self.m_growth) if config.networked else math.inf
+        if config.networked and config.stop_rule == "theorem2" and self.threshold <= 0:
+            raise ValueError(
+                f"m_bar ({config.m_bar:g}) must exceed 2 * m_growth ({self.m_growth}) for Theorem 2's stopping rule; "
+                "raise m_bar, pass a smaller m_growth, or use stop_rule='none'"
+            )
         self.n_samples = 0  # samples accepted into the data set (ids 0..n_samples-1)
         self.n_refused = 0  # samples offered after learning stopped
         self.learning = True
@@ -266,26 +272,35 @@ class NetworkedLoGGP(nn.Module):
         self._parked = SampleBuffer()  # cloud-side samples whose leaf is not in the cloud
         self._staged: list[Message] = []  # delivered downloads waiting for their interval
         self.stats = _Stats()
-        self.last_missing: list[int] = []
-        self.events = 0  # bumped whenever stored data changes place (observe, boundary, delivery)
 
     # ------------------------------------------------------------------ prediction
-    def _check_x(self, x: Tensor, name: str = "x") -> Tensor:
+    @property
+    def events(self) -> int:
+        """Counter bumped whenever stored data changes place (observe, boundary, delivery)."""
+        return self.stats.events
+
+    @property
+    def last_missing(self) -> list[int]:
+        """Active leaves (omega_l(x) > 0) that were not locally available at the last :meth:`predict`."""
+        return self.stats.last_missing
+
+    def _check_x(self, x: Tensor, name: str = "x") -> tuple[Tensor, list[float]]:
         if not isinstance(x, Tensor) or x.shape != (self.d,):
             raise ValueError(f"{name} must be a tensor of shape [{self.d}], got {getattr(x, 'shape', type(x))}")
-        if not bool(torch.isfinite(x).all()):
+        xl = x.tolist()
+        if not all(map(math.isfinite, xl)):
             raise ValueError(f"{name} must be finite (no NaN/inf)")
-        return x.to(self.dtype)
+        return x.to(self.dtype), xl
 
     def predict(self, x: Tensor) -> tuple[Tensor, Tensor]:
         """Local prediction eq. (13) with the resident leaves: ``x [d] -> mean [p], var []``.
 
         ``self.last_missing`` lists active leaves (omega_l(x) > 0) that were not available.
         """
-        x = self._check_x(x)
-        w = self.tree.weights(x.tolist())
+        x, xl = self._check_x(x)
+        w = self.tree.weights(xl)
         mean, var, missing = aggregate(x, w, self.local.resident, self.hyp, self.p)
-        self.last_missing = missing
+        self.stats.last_missing = missing
         self.stats.predictions += 1
         if missing:
             self.stats.misses += 1
@@ -305,8 +320,8 @@ class NetworkedLoGGP(nn.Module):
 
     def predict_full(self, x: Tensor) -> tuple[Tensor, Tensor]:
         """Full-tree prediction eq. (8) (oracle of Theorem 1): ``x [d] -> mean [p], var []``."""
-        x = self._check_x(x)
-        mean, var, _ = aggregate(x, self.tree.weights(x.tolist()), self.all_leaves(), self.hyp, self.p)
+        x, xl = self._check_x(x)
+        mean, var, _ = aggregate(x, self.tree.weights(xl), self.all_leaves(), self.hyp, self.p)
         return mean, var
 
     def eta(self, X: Tensor, leaves: dict[int, LeafGP] | None = None, L_f: Tensor | float = 0.0) -> Tensor:
@@ -408,7 +423,7 @@ class NetworkedLoGGP(nn.Module):
 
         Returns True if the sample joined the data set. Bad input raises ValueError, model unchanged.
         """
-        x = self._check_x(x)
+        x, xl = self._check_x(x)
         if not isinstance(y, Tensor) or y.shape != (self.p,):
             raise ValueError(f"y must be a tensor of shape [{self.p}], got {getattr(y, 'shape', type(y))}")
         if not bool(torch.isfinite(y).all()):
@@ -428,7 +443,7 @@ class NetworkedLoGGP(nn.Module):
             self.n_refused += 1
             return False
         t0 = time.perf_counter()
-        lid = self.tree.route_sample(x.tolist(), self._gen_route)
+        lid = self.tree.route_sample(xl, self._gen_route)
         sid = self.n_samples
         leaf = self.local.resident.get(lid)
         if leaf is None:
@@ -436,7 +451,7 @@ class NetworkedLoGGP(nn.Module):
         else:
             self._insert(self.local.resident, lid, x, y, sid)
         self.n_samples += 1
-        self.events += 1
+        self.stats.events += 1
         self.stats.update_s.append(time.perf_counter() - t0)
         return True
 
@@ -466,20 +481,18 @@ class NetworkedLoGGP(nn.Module):
     def tick(self, t: float) -> None:
         """Advance the network schedule to time ``t`` (Algorithms 2 and 3). Call every control step."""
         if not self.cfg.networked:
-            self.stats.memory.append((t, self.local.used))
             return
         # deliveries (downloads first: they were sent earlier than any upload delivered now)
         for msg in self.down.poll(t):
             self._local_receive(msg)
-            self.events += 1
+            self.stats.events += 1
         for msg in self.up.poll(t):
             self._cloud_receive(msg, msg.arrives_at)
-            self.events += 1
+            self.stats.events += 1
         while t >= self._next_boundary - 1e-12:
             self._boundary(self._next_boundary)
             self._next_boundary += self.interval
-            self.events += 1
-        self.stats.memory.append((t, self.local.used))
+            self.stats.events += 1
 
     def _local_receive(self, msg: Message) -> None:
         self._staged.append(msg)  # memory stays reserved; usable from the next boundary on (Fig. 3)

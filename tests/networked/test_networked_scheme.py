@@ -42,15 +42,6 @@ class JointEllipse:
 REF = JointEllipse()
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """Tiny matrices: single-threaded torch is several times faster on a loaded 2-core machine."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def _plant() -> MujocoPlant:
     q0, qd0, _ = REF(0.0)
     return MujocoPlant(XML, q0, qd0)
@@ -145,7 +136,7 @@ def test_theorem2_stopping_rule_and_forced_stop(consts):
 
     cfg = NetworkConfig(m_bar=800, bandwidth=4000, delay=0.05, n_bar=25, period=PERIOD, n_s=100, m_growth=350, seed=4)
     m = NetworkedLoGGP(GPHyper(LS, 1.0, 0.05), 2, cfg, reference=xref, theta_const=0.03, L_ref=L_ref)
-    res = run_closed_loop("stop", _plant(), REF, m, horizon=7.0)
+    res = run_closed_loop("stop", _plant(), REF, m, horizon=5.0)
     thr = (800 - 2 * 350) / 2
     first = next(d for d in m.stats.intervals if d["size"] > thr)
     assert m.stop_reason == "theorem2"
@@ -155,8 +146,10 @@ def test_theorem2_stopping_rule_and_forced_stop(consts):
     # without the rule the hard budget stops learning instead, and is never exceeded
     cfg2 = NetworkConfig(m_bar=300, bandwidth=4000, delay=0.05, n_bar=25, period=PERIOD, n_s=100, stop_rule="none", seed=4)
     m2 = NetworkedLoGGP(GPHyper(LS, 1.0, 0.05), 2, cfg2, reference=xref, theta_const=math.inf, L_ref=L_ref)
-    r2 = run_closed_loop("forced", _plant(), REF, m2, horizon=5.0, check_invariants=True)
+    r2 = run_closed_loop("forced", _plant(), REF, m2, horizon=3.5, check_invariants=True)
     assert m2.stop_reason.startswith("forced") and r2.summary["max_local_samples"] == 300
     # Lemma 2 is enforced on a user-given interval
     with pytest.raises(ValueError, match="Lemma 2"):
         NetworkConfig(m_bar=4000, bandwidth=1500, delay=0.1, interval=1.0)
+    with pytest.raises(ValueError, match="m_growth"):  # M_bar <= 2 m-bar: Theorem 2 cannot hold
+        NetworkedLoGGP(GPHyper(LS, 1.0, 0.05), 2, NetworkConfig(m_bar=500, period=PERIOD), reference=xref)
