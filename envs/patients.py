@@ -13,7 +13,11 @@ the human applies to the device. A :class:`Participant` applies
   (``b``: proprioceptive drift, below).
   Without vision of the hand, proprioception drifts: the radial estimate carries an
   Ornstein-Uhlenbeck drift ``b(t)`` (std ``drift_std``, time constant ``drift_time``),
-  ``r_hat = w (rho r + b) + (1 - w) |p_ref|``. The command ``K_v (p_ref - p_hat) + D_v (v_ref - v)`` is saturated at ``max_force``, scaled by
+  ``r_hat = w (rho r + b) + (1 - w) |p_ref|``. The participant also compensates the elastic
+  pull of their own relaxed arm with an internal model of quality ``compensation`` ``c``,
+  evaluated at the *perceived* position (internal models of limb dynamics: Shadmehr &
+  Mussa-Ivaldi 1994; Wolpert, Ghahramani & Jordan 1995). The command
+  ``K_v (p_ref - p_hat) + D_v (v_ref - v) + c K_p (p_hat - q_rest)`` is saturated at ``max_force``, scaled by
   the fatigue factor, corrupted by motor noise, and low-pass filtered by first-order muscle
   activation dynamics (time constant ``activation_time``). With ``feedback="full"`` (joint-space
   envs) the participant perceives the true position.
@@ -58,6 +62,7 @@ delay                        0.04 - 0.10 s         latency of the proprioceptive
 drift_std / drift_time       0.01-0.04 m /         proprioceptive drift of the unseen hand, a
                              30-120 s (OU process) few cm over one to two minutes (Wann & Ibrahim
                                                    1992; Brown, Rosenbaum & Sainburg 2003)
+compensation c               0.5 - 1.0             quality of the internal model of the own arm
 arm_mass                     1.0 - 2.5 kg          effective endpoint mass of the arm coupled to
                                                    the handle (order of 1-3 kg, cf. Tsuji 1995)
 ==========================  ====================  ==============================================
@@ -121,6 +126,7 @@ class Participant:
     arm_mass: float = 1.75
     drift_std: float = 0.025
     drift_time: float = 75.0
+    compensation: float = 0.75
     feedback: Literal["angle", "full"] = "angle"
     active: bool = True
 
@@ -134,6 +140,7 @@ class Participant:
             "max_force": self.max_force > 0, "activation_time": self.activation_time > 0,
             "noise_std": self.noise_std >= 0, "delay": 0 <= self.delay <= 1.0,
             "arm_mass": self.arm_mass >= 0, "drift_std": self.drift_std >= 0, "drift_time": self.drift_time > 0,
+            "compensation": 0 <= self.compensation <= 1,
         }
         for name, ok in checks.items():
             v = getattr(self, name)
@@ -203,8 +210,10 @@ class Participant:
         if drift is not None:  # Ornstein-Uhlenbeck proprioceptive drift
             a = dt / self.drift_time
             drift += -a * drift + self.drift_std * math.sqrt(2.0 * a) * z[:k]  # type: ignore[index]
-        f_cmd = (self.vol_stiffness * (q_ref - self.perceived_position(qv, q_ref, drift))
-                 + self.vol_damping * (qd_ref - qdv))
+        p_hat = self.perceived_position(qv, q_ref, drift)
+        f_cmd = self.vol_stiffness * (q_ref - p_hat) + self.vol_damping * (qd_ref - qdv)
+        if self.compensation > 0:  # internal model of the own arm's passive elasticity (at p_hat)
+            f_cmd = f_cmd + self.compensation * self.passive_stiffness * (p_hat - self._rest)  # type: ignore[attr-defined]
         n = math.sqrt(float(f_cmd @ f_cmd))
         scale = self.fatigue(t) * (self.max_force / n if n > self.max_force else 1.0)
         if self.noise_std > 0:
@@ -271,6 +280,7 @@ def make_participants(n: int, seed: int = 0, population: Literal["healthy", "imp
             drift_std=_u(g, 0.01, 0.04),
             drift_time=_u(g, 30.0, 120.0),
             arm_mass=_u(g, 1.0, 2.5),
+            compensation=_u(g, 0.5, 1.0),
             feedback=feedback,
         ))
     return out
@@ -310,7 +320,7 @@ def make_joint_participants(n: int, dof: int, seed: int = 0,
             spasticity_gain=ks, spasticity_threshold=vth, fatigue_min=_u(g, 0.6, 0.9), fatigue_time=_u(g, 60.0, 300.0),
             max_force=_u(g, 5.0, 20.0), activation_time=_u(g, 0.04, 0.08), noise_std=_u(g, 0.05, 0.2),
             delay=_u(g, 0.04, 0.10), arm_mass=0.0, drift_std=_u(g, 0.005, 0.02), drift_time=_u(g, 30.0, 120.0),
-            feedback="full"))
+            compensation=_u(g, 0.5, 1.0), feedback="full"))
     return out
 
 

@@ -158,7 +158,8 @@ def test_feedforward_compensates_a_known_disturbance():
 
     # a purely passive joint-space 'participant': f_i = K_p q + B_p qd (no noise, no volition)
     p = Participant("passive", vol_stiffness=0.0, vol_damping=0.0, passive_stiffness=20.0, passive_damping=3.0,
-                    rest_position=(0.0, 0.0), spasticity_gain=0.0, noise_std=0.0, delay=0.0, feedback="full")
+                    rest_position=(0.0, 0.0), spasticity_gain=0.0, noise_std=0.0, delay=0.0, compensation=0.0,
+                    feedback="full")
     W = torch.zeros(6, 2, dtype=F64)
     W[0, 0] = W[1, 1] = 20.0
     W[2, 0] = W[3, 1] = 3.0

@@ -100,7 +100,8 @@ def test_fatigue_and_spasticity_terms():
     assert p.fatigue(0.0) == 1.0 and math.isclose(p.fatigue(100.0), 0.6 + 0.4 * math.exp(-1))
     # passive + spastic only: f_i = K_p (q - rest) + B_p qd + k_s (qd - clip(qd, +-v_th))
     s = Participant("s", vol_stiffness=0.0, vol_damping=0.0, passive_stiffness=10.0, passive_damping=2.0,
-                    spasticity_gain=30.0, spasticity_threshold=0.05, noise_std=0.0, delay=0.0, feedback="full")
+                    spasticity_gain=30.0, spasticity_threshold=0.05, noise_std=0.0, delay=0.0, compensation=0.0,
+                    feedback="full")
     st = s.initial_state()
     rng = np.random.default_rng(0)
     f = s.interaction(np.array([0.1, 0.0]), np.array([0.2, -0.01]), np.zeros(2), np.zeros(2), 0.0, 0.005, st, rng)
