@@ -9,6 +9,8 @@ qdd = 1, torque noise 0.1 Nm, acceleration noise pi/180 rad/s^2):
 * ``nominal``: the erroneous prior model alone (masses and lengths scaled by 1 + (-1)^n / 2).
 * ``indep-GP (residual)``: one SE-ARD GP per joint on (q, qd, qdd), residual on the nominal model.
 * ``indep-GP (no prior)``: the same without the nominal mean.
+* ``DeLaN-style``: Cholesky-factor network for M and network potential anchored on the nominal
+  model, torque by eq. (17), Adam on the torque MSE (``--delan-steps``).
 * ``L-GP (excited data)`` (extra, not in the paper): same q grid, but qd, qdd drawn uniformly in
   [-1, 1]^2 per point, to separate data-design effects from the method.
 
@@ -46,7 +48,7 @@ from rehyb_torch.lagrangian import (  # noqa: E402
     simulate,
     sinusoid_reference,
 )
-from rehyb_torch.lagrangian.baselines import IndependentJointGP, NominalModel  # noqa: E402
+from rehyb_torch.lagrangian.baselines import DeLaNBaseline, IndependentJointGP, NominalModel  # noqa: E402
 
 DT = torch.float64
 A_D = math.pi / 2
@@ -62,6 +64,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--grid", type=int, default=41, help="grid points per axis on [-pi/2, pi/2]^2 (Fig. 2)")
     p.add_argument("--fit-steps", type=int, default=60, help="L-BFGS iterations for the LML fits")
     p.add_argument("--threads", type=int, default=1, help="torch intra-op threads (1 is fastest for these sizes)")
+    p.add_argument("--delan-steps", type=int, default=300, help="Adam steps of the DeLaN-style baseline (0: skip it)")
     return p.parse_args(argv)
 
 
@@ -76,7 +79,7 @@ def excited_dataset(gen: torch.Generator) -> dict[str, torch.Tensor]:
     return {"q": d["q"], "qd": qd, "qdd": qdd, "tau": tau}
 
 
-def build_models(seed: int, fit_steps: int) -> tuple[dict[str, object], dict[str, torch.Tensor], dict[str, float]]:
+def build_models(seed: int, fit_steps: int, delan_steps: int = 0) -> tuple[dict[str, object], dict[str, torch.Tensor], dict[str, float]]:
     gen = torch.Generator().manual_seed(seed)
     data = make_paper_dataset(gen)
     args = (data["q"], data["qd"], data["qdd"], data["tau"])
@@ -95,6 +98,12 @@ def build_models(seed: int, fit_steps: int) -> tuple[dict[str, object], dict[str
     t0 = time.perf_counter()
     models["indep-GP (no prior)"] = IndependentJointGP(ZeroPrior(2)).set_data(*args, fit_steps=fit_steps)
     timing["indep-GP (no prior)"] = time.perf_counter() - t0
+    if delan_steps > 0:
+        t0 = time.perf_counter()
+        dl = DeLaNBaseline(TwoLinkPrior.paper_nominal(), generator=torch.Generator().manual_seed(seed))
+        dl.fit(*args, steps=delan_steps)
+        timing["DeLaN-style"] = time.perf_counter() - t0
+        models["DeLaN-style"] = dl
     ex = excited_dataset(torch.Generator().manual_seed(1000 + seed))
     t0 = time.perf_counter()
     lx = LagrangianGP.paper_preset(TwoLinkPrior.paper_nominal())
@@ -305,7 +314,7 @@ def main(argv: list[str] | None = None) -> dict:
     per_seed: dict[int, dict] = {}
     fig_models = fig_data = None
     for seed in tqdm(seeds, desc="seeds"):
-        models, data, timing = build_models(seed, args.fit_steps)
+        models, data, timing = build_models(seed, args.fit_steps, args.delan_steps)
         rec: dict[str, dict] = {}
         for name, m in models.items():
             r = {"rmse": torque_rmse(m, trajs)}

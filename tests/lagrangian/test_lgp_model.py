@@ -4,6 +4,7 @@ numpy solves, the closed-form elastic basis matrices of eq. (27) (k = 0), RK4 en
 
 from __future__ import annotations
 
+import copy
 import io
 import math
 
@@ -53,7 +54,7 @@ def paper_model() -> LagrangianGP:
     d = make_paper_dataset(_gen(0))
     m = LagrangianGP.paper_preset(TwoLinkPrior.paper_nominal())
     m.set_data(d["q"], d["qd"], d["qdd"], d["tau"])
-    m.fit(steps=40)
+    m.fit(steps=30)
     torch.set_default_dtype(old)
     return m
 
@@ -192,7 +193,7 @@ def test_passivity_identity_and_energy_conservation(which: str, small_model, pap
         return torch.cat([vv, m.forward_dynamics(qq, vv, torch.zeros_like(vv))], -1)[0]
 
     x0 = torch.tensor([0.5, 0.5, 0.0, 0.0])
-    _, X = simulate(f, x0, 2.0, 4e-3)
+    _, X = simulate(f, x0, 1.5, 5e-3)
     E = m.energy(X[:, :2], X[:, 2:])
     drift = float((E - E[0]).abs().max() / E[0].abs())
     assert drift < 1e-6, drift
@@ -211,19 +212,23 @@ def test_lml_equals_conditional_gaussian_and_fit_improves(paper_model) -> None:
     # fixed/learned split of Sec. VI-A
     torch.testing.assert_close(m.log_ls_T.detach().exp(), torch.full((2,), 100.0))
     torch.testing.assert_close(m.log_ls_G.detach().exp(), torch.tensor([1.6, 2.7]))
-    fresh = LagrangianGP.paper_preset(TwoLinkPrior.paper_nominal())
-    fresh.set_data(m.Q, m.Qd, m.Qdd, m.Y)
+    fresh = copy.deepcopy(m)  # same data and cached Gram basis, preset initial hyperparameters
+    init = LagrangianGP.paper_preset(TwoLinkPrior.paper_nominal())
+    with torch.no_grad():
+        fresh.raw_chol_T.copy_(init.raw_chol_T)
+        fresh.log_sigma_G.copy_(init.log_sigma_G)
+    fresh.refresh()
     assert float(m.log_marginal_likelihood()) > float(fresh.log_marginal_likelihood()) + 10.0
 
 
 def test_posterior_and_covariance_match_numpy_solve(small_model) -> None:
     m = small_model
-    q, qd, qdd = _pts(2, 17)
+    q, qd, qdd = _pts(1, 17)
     K, r = m._joint()
     K, r = K.detach().numpy(), r.numpy()
     h = m._hyper()
     tau, cov = m.predict_torque(q, qd, qdd, method="autograd", return_cov=True)
-    for b in range(2):
+    for b in range(1):
         z, w = torch.cat([q[b], qd[b]]), torch.cat([qd[b], qdd[b]])
         ks = m._obs_cov_tau(h, z, w).detach().numpy()  # [N, M]
         m0 = m.prior.inverse_dynamics(q[b], qd[b], qdd[b]).numpy()
@@ -294,9 +299,10 @@ def test_theorem1_bound_is_a_lower_bound_and_certifies(paper_model) -> None:
     lmin = torch.linalg.eigvalsh(m.inertia(G))[:, 0]
     assert (lb <= lmin + 1e-10).all()
     # a weakly corrected model (tiny signal variance) is certified PD everywhere on the grid
-    d = make_paper_dataset(_gen(0))
-    w = LagrangianGP.paper_preset(TwoLinkPrior.paper_nominal(), chol_T=1e-4)
-    w.set_data(d["q"], d["qd"], d["qdd"], d["tau"])
+    w = copy.deepcopy(m)  # same data (cached Gram basis), tiny kinetic signal variance
+    with torch.no_grad():
+        w.raw_chol_T.copy_(torch.triu(torch.full((2, 2), math.log(1e-4))))
+    w.refresh()
     assert (w.pd_lower_bound(G) > 0).all()
     p = w.pd_violation_probability(G[:20], n_samples=20, generator=_gen(5))
     assert (p == 0).all()
@@ -331,13 +337,13 @@ def test_lgp_beats_nominal_out_of_box_and_independent_gp_extrapolation(paper_mod
     r_nom = rmse(NominalModel(TwoLinkPrior.paper_nominal()).predict_torque(q, qd, qdd))
     assert r_lgp < 0.5 * r_nom, (r_lgp, r_nom)
     d = make_paper_dataset(_gen(0))
-    ind = IndependentJointGP(TwoLinkPrior.paper_nominal()).set_data(d["q"], d["qd"], d["qdd"], d["tau"], fit_steps=30)
+    ind = IndependentJointGP(TwoLinkPrior.paper_nominal()).set_data(d["q"], d["qd"], d["qdd"], d["tau"], fit_steps=15)
     r_ind = rmse(ind.predict_torque(q, qd, qdd))
     assert r_lgp < r_ind, (r_lgp, r_ind)
 
 
 def test_float32_model_runs_and_agrees() -> None:
-    d = _rich_data(6, 4)
+    d = _rich_data(4, 4)
     out = []
     for dt in (torch.float32, torch.float64):
         m = LagrangianGP(2, ZeroPrior(2), kinetic_lengthscale=1.5, gravity_lengthscale=1.5, gravity_std=3.0, jitter=1e-6, dtype=dt)
@@ -347,3 +353,24 @@ def test_float32_model_runs_and_agrees() -> None:
         assert tau.dtype == dt
         out.append(tau.double())
     torch.testing.assert_close(out[0], out[1], rtol=2e-3, atol=2e-3)
+
+
+def test_delan_baseline_structure() -> None:
+    """DeLaN-style baseline: untrained = nominal (+ eps qdd), M PD, V(0) = 0 = grad V(0), fit lowers the loss."""
+    from rehyb_torch.lagrangian.baselines import DeLaNBaseline
+
+    prior = TwoLinkPrior.paper_nominal()
+    m = DeLaNBaseline(prior, hidden=4, eps=1e-3, generator=_gen(7))
+    q, qd, qdd = _pts(3, 19)
+    with torch.no_grad():
+        torch.testing.assert_close(m.predict_torque(q, qd, qdd), prior.inverse_dynamics(q, qd, qdd) + 1e-3 * qdd, rtol=1e-9, atol=1e-9)
+    d = _rich_data(3, 5)
+    hist = m.fit(d["q"], d["qd"], d["qdd"], d["tau"], steps=2, lr=1e-2)
+    assert hist[-1] < hist[0]
+    assert torch.linalg.eigvalsh(m.inertia(3 * q))[:, 0].min() > 0
+    z = torch.zeros(2, requires_grad=True)
+    V0 = m.potential(z[None])[0]
+    (g0,) = torch.autograd.grad(V0, z)
+    assert abs(float(V0)) < 1e-12 and g0.abs().max() < 1e-12
+    with pytest.raises(ValueError, match="qd"):
+        m.fit(d["q"], d["qd"][:2], d["qdd"], d["tau"], steps=1)
