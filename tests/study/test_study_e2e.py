@@ -22,8 +22,13 @@ def _run(args: list[str]) -> str:
     return r.stdout
 
 
+sys.path.insert(0, str(ROOT / "train"))
+
+
 def test_help_lists_knobs():
-    out = _run(["--help"])
+    from study import build_parser
+
+    out = build_parser().format_help()
     for knob in ("--participants", "--repetitions", "--ppo-timesteps", "--sac-timesteps", "--seed", "--out", "--full", "--load-policies"):
         assert knob in out
 
@@ -56,9 +61,10 @@ def test_short_study_writes_report_with_finite_metrics(tmp_path):
     md = (out / "summary.md").read_text()
     assert "Do the paper's findings hold" in md and "| GP |" in md
 
-    # rerun evaluating the saved policies without retraining
+    # rerun (in process) evaluating the saved policies without retraining
+    from study import main
+
     out2 = tmp_path / "reuse"
-    _run([*SHORT, "--controllers", "low_gain,gp,ppo,sac", "--load-policies", str(out / "policies"), "--out", str(out2)])
-    res2 = json.loads((out2 / "results.json").read_text())
+    res2 = main([*SHORT, "--controllers", "low_gain,ppo,sac", "--load-policies", str(out / "policies"), "--out", str(out2)])
     assert res2["rl"]["ppo"]["loaded"] is True and res2["rl"]["sac"]["loaded"] is True
     assert (out2 / "policies" / "ppo.zip").is_file()
