@@ -128,7 +128,7 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=30, help="Adam steps for both libraries")
     ap.add_argument("--lr", type=float, default=0.05)
     ap.add_argument("--m", type=int, default=1000, help="test points per prediction call")
-    ap.add_argument("--reps", type=int, default=4, help="prediction calls (first one is warm-up)")
+    ap.add_argument("--reps", type=int, default=3, help="prediction calls (first one is warm-up)")
     ap.add_argument("--threads", type=int, default=1, help="torch intra-op threads for both peers")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--skip-gpytorch-default", action="store_true", help="skip GPyTorch's default CG mode")
