@@ -206,8 +206,16 @@ def test_state_dict_and_bad_input():
     dyn = PlanarTwoLink(TWO_LINK_PARAMS)
     a = CTCPD(dyn, 35.0, 3.5, u_max=10.0, dof=2)
     b = CTCPD(dyn, 1.0, 0.1, u_max=10.0, dof=2)
-    b.load_state_dict(a.state_dict())
+    import io
+
+    buf = io.BytesIO()
+    torch.save(a.state_dict(), buf)
+    buf.seek(0)
+    b.load_state_dict(torch.load(buf, weights_only=True))
     torch.testing.assert_close(b.Kp, a.Kp)
+    torch.testing.assert_close(b.Kd, a.Kd)
+    x = [torch.full((2,), 0.1 * i, dtype=F64) for i in range(5)]
+    torch.testing.assert_close(b(*x), a(*x))
     with pytest.raises(ValueError, match="kp"):
         CTCPD(dyn, torch.ones(3), 1.0, dof=2)
     with pytest.raises(ValueError, match="feedforward"):
