@@ -104,6 +104,27 @@ def time_ours_predict(gp, tests):
     return dt / m * 1e6, dc / m * 1e6
 
 
+def time_ours_predict_mean(gp, tests):
+    gp.predict_mean(tests[0])
+    t0 = time.perf_counter()
+    for Xs in tests[1:]:
+        gp.predict_mean(Xs)
+    return (time.perf_counter() - t0) / sum(t.shape[0] for t in tests[1:]) * 1e6
+
+
+def time_gpytorch_predict_mean(model, lik, tests):
+    import gpytorch
+
+    model.eval(), lik.eval()
+    with torch.no_grad(), gpytorch.settings.max_cholesky_size(10**9):
+        _ = model(tests[0]).mean
+        t0 = time.perf_counter()
+        for Xs in tests[1:]:
+            _ = model(Xs).mean  # GPyTorch evaluates the covariance lazily: mean only
+        dt = time.perf_counter() - t0
+    return dt / sum(t.shape[0] for t in tests[1:]) * 1e6
+
+
 def time_gpytorch_predict(model, lik, tests, exact: bool):
     import gpytorch
 
@@ -145,8 +166,10 @@ def main() -> None:
 
     gp, fit_s, fit_c, lml = ours_fit(X, y, args.steps, args.lr)
     pred_us, pred_c = time_ours_predict(gp, tests)
+    mean_us = time_ours_predict_mean(gp, tests)
     gmodel, glik, g_fit_s, g_fit_c, g_lml = gpytorch_fit(X, y, args.steps, args.lr, exact=True, seed=args.seed)
     g_pred_us, g_pred_c = time_gpytorch_predict(gmodel, glik, tests, exact=True)
+    g_mean_us = time_gpytorch_predict_mean(gmodel, glik, tests)
     if not args.skip_gpytorch_default:
         dmodel, dlik, d_fit_s, d_fit_c, d_lml = gpytorch_fit(X, y, args.steps, args.lr, exact=False, seed=args.seed)
         d_pred_us, d_pred_c = time_gpytorch_predict(dmodel, dlik, tests, exact=False)
@@ -188,12 +211,14 @@ def main() -> None:
     if d_fit_s is not None:
         print(f"ours/GPyTorch(default): fit wall {fit_s / d_fit_s:.2f}, CPU {fit_c / d_fit_c:.2f}; "
               f"predict wall {pred_us / d_pred_us:.3f}, CPU {pred_c / d_pred_c:.3f}")
+    print(f"mean-only prediction [us/pt]: ours {mean_us:.1f}, GPyTorch {g_mean_us:.1f}")
     print(f"same hyperparameters: max|mean diff| = {mean_diff:.2e}, max|var diff| = {var_diff:.2e}; "
           f"test RMSE vs noise-free f = {rmse:.4f}")
     out_json = {
         "bench": "exact_gp", "n": args.n, "d": args.d, "steps": args.steps, "threads": args.threads,
         "fit_s": round(fit_s, 4), "predict_us_per_point": round(pred_us, 3),
         "gpytorch_fit_s": round(g_fit_s, 4), "gpytorch_predict_us_per_point": round(g_pred_us, 3),
+        "predict_mean_us_per_point": round(mean_us, 3), "gpytorch_predict_mean_us_per_point": round(g_mean_us, 3),
         "fit_cpu_s": round(fit_c, 4), "predict_cpu_us_per_point": round(pred_c, 3),
         "gpytorch_fit_cpu_s": round(g_fit_c, 4), "gpytorch_predict_cpu_us_per_point": round(g_pred_c, 3),
         "gpytorch_default_fit_cpu_s": None if d_fit_c is None else round(d_fit_c, 4),

@@ -386,6 +386,20 @@ class ExactGP(nn.Module):
             var = var + noise_var
         return mean, var
 
+    def predict_mean(self, Xs: Tensor) -> Tensor:
+        """Posterior mean only, eq. (4): ``[M, p]`` in ``O(M N d)`` (no triangular solve).
+
+        For control loops that need ``mu(x)`` but not ``sigma^2(x)``.
+        """
+        Xs = self._as_inputs(Xs, "Xs", min_rows=0)
+        grad = Xs.requires_grad
+        with torch.set_grad_enabled(grad and torch.is_grad_enabled()):
+            c = self._ensure_cache()
+            Ks = self.kernel(Xs, self.train_X)
+            if Ks.dim() == 2:
+                Ks = Ks.expand(self.output_dim, *Ks.shape)
+            return (Ks @ c["alpha"].unsqueeze(-1)).squeeze(-1).transpose(0, 1) + self._prior_mean(Xs)
+
     def forward(self, Xs: Tensor) -> tuple[Tensor, Tensor]:
         """Same as :meth:`predict`."""
         return self.predict(Xs)

@@ -365,3 +365,14 @@ def test_add_data_duplicate_with_tiny_noise_falls_back_to_jitter():
     assert gp.num_data == 25 and gp.jitter_added.item() > 0
     ref = ExactGP(3, 1, noise_std=1e-9).set_data(torch.cat([X, X[:5]]), torch.cat([Y, Y[:5]]))
     torch.testing.assert_close(gp.predict(Xs)[0], ref.predict(Xs)[0], rtol=0, atol=1e-12)
+
+
+def test_predict_mean_matches_predict():
+    X, Y, Xs = _data(p=2)
+    gp = _make_gp(3, 2, LS, SF, SN).set_data(X, Y)
+    gp.mean = lambda x: 0.5 * x[:, :2]
+    torch.testing.assert_close(gp.predict_mean(Xs), gp.predict(Xs)[0], rtol=0, atol=1e-12)
+    x = Xs.clone().requires_grad_()
+    (g,) = torch.autograd.grad(gp.predict_mean(x).sum(), x)
+    (g2,) = torch.autograd.grad(gp.predict(x)[0].sum(), x)
+    torch.testing.assert_close(g, g2)
