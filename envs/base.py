@@ -201,10 +201,7 @@ class RehybMujocoEnv(gym.Env):
         """``rgb_array``: a ``[H, W, 3] uint8`` matplotlib drawing (no OpenGL needed)."""
         if self.render_mode is None:
             return None
-        import matplotlib
-
-        matplotlib.use("Agg", force=False)
-        from matplotlib.backends.backend_agg import FigureCanvasAgg
+        from matplotlib.backends.backend_agg import FigureCanvasAgg  # explicit Agg canvas: headless, global backend untouched
         from matplotlib.figure import Figure
 
         if self._fig is None:
