@@ -212,6 +212,7 @@ class RehybMujocoEnv(gym.Env):
         ax = fig.add_subplot(111)
         self._draw(ax)
         ax.set_title(f"{type(self).__name__}  t = {self._t:.2f} s", fontsize=9)
+        fig.subplots_adjust(left=0.2, bottom=0.14, right=0.97, top=0.92)
         fig.canvas.draw()
         return np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
 
