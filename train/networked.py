@@ -151,8 +151,8 @@ def main(argv: list[str] | None = None) -> dict:
         f"M_bar = {args.m_bar:g}, N_bar = {args.n_bar}, N_s = {args.n_s}, k_c = 400, lambda = 1, "
         f"L_f ~ {setup.L_f:.1f}, L_mu: {args.lipschitz_mu}, Delta_T: {args.interval_mode}. Timings under shared 2-core load, torch threads = {args.threads}.",
         "",
-        "| setting | Delta_T [s] | T_s [s] | T_s paper [s] | max local | lost | dup | agree (Thm 1) | err last 6 s [rad] | update [ms] | predict [ms] |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| setting | Delta_T [s] | T_s [s] | T_s paper [s] | max local | lost | dup | agree (Thm 1) | agree numeric | err last 6 s [rad] | update [ms] | predict [ms] |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name, s in results.items():
         ts = s.get("T_s")
@@ -162,10 +162,12 @@ def main(argv: list[str] | None = None) -> dict:
         lines.append(
             f"| {name} | {f(s.get('interval_s'), '.3g')} | {('never (<= %.0f s)' % horizon) if ts is None and name in SETTINGS[:5] else f(ts, '.2f')} "
             f"| {'never' if name == 'high_bandwidth' else f(tsp, '.2f')} | {f(s.get('max_local_samples'), 'd')} "
-            f"| {f(s.get('lost_samples'), 'd')} | {f(s.get('duplicated_samples'), 'd')} | {f(s.get('agree_fraction'), '.4f')} "
+            f"| {f(s.get('lost_samples'), 'd')} | {f(s.get('duplicated_samples'), 'd')} | {f(s.get('agree_fraction'), '.4f')} | {f(s.get('agree_numeric'), '.4f')} "
             f"| {s['err_last_period_mean']:.2e} | {f(s.get('update_ms_mean'), '.3f')} | {f(s.get('predict_ms_mean'), '.3f')} |"
         )
-    lines += ["", "Paper: mean LoG-GP update 0.3 ms; no-learning error about 2e-2 rad.", ""]
+    lines += ["", "agree (Thm 1): fraction of 1 ms steps at which every leaf active at the state was local "
+              "(then eq. (13) = eq. (8) exactly); agree numeric: local vs full-tree mean equal to 1e-10, "
+              "checked every 50 steps.", "Paper: mean LoG-GP update 0.3 ms; no-learning error about 2e-2 rad.", ""]
     with open(os.path.join(args.out, "results.md"), "w") as fh:
         fh.write("\n".join(lines))
     print("\n".join(lines))

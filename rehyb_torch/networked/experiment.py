@@ -342,6 +342,7 @@ def run_setting(setup: ExperimentSetup, name: str, horizon: float, m_bar: float 
         bound = TrackingErrorBound.for_joints(setup.n_joints, setup.k_c, setup.lam, L_f=setup.L_f)
         model = make_model(setup.n_joints, cfg, setup.reference, setup.lengthscales, bound, setup.L_ref,
                            lipschitz_mu=lipschitz_mu)
+    run_kw.setdefault("check_agreement_every", 50)
     res = run_closed_loop(name, plant, setup.reference, model, horizon, k_c=setup.k_c, lam=setup.lam,
                           state_noise=state_noise, seed=seed, progress=progress, **run_kw)
     if model is not None:
