@@ -189,31 +189,36 @@ def plot_all(
     return files
 
 
-def findings(study: Mapping[str, ControllerSummary], gp_frac: float) -> list[tuple[str, bool | None, str]]:
-    """The paper's findings checked against the measured numbers: ``(claim, holds, evidence)``."""
+def findings(study: Mapping[str, ControllerSummary], gp_frac: float, gp_name: str = "gp") -> list[tuple[str, bool | None, str]]:
+    """The paper's findings checked against the measured numbers: ``(claim, holds, evidence)``.
+
+    "Far better" / "well below" are read as: GP mean SAE at most half of low gain's, GP mean max
+    force at most half of high gain's (stated in the claim text)."""
     out: list[tuple[str, bool | None, str]] = []
-    lo, hi, gp, tu = (study.get(k) for k in ("low_gain", "high_gain", "gp", "tuned_pd"))
+    lo, hi, gp, tu = (study.get(k) for k in ("low_gain", "high_gain", gp_name, "tuned_pd"))
+    lab = LABELS.get(gp_name, gp_name)
     if lo and gp:
         ratio = gp.sae_mean / lo.sae_mean if lo.sae_mean > 0 else float("nan")
+        tick = gp.sae_per_tick_mean / lo.sae_per_tick_mean if lo.sae_per_tick_mean > 0 else float("nan")
         out.append((
-            "GP tracks far better than low-gain PD (mean SAE at most half of low gain's)",
+            f"{lab} tracks far better than low-gain PD (mean SAE at most half of low gain's)",
             bool(ratio <= 0.5) if math.isfinite(ratio) else None,
-            f"SAE GP {fmt(gp.sae_mean)} vs low gain {fmt(lo.sae_mean)} (ratio {fmt(ratio)}); "
-            f"GP better for {gp_frac * 100:.0f} % of participants; failures GP {gp.failures}, low gain {lo.failures}",
+            f"SAE {lab} {fmt(gp.sae_mean)} vs low gain {fmt(lo.sae_mean)} (ratio {fmt(ratio)}; per-tick error ratio over all runs "
+            f"{fmt(tick)}); failures {lab} {gp.failures}, low gain {lo.failures}",
         ))
     if hi and gp:
         ratio = gp.max_force_mean / hi.max_force_mean if hi.max_force_mean > 0 else float("nan")
         out.append((
-            "GP's max force stays well below high-gain PD's (mean max force at most half)",
+            f"{lab}'s max force stays well below high-gain PD's (mean max force at most half)",
             bool(ratio <= 0.5) if math.isfinite(ratio) else None,
-            f"max force GP {fmt(gp.max_force_mean)} N vs high gain {fmt(hi.max_force_mean)} N (ratio {fmt(ratio)})",
+            f"max force {lab} {fmt(gp.max_force_mean)} N vs high gain {fmt(hi.max_force_mean)} N (ratio {fmt(ratio)})",
         ))
     if tu and gp:
         out.append((
-            "GP's inter-subject spread is smaller than the tuned PD's",
+            f"{lab}'s inter-subject spread is smaller than the tuned PD's",
             bool(gp.inter_subject_std < tu.inter_subject_std),
-            f"inter-subject std GP {fmt(gp.inter_subject_std)} vs tuned PD {fmt(tu.inter_subject_std)}; "
-            f"intra-subject std GP {fmt(gp.intra_subject_std)} vs tuned PD {fmt(tu.intra_subject_std)}",
+            f"inter-subject std {lab} {fmt(gp.inter_subject_std)} vs tuned PD {fmt(tu.inter_subject_std)}; "
+            f"intra-subject std {lab} {fmt(gp.intra_subject_std)} vs tuned PD {fmt(tu.intra_subject_std)}",
         ))
     return out
 
@@ -255,9 +260,10 @@ def write_summary_md(
     for n, s in surrogate.items():
         L.append(f"| {LABELS.get(n, n)} | {fmt(s.sae_mean)} | {fmt(s.sae_std)} | {fmt(s.max_force_mean)} | {s.failures} / {s.runs} |")
     L += ["", "## Do the paper's findings hold in simulation?", ""]
-    for claim, holds, ev in findings(study, gp_frac):
-        verdict = "**holds**" if holds else ("**does not hold**" if holds is False else "**undetermined**")
-        L.append(f"- {claim}: {verdict}. {ev}.")
+    for gp_name in [n for n in ("gp", "gp_fixed") if n in study]:
+        for claim, holds, ev in findings(study, gp_frac, gp_name):
+            verdict = "**holds**" if holds else ("**does not hold**" if holds is False else "**undetermined**")
+            L.append(f"- {claim}: {verdict}. {ev}.")
     L.append(f"- GP beats the same low-gain PD without GP for {gp_frac * 100:.0f} % of the study participants "
              "(deliverable KPI: at least 80 %).")
     for n in notes:

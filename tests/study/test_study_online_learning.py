@@ -140,3 +140,26 @@ def test_constructor_validation_and_state_dict_roundtrip():
     L2.load_state_dict(sd, strict=False)
     assert torch.equal(L2.input_scale, L.input_scale) and int(L2.num_updates) == 1
     assert torch.equal(L2.feedforward_limit, torch.full((2,), 5.0, dtype=torch.float64))
+
+
+def test_with_real_loggp_rprop_learns_and_state_dict_roundtrip_weights_only():
+    """The study's configuration: LoG-GP (N_bar small to force splits) with RPROP steps."""
+    rng = np.random.default_rng(3)
+    kw = dict(n_bar=20, lengthscale=1.0, signal_std=3.0, noise_std=0.05, hyper_update="rprop", seed=5)
+    L = OnlineResidualLearner(PlanarTwoLink(P), 2, input_scale=torch.tensor([1, 1, 1, 1, 1, 1, 6.0], dtype=torch.float64), **kw)
+    for k in range(150):
+        q, qd, qdd = rng.uniform(-1, 1, 2), rng.uniform(-1, 1, 2), rng.uniform(-1, 1, 2)
+        L.observe(q, qd, qdd, k * 0.02, numpy_inverse_dynamics(q, qd, qdd) + human(q, qd, qdd, k * 0.02))
+    assert L.model.num_samples == 150 and L.model.num_leaves > 1
+    xs = [(rng.uniform(-0.7, 0.7, 2), rng.uniform(-0.7, 0.7, 2), rng.uniform(-0.7, 0.7, 2)) for _ in range(10)]
+    mu = np.array([L.feedforward(q, qd, a, 1.5).numpy() for q, qd, a in xs])
+    truth = np.array([human(q, qd, a, 1.5) for q, qd, a in xs])
+    assert np.abs(mu - truth).mean() < 0.5 * np.abs(truth).mean()
+    buf = io.BytesIO()
+    torch.save(L.state_dict(), buf)
+    buf.seek(0)
+    L2 = OnlineResidualLearner(PlanarTwoLink(P), 2, **kw)
+    L2.load_state_dict(torch.load(buf, weights_only=True))
+    mu2 = np.array([L2.feedforward(q, qd, a, 1.5).numpy() for q, qd, a in xs])
+    np.testing.assert_allclose(mu2, mu, rtol=1e-12, atol=1e-12)
+    assert int(L2.num_updates) == 150 and torch.equal(L2.input_scale, L.input_scale)
