@@ -3,6 +3,7 @@
 See ``docs/lagrangian.md``. Main entry point: :class:`LagrangianGP`.
 """
 
+from rehyb_torch.lagrangian.baselines import DeLaNBaseline, IndependentJointGP, NominalModel
 from rehyb_torch.lagrangian.experiment import make_paper_dataset, paper_true_arm, rk4, simulate, sinusoid_reference
 from rehyb_torch.lagrangian.model import HYPER_NAMES, LagrangianGP
 from rehyb_torch.lagrangian.operators import (
@@ -31,4 +32,7 @@ __all__ = [
     "rk4",
     "simulate",
     "sinusoid_reference",
+    "NominalModel",
+    "IndependentJointGP",
+    "DeLaNBaseline",
 ]

@@ -21,7 +21,7 @@ Observation ordering: ``obs = [gamma_0 (1 + N, if gravity), tau_1, ..., tau_D]``
 from __future__ import annotations
 
 import math
-from typing import Any, Callable, Literal, Sequence
+from typing import Any, Literal, Sequence
 
 import torch
 from torch import Tensor, nn
@@ -126,8 +126,6 @@ class LagrangianGP(nn.Module):
         bad = [h for h in learn if h not in HYPER_NAMES]
         if bad:
             raise ValueError(f"learn entries must be in {HYPER_NAMES}, got {bad}")
-        if not (gravity or elastic) and False:  # kinetic-only models are allowed
-            pass
         n = dof
         self.dof = n
         self.gravity_on = bool(gravity)

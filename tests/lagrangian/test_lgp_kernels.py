@@ -8,7 +8,7 @@ import math
 
 import pytest
 import torch
-from torch.func import hessian, jacrev, vmap
+from torch.func import hessian, vmap
 
 from rehyb_torch.dynamics import PlanarTwoLink, PlanarTwoLinkParams
 from rehyb_torch.lagrangian import (
@@ -160,4 +160,3 @@ def test_equilibrium_covariance_closed_form() -> None:
     c = m._gamma_cov(m._hyper(), q).detach()
     k0 = 1.7**2 * math.exp(-0.5 * (0.4**2 / 1.6**2 + 0.2**2 / 2.7**2))
     torch.testing.assert_close(c, torch.tensor([k0, 0.4 / 1.6**2 * k0, -0.2 / 2.7**2 * k0]), rtol=1e-12, atol=1e-14)
-    _ = jacrev  # imported for symmetry with the model code
