@@ -102,7 +102,7 @@ def simulate(
                 raise
             break
         xs.append(x)
-    t = torch.arange(len(xs), dtype=x0.dtype) * dt
+    t = torch.arange(len(xs), dtype=x0.dtype, device=x0.device) * dt
     return t, torch.stack(xs)
 
 

@@ -984,13 +984,13 @@ class LagrangianGP(nn.Module):
 
         Returns ``(min over the grid, argmin q [N])``.
         """
-        lo = torch.as_tensor(lower, dtype=self.raw_chol_T.dtype)
-        hi = torch.as_tensor(upper, dtype=self.raw_chol_T.dtype)
+        lo = torch.as_tensor(lower, dtype=self.raw_chol_T.dtype, device=self.raw_chol_T.device)
+        hi = torch.as_tensor(upper, dtype=self.raw_chol_T.dtype, device=self.raw_chol_T.device)
         if lo.shape != (self.dof,) or hi.shape != (self.dof,) or not (hi > lo).all():
             raise ValueError(f"lower/upper must be length-{self.dof} with upper > lower")
         if n < 2:
             raise ValueError(f"n must be >= 2, got {n}")
-        axes = [torch.linspace(float(a), float(b), n, dtype=lo.dtype) for a, b in zip(lo, hi)]
+        axes = [torch.linspace(float(a), float(b), n, dtype=lo.dtype, device=lo.device) for a, b in zip(lo, hi)]
         grid = torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(-1, self.dof)
         ev = torch.cat([torch.linalg.eigvalsh(self.inertia(c))[:, 0] for c in grid.split(4096)])
         i = int(torch.argmin(ev))
