@@ -127,6 +127,13 @@ def main() -> None:
     t_set = time.perf_counter() - t0
     info = lgp.fit(steps=60)
     fit_s = time.perf_counter() - t0
+    # same fit again in the warm process (torch.func dispatch caches built): the steady-state cost
+    t0 = time.perf_counter()
+    lgp_w = LagrangianGP.paper_preset(TwoLinkPrior.paper_nominal())
+    lgp_w.set_data(*d)
+    lgp_w.fit(steps=60)
+    fit_warm_s = time.perf_counter() - t0
+    del lgp_w
 
     g = torch.Generator().manual_seed(123)
     x1 = [torch.randn(1, 2, generator=g, dtype=DT) for _ in range(3)]
@@ -176,7 +183,8 @@ def main() -> None:
     t_drift = time.perf_counter() - t0
 
     print(f"threads={torch.get_num_threads()}  seed={args.seed}  (timings on a shared 2-core machine)")
-    print(f"L-GP set_data {t_set:.2f} s, LML fit total {fit_s:.2f} s (LML {info['lml_start']:.1f} -> {info['lml_end']:.1f})")
+    print(f"L-GP set_data {t_set:.2f} s, set_data + LML fit {fit_s:.2f} s cold process (torch.func warm-up), "
+          f"{fit_warm_s:.2f} s warm (LML {info['lml_start']:.1f} -> {info['lml_end']:.1f})")
     print(f"{'model':38s} {'fit [s]':>8s} {'1 query wall [us]':>18s} {'1 query cpu [us]':>17s} {'1000 wall [ms]':>15s} {'1000 cpu [ms]':>14s}")
     for name, fit, a, b, c, e in rows:
         fs = f"{fit:8.2f}" if fit is not None else f"{'-':>8s}"
@@ -187,6 +195,7 @@ def main() -> None:
     out = {
         "bench": "lgp",
         "fit_s": round(fit_s, 3),
+        "fit_warm_s": round(fit_warm_s, 3),
         "tau_predict_us": round(w1 * 1e6, 1),
         "tau_predict_cpu_us": round(c1 * 1e6, 1),
         "tau_predict_batch1000_ms": round(wb * 1e3, 3),
