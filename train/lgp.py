@@ -19,7 +19,7 @@ relative eigenvalue errors of M_hat on [-pi/2, pi/2]^2, min eigenvalue of M_hat 
 error of PD vs PD + model feedforward (Fig. 1), energy drift of the unforced L-GP system (Fig. 3).
 
 Outputs in ``--out`` (default ``results/lgp``): ``results.md``, ``metrics.json``, ``fig1_tracking.png``,
-``fig2_eigen.png``, ``fig3_energy.png``, ``tracking.csv``, ``eigen_grid.csv``, ``free_trajectories.csv``.
+``fig2_eigen.png``, ``fig3_energy.png`` (and ``fig2b_``/``fig3b_`` for the excited-data L-GP), ``tracking.csv``, ``eigen_grid.csv``, ``free_trajectories.csv``.
 """
 
 from __future__ import annotations
@@ -326,6 +326,8 @@ def main(argv: list[str] | None = None) -> dict:
             rec[name] = r
             if seed == fig_seed and name == "L-GP":
                 raw_lgp = raw
+            if seed == fig_seed and name == "L-GP (excited data)":
+                raw_lgp_x = raw
         trk = {"PD": tracking(None, args.t_end, args.dt, f"PD s{seed}")}
         for name in ("L-GP", "nominal", "indep-GP (residual)"):
             trk[f"PD + {name}"] = tracking(models[name], args.t_end, args.dt, f"{name} s{seed}")
@@ -339,6 +341,7 @@ def main(argv: list[str] | None = None) -> dict:
     # figures for the figure seed
     fig1(out / "fig1_tracking.png", fig_trk, fig_data)
     fig2(out / "fig2_eigen.png", raw_lgp, args.grid)
+    fig2(out / "fig2b_eigen_excited.png", raw_lgp_x, args.grid)
     runs = free_runs(fig_models["L-GP"], args.t_end, args.dt)  # type: ignore[arg-type]
     fig3(out / "fig3_energy.png", fig_models["L-GP"], runs)  # type: ignore[arg-type]
     runs_x = free_runs(fig_models["L-GP (excited data)"], args.t_end, args.dt)  # type: ignore[arg-type]
