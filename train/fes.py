@@ -73,8 +73,8 @@ def make_controller(name: str, env: FESElbowEnv) -> Any:
 
 
 def rolling_rms(t: np.ndarray, x: np.ndarray, window: float) -> np.ndarray:
-    dt = float(np.median(np.diff(t)))
-    n = max(1, int(round(window / dt)))
+    dt = float(np.median(np.diff(t))) if len(t) > 1 else 1.0
+    n = max(1, min(len(x), int(round(window / dt))))
     c = np.cumsum(np.concatenate([[0.0], x**2]))
     out = np.sqrt((c[n:] - c[:-n]) / n)
     return np.concatenate([np.full(n - 1, np.nan), out])
