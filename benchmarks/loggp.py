@@ -93,6 +93,15 @@ def stream_loop(m: LoGGP, X: torch.Tensor, Y: torch.Tensor, progress: bool, desc
     return t_pred, t_upd
 
 
+def _depth(par: list[int], leaf: int) -> int:
+    """Depth of node ``leaf`` given the parent array."""
+    d = 0
+    while leaf > 0:
+        leaf = par[leaf]
+        d += 1
+    return d
+
+
 def buffer_bytes(m: torch.nn.Module) -> int:
     return sum(t.numel() * t.element_size() for t in m.buffers())
 
@@ -301,12 +310,19 @@ def main(argv: list[str] | None = None) -> dict[str, object]:
             for c in range(math.ceil(args.long_n / chunk)):
                 Xc, Yc = gen.stream(min(chunk, args.long_n - c * chunk), rate=args.rate, t0=c * chunk / args.rate)
                 tpc, tuc = stream_loop(ml, Xc, Yc, prog, f"long {c + 1}")
+                cpc, cuc = CPU[f"long {c + 1}"]
+                par = ml.parent.tolist()
                 rows.append(
                     {
                         "n": ml.num_samples,
                         "update_us_mean": float(tuc.mean()),
+                        "update_us_median": float(np.median(tuc)),
                         "update_us_p99": float(np.percentile(tuc, 99)),
                         "predict_us_mean": float(tpc.mean()),
+                        "cpu_us_update_mean": float(cuc.mean()),
+                        "cpu_us_predict_mean": float(cpc.mean()),
+                        "active_leaves_mean": float(np.mean([len(ml.active_leaves(x)) for x in Xc[::500]])),
+                        "depth_mean": float(np.mean([_depth(par, leaf) for leaf in ml.leaf_ids()[::50]])),
                         "bytes_per_sample": buffer_bytes(ml) / ml.num_samples,
                         "rss_mib": rss_mib() - rss0,
                         "leaves": ml.num_leaves,
@@ -325,10 +341,14 @@ def main(argv: list[str] | None = None) -> dict[str, object]:
     for k, v in same.items():
         print(f"  {k}: {v:.4g}")
     if "long" in res:
-        print("\n| n | update mean us | update p99 us | predict mean us | bytes/sample | RSS growth MiB | leaves |")
-        print("|---|---|---|---|---|---|---|")
+        print("\n| n | update mean / median / p99 us (wall) | update CPU us | predict wall / CPU us | active leaves | depth | bytes/sample | RSS growth MiB | leaves |")
+        print("|---|---|---|---|---|---|---|---|---|")
         for r in res["long"]["windows"]:  # type: ignore[index]
-            print(f"| {r['n']} | {r['update_us_mean']:.1f} | {r['update_us_p99']:.1f} | {r['predict_us_mean']:.1f} | {r['bytes_per_sample']:.0f} | {r['rss_mib']:.0f} | {r['leaves']} |")
+            print(
+                f"| {r['n']} | {r['update_us_mean']:.1f} / {r['update_us_median']:.1f} / {r['update_us_p99']:.1f} | {r['cpu_us_update_mean']:.1f} "
+                f"| {r['predict_us_mean']:.1f} / {r['cpu_us_predict_mean']:.1f} | {r['active_leaves_mean']:.2f} | {r['depth_mean']:.1f} "
+                f"| {r['bytes_per_sample']:.0f} | {r['rss_mib']:.0f} | {r['leaves']} |"
+            )
     print(json.dumps(res))
     return res
 

@@ -92,8 +92,9 @@ class LoGGP(nn.Module):
         split_metric: how "largest spread" is measured when choosing the split dimension:
             ``"lengthscale"`` (extent divided by the leaf's length scale, i.e. in the kernel's
             own metric; default) or ``"raw"`` (extent in input units, as in the authors' code).
-        blas_threads: BLAS threads during the O(N_bar^3) steps (split, hyperparameter step);
-            None leaves the process setting alone.  Default 1 (see ``BlasThreadLimit``).
+        blas_threads: BLAS threads inside ``update``/``predict``/``error_bound`` (restored on
+            return, ~1.5 us); None leaves the process setting alone.  Default 1: a multithreaded
+            BLAS is many times slower on these small matrices (see ``BlasThreadLimit``).
     """
 
     def __init__(
@@ -838,8 +839,9 @@ class LoGGP(nn.Module):
             ValueError: wrong shape or NaN/inf; the model is left unchanged.
         """
         xa, ya = self._check_xy(x, y)
-        for b in range(xa.shape[0]):
-            self._update_one(xa[b], ya[b])
+        with self._blas:  # small-matrix BLAS/LAPACK on one thread (see BlasThreadLimit)
+            for b in range(xa.shape[0]):
+                self._update_one(xa[b], ya[b])
 
     def _update_one(self, x: Any, y: Any) -> None:
         a = self._a
@@ -847,8 +849,7 @@ class LoGGP(nn.Module):
         guard = 0
         while self._cnt[self._ns[leaf]] >= self.n_bar:
             guard += 1
-            with self._blas:
-                ok = guard <= 64 and self._split(leaf)
+            ok = guard <= 64 and self._split(leaf)
             if not ok:
                 a["meta"][3] += 1
                 return
@@ -857,8 +858,7 @@ class LoGGP(nn.Module):
         s = self._ns[leaf]
         self._add_to_slot(s, x, y)
         if self.hyper_update is not None:
-            with self._blas:
-                self._hyper_step(s)
+            self._hyper_step(s)
         self._a["meta"][2] += 1
 
     # ------------------------------------------------------------------------------------------
@@ -932,7 +932,8 @@ class LoGGP(nn.Module):
             e = torch.zeros(0, self.output_dim, dtype=self.X.dtype, device=self.X.device)
             return e, e.clone()
         if M <= 4:
-            rows = [self._predict_vec(xa[r], sub, agg) for r in range(M)]
+            with self._blas:
+                rows = [self._predict_vec(xa[r], sub, agg) for r in range(M)]
             if single:
                 return be.to_torch(rows[0][0]), be.to_torch(rows[0][1])
             xp = self._xp
@@ -992,6 +993,10 @@ class LoGGP(nn.Module):
         return P, Nd, W
 
     def _leaf_entries(self, xa: Any, sub: set[int] | None) -> tuple[np.ndarray, ...]:
+        with self._blas:  # many small dtrsm calls: a multithreaded BLAS only spins
+            return self._leaf_entries_impl(xa, sub)
+
+    def _leaf_entries_impl(self, xa: Any, sub: set[int] | None) -> tuple[np.ndarray, ...]:
         """Route all queries and evaluate every (query, active leaf) pair.
 
         Returns ``(P, Nd, W, mu_e [E, p], var_e [E, p], f_e [E, p])`` with one row per pair.
