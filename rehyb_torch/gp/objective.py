@@ -43,6 +43,10 @@ def lml_gradient_terms(L: Tensor, alpha: Tensor) -> Tensor:
     ``sigma = exp(raw)``, ``dKt / d raw = 2 sigma^2 I`` so the gradient is ``sigma^2 tr(W)``.
     """
     W = torch.cholesky_inverse(L)
+    if not W.is_contiguous() and W.mT.is_contiguous():
+        # LAPACK returns column-major storage; the matrix is symmetric, so its transpose view is
+        # the same matrix in row-major order (elementwise work below is then cache friendly).
+        W = W.mT
     # W <- alpha alpha^T - Kinv in one fused pass
     return W.baddbmm_(alpha.unsqueeze(-1), alpha.unsqueeze(-2), beta=-1.0) if W.dim() == 3 else (
         torch.outer(alpha, alpha) - W
