@@ -157,7 +157,9 @@ class NumpyBackend:
     def cholesky(self, K: np.ndarray) -> np.ndarray | None:
         """Lower Cholesky factor of ``K`` ``[n, n]`` or None if not positive definite."""
         potrf = scipy.linalg.lapack.dpotrf if self.double else scipy.linalg.lapack.spotrf
-        Lc, info = potrf(K, lower=1, clean=1)
+        # K is symmetric: its transpose view is Fortran-contiguous, so LAPACK factorises it in
+        # place without f2py's copy (K is a scratch matrix owned by the caller)
+        Lc, info = potrf(K.T, lower=1, clean=1, overwrite_a=1)
         if info != 0 or not np.isfinite(Lc.diagonal()).all():
             return None
         return Lc
