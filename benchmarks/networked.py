@@ -30,6 +30,8 @@ import torch
 SETTINGS = ["low_bandwidth", "medium_bandwidth", "high_bandwidth", "large_delay", "state_noise", "unconstrained", "no_learning"]
 
 
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--horizon", type=float, default=40.0, help="simulated seconds per setting (default 40)")
@@ -43,7 +45,9 @@ def main(argv: list[str] | None = None) -> None:
     from rehyb_torch.networked.experiment import MujocoPlant, exo_setup, run_setting
 
     names = [s for s in args.settings.split(",") if s]
-    setup = exo_setup(args.horizon, seed=args.seed)
+    from rehyb_envs.exo_arm import exo_arm_task
+
+    setup = exo_setup(*exo_arm_task(args.horizon), seed=args.seed)
     rows = {}
     unc_model = None
     for name in names:

@@ -26,7 +26,7 @@ from rehyb_envs.base import ASSETS, RehybMujocoEnv
 from rehyb_envs.patients import Participant
 from rehyb_envs.references import FourierReference, Reference, ellipse_joint_reference
 
-__all__ = ["ExoArm4Env", "Q_START", "TORQUE_LIMITS", "SAFETY_LIMITS", "ellipse_reference"]
+__all__ = ["ExoArm4Env", "Q_START", "TORQUE_LIMITS", "SAFETY_LIMITS", "ellipse_reference", "exo_arm_task"]
 
 Q_START = (0.6, 0.25, 0.0, 1.3)
 """Posture [rad] at phase 0 of the ellipse (shoulder flexed forward, elbow flexed)."""
@@ -50,6 +50,13 @@ def ellipse_reference(semi_lateral: float = 0.10, semi_vertical: float = 0.06, p
     v = np.array([0.0, 0.0, semi_vertical])
     return ellipse_joint_reference(path, "hand", hand - u, u, v, Q_START, period=period, repetitions=repetitions,
                                    ramp_time=ramp_time)
+
+
+def exo_arm_task(horizon: float, period: float = 6.0) -> tuple[str, FourierReference]:
+    """The exoskeleton MJCF path and a hand-ellipse reference (period ``period`` s, paper 3 Sec. V)
+    with enough repetitions to cover ``horizon`` seconds, for experiments that step MuJoCo directly."""
+    repetitions = int(np.ceil(horizon / period)) + 1
+    return os.path.join(ASSETS, "exo_arm.xml"), ellipse_reference(period=period, repetitions=repetitions)
 
 
 class ExoArm4Env(RehybMujocoEnv):

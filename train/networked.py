@@ -34,6 +34,8 @@ import torch
 SETTINGS = ["low_bandwidth", "medium_bandwidth", "high_bandwidth", "large_delay", "state_noise", "unconstrained", "no_learning"]
 
 
+
+
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", default="results/networked", help="output folder (default: results/networked)")
@@ -70,7 +72,9 @@ def main(argv: list[str] | None = None) -> dict:
             raise SystemExit(f"--settings: unknown setting {n!r}; choose from {SETTINGS}")
     os.makedirs(args.out, exist_ok=True)
     t0 = time.time()
-    setup = exo_setup(horizon, seed=args.seed)
+    from rehyb_envs.exo_arm import exo_arm_task
+
+    setup = exo_setup(*exo_arm_task(horizon), seed=args.seed)
     print(f"setup: L_f ~ {setup.L_f:.2f} (finite differences), L_xref = {setup.L_ref:.3f}, {time.time() - t0:.1f} s", file=sys.stderr)
     results = {}
     series = {}

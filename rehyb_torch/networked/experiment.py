@@ -299,26 +299,23 @@ class ExperimentSetup:
     lam: float = 1.0
 
 
-def exo_setup(horizon: float, ls_angle: float = 1.0, ls_velocity: float = 3.0, lf_points: int = 40, seed: int = 0) -> ExperimentSetup:
+def exo_setup(xml_path: str, reference: Any, ls_angle: float = 1.0, ls_velocity: float = 3.0,
+              lf_points: int = 40, seed: int = 0) -> ExperimentSetup:
     """The 4-DoF human-exoskeleton arm and hand-ellipse reference of issue 4 (``rehyb/ExoArm4-v0``).
 
-    Length scales 1 (angles) / 3 (velocities), paper 3 Sec. V; L_f estimated by finite
-    differences near the reference (:func:`estimate_lipschitz_f`); L_xref on a grid.
+    ``xml_path`` is the exoskeleton MJCF (``rehyb_envs.base.ASSETS/exo_arm.xml``) and ``reference``
+    a callable ``t -> (q_ref, qd_ref, qdd_ref)`` covering the horizon (e.g.
+    ``rehyb_envs.exo_arm.ellipse_reference(period=6.0, repetitions=...)``); both are passed in so
+    that ``rehyb_torch`` never imports the gymnasium side. Length scales 1 (angles) / 3
+    (velocities), paper 3 Sec. V; L_f estimated by finite differences near the reference
+    (:func:`estimate_lipschitz_f`); L_xref on a grid.
     """
-    import os
-
-    from rehyb_envs.base import ASSETS
-    from rehyb_envs.exo_arm import ellipse_reference
-
-    reps = int(math.ceil(horizon / 6.0)) + 1
-    ref = ellipse_reference(period=6.0, repetitions=reps)
-    xml = os.path.join(ASSETS, "exo_arm.xml")
-    q0, qd0, _ = ref(0.0)
-    plant = MujocoPlant(xml, q0, qd0)
-    L_f = estimate_lipschitz_f(plant, ref, 2.0, 8.0, n_points=lf_points, seed=seed)
-    L_ref = reference_lipschitz(ref, 0.0, 8.0)
+    q0, qd0, _ = reference(0.0)
+    plant = MujocoPlant(xml_path, q0, qd0)
+    L_f = estimate_lipschitz_f(plant, reference, 2.0, 8.0, n_points=lf_points, seed=seed)
+    L_ref = reference_lipschitz(reference, 0.0, 8.0)
     n = plant.n
-    return ExperimentSetup(xml, ref, n, (ls_angle,) * n + (ls_velocity,) * n, L_f, L_ref)
+    return ExperimentSetup(xml_path, reference, n, (ls_angle,) * n + (ls_velocity,) * n, L_f, L_ref)
 
 
 def run_setting(setup: ExperimentSetup, name: str, horizon: float, m_bar: float = 4000, n_s: int = 1000,
