@@ -47,6 +47,7 @@ __all__ = [
     "GP_VARIANTS",
     "rl_make_env",
     "obs_scale_for",
+    "explain",
     "run_study",
     "ENV_ID",
 ]
@@ -527,6 +528,28 @@ def gp_kwargs(cfg: StudyConfig, variant: str = "gp") -> dict[str, Any]:
             "hyper_update": GP_VARIANTS[variant], "overlap_ratio": 0.01}
 
 
+def explain(study: Mapping[str, Any]) -> list[str]:
+    """Reasons (from the simulation's structure, see docs/study.md) attached to findings that do
+    not hold; only emitted when the measured numbers contradict the paper."""
+    out = []
+    lo, hi, gp, tu = (study.get(k) for k in ("low_gain", "high_gain", "gp", "tuned_pd"))
+    if gp is not None and hi is not None and gp.max_force_mean > 0.5 * hi.max_force_mean:
+        out.append("Why the force finding fails here: the simulated participants move towards the target themselves and "
+                   "do not stiffen against the device, so the high-gain PD only corrects small errors and needs little "
+                   "force; the GP feedforward takes over the participant's whole interaction term (its label is the human "
+                   "force plus arm inertia), so its force is of the order of the human's own force.")
+    if gp is not None and lo is not None and not (gp.sae_mean <= 0.5 * lo.sae_mean):
+        out.append("Why the GP is not far better than low gain here: the feedforward cancels the participant's force "
+                   "including its corrective part, so an error built up while the model is still empty at the start of "
+                   "a run is held rather than removed, and k_p = 1 N/m hardly restores it; RPROP steps on 50-point "
+                   "leaves shrink length scales, and the prediction at the next tick then falls back towards the zero "
+                   "prior (compare GP fixed hyp.).")
+    if gp is not None and tu is not None and not gp.inter_subject_std < tu.inter_subject_std:
+        out.append("The GP's inter-subject spread is not smaller than the tuned PD's: its errors depend on how far each "
+                   "participant pushes the handle off the reference before the model has data.")
+    return out
+
+
 def _timing_stats(samples_s: Sequence[float]) -> dict[str, float]:
     if not samples_s:
         return {"mean_us": float("nan"), "p50_us": float("nan"), "p99_us": float("nan"), "max_us": float("nan"), "ticks": 0}
@@ -633,6 +656,7 @@ def run_study(cfg: StudyConfig, out: Path, progress: bool = True) -> dict[str, A
              f"{frac_tick * 100:.0f} % of the study participants.",
              f"tuned PD chosen on the surrogate: k_p = {kp_t:g}, k_d = {kd_t:g} (paper: 35 / 3.5).",
              f"LoG-GP measurements rejected (non-finite): {gp_rejected}."]
+    notes += explain(study)
     wall = time.perf_counter() - t_start
     figs = plot_all(out, study, sur, curves, tuning, traces, rows)
     cfg_d = asdict(cfg)

@@ -174,11 +174,20 @@ def plot_all(
         files.append("tuned_pd_search.png")
     # Example trajectories.
     if traces:
-        n = len(traces)
-        fig, axes = plt.subplots(1, n, figsize=(3.2 * n, 3.3), squeeze=False)
-        for ax, (c, tr) in zip(axes[0], traces.items()):
+        order = [c for c in names if c in traces] + [c for c in traces if c not in names]
+        ncol = min(4, len(order))
+        nrow = int(math.ceil(len(order) / ncol))
+        fig, axes = plt.subplots(nrow, ncol, figsize=(3.2 * ncol, 3.0 * nrow), squeeze=False)
+        for ax in axes.ravel()[len(order):]:
+            ax.axis("off")
+        for ax, c in zip(axes.ravel(), order):
+            tr = traces[c]
             ax.plot(tr["pos_ref"][:, 0], tr["pos_ref"][:, 1], "--", color="0.5", lw=1)
             ax.plot(tr["pos"][:, 0], tr["pos"][:, 1], color="C2", lw=1)
+            lim = 0.2
+            ax.plot([-lim, lim, lim, -lim, -lim], [-lim, -lim, lim, lim, -lim], color="C3", lw=0.8)
+            ax.set_xlim(-0.22, 0.22)
+            ax.set_ylim(-0.22, 0.22)
             ax.set_title(LABELS.get(c, c), fontsize=9)
             ax.set_aspect("equal")
             ax.tick_params(labelsize=7)

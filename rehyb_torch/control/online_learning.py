@@ -159,7 +159,7 @@ class OnlineResidualLearner(nn.Module):
     # ------------------------------------------------------------------ helpers
     def _vec(self, name: str, v: Any, n: int | None = None) -> Tensor:
         n = self.dof if n is None else n
-        t = torch.as_tensor(v, dtype=self.dtype_)
+        t = torch.as_tensor(v, dtype=self.dtype_, device=self.input_scale.device)
         if t.shape != (n,):
             raise ValueError(f"{name} must have shape [{n}], got {tuple(t.shape)}")
         if not bool(torch.isfinite(t).all()):
@@ -167,7 +167,7 @@ class OnlineResidualLearner(nn.Module):
         return t
 
     def _time(self, t: Any) -> Tensor:
-        tt = torch.as_tensor(t, dtype=self.dtype_).reshape(-1)
+        tt = torch.as_tensor(t, dtype=self.dtype_, device=self.input_scale.device).reshape(-1)
         if tt.shape != (1,) or not bool(torch.isfinite(tt).all()) or float(tt) < 0:
             raise ValueError(f"t must be a finite scalar time >= 0 [s] since the start of the run, got {t!r}")
         return tt
@@ -182,7 +182,7 @@ class OnlineResidualLearner(nn.Module):
         qt, qdt, qddt, ut = self._vec("q", q), self._vec("qd", qd), self._vec("qdd", qdd), self._vec("u", u)
         with torch.no_grad():
             uhat = self.dynamics.inverse_dynamics(qt, qdt, qddt)
-        uhat = torch.as_tensor(uhat, dtype=self.dtype_).reshape(self.dof)
+        uhat = torch.as_tensor(uhat, dtype=self.dtype_, device=ut.device).reshape(self.dof)
         y = ut - uhat
         if not bool(torch.isfinite(y).all()):
             raise ValueError(f"y = u - u_hat(x) is not finite ({y.tolist()}); check u and the dynamics")
@@ -218,11 +218,11 @@ class OnlineResidualLearner(nn.Module):
         x = self.features(q, qd, qdd, t)
         if int(self.num_updates) == 0:
             self.last_predict_s = 0.0
-            return torch.zeros(self.dof, dtype=self.dtype_)
+            return torch.zeros(self.dof, dtype=self.dtype_, device=self.input_scale.device)
         t0 = time.perf_counter()
         mean, _ = self.model.predict(x)
         self.last_predict_s = time.perf_counter() - t0
-        mean = torch.as_tensor(mean, dtype=self.dtype_).reshape(self.dof)
+        mean = torch.as_tensor(mean, dtype=self.dtype_, device=self.input_scale.device).reshape(self.dof)
         if not bool(torch.isfinite(mean).all()):
             raise RuntimeError(f"model prediction is not finite: {mean.tolist()}")
         return torch.maximum(torch.minimum(mean, self.feedforward_limit), -self.feedforward_limit)
