@@ -35,13 +35,14 @@ def test_help_lists_knobs():
 
 def test_short_study_writes_report_with_finite_metrics(tmp_path):
     out = tmp_path / "study"
-    _run([*SHORT, "--out", str(out)])
-    for f in ["summary.md", "runs.csv", "results.json", *FIGS, "policies/ppo.zip", "policies/sac.zip"]:
+    _run([*SHORT, "--residual-rl", "--out", str(out)])
+    for f in ["summary.md", "runs.csv", "results.json", *FIGS, "policies/ppo.zip", "policies/sac.zip",
+              "policies/ppo_residual.zip", "policies/sac_residual.zip"]:
         assert (out / f).is_file() and (out / f).stat().st_size > 0, f
     for f in FIGS:
         assert (out / f).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     rows = list(csv.DictReader(open(out / "runs.csv")))
-    ctrls = {"low_gain", "high_gain", "gp", "gp_fixed", "tuned_pd", "ppo", "sac"}
+    ctrls = {"low_gain", "high_gain", "gp", "gp_fixed", "tuned_pd", "ppo", "sac", "ppo_residual", "sac_residual"}
     assert {r["controller"] for r in rows} == ctrls and len(rows) == len(ctrls)
     for r in rows:  # every per-run metric is finite
         for k in ("sae", "max_force", "ticks", "duration_s", "sae_per_tick", "return"):
