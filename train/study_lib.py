@@ -373,13 +373,14 @@ def tune_pd(env: gym.Env, dynamics: Any, cfg: StudyConfig, seed: int, progress: 
 # --------------------------------------------------------------------------- RL baselines
 def obs_scale_for(env: gym.Env) -> np.ndarray:
     """Fixed observation normaliser of the RL policies ``[5 d + 1]``: workspace limit for
-    positions, 0.5 m/s for velocities, 1 m/s^2 for the reference acceleration, the run duration
-    for ``t`` (``obs = [q, qd, q_ref, qd_ref, qdd_ref, t]``, see ``rehyb_envs.base``)."""
+    positions, 0.5 m/s for velocities, 1 m/s^2 for the reference acceleration, 60 s for ``t``
+    (``obs = [q, qd, q_ref, qd_ref, qdd_ref, t]``, see ``rehyb_envs.base``). It does not depend on
+    the run length, so policies trained on one-lap episodes see consistent inputs in five-lap runs."""
     u = env.unwrapped
     d = int(u.dof)
     lim = float(np.max(u.safety_limits)) if u.safety_limits is not None else 1.0
     return np.concatenate([np.full(d, lim), np.full(d, 0.5), np.full(d, lim), np.full(d, 0.5), np.full(d, 1.0),
-                           [float(u.reference.duration)]])
+                           [60.0]])
 
 
 class RLEnv(gym.Env):
