@@ -1,10 +1,11 @@
 """Control Lyapunov functions of paper 2: nonparametric V_NP (eqs. (12)-(18)) and the parametric
 baselines WSAQF (eqs. (20)-(21)) and SOS (eq. (22)), the latter fitted by eq. (23).
 
-All three act on states ``x`` in data units. The quadratic / polynomial parts are written in the
-normalised state ``z = x / s`` with ``s = max_m ||x_k^(m)||`` (a buffer set by ``fit``), so that
-the eigenvalue floor 0.01 of the Cholesky-parameterised PD matrices and the decrease margin
-``rho log(1 + V)`` of eq. (24) mean the same for every shape and every function.
+All three act on states ``x`` in data units. The quadratic / polynomial parts are written in
+``z = x / s``: with ``normalise=True`` (default of WSAQF and SOS) ``s = max_m ||x_k^(m)||`` (a buffer
+set by ``fit``), which keeps their eq. (23) fit well conditioned and their values O(1); with
+``normalise=False`` (default of V_NP, the paper's ``l(x) = x^T P0 x``) ``s = 1``. The PD matrices
+have eigenvalues >= 0.01 in these coordinates.
 """
 
 from __future__ import annotations
@@ -63,11 +64,12 @@ class LyapunovFunction(nn.Module):
     Subclasses implement :meth:`_value` on normalised states and :meth:`fit`.
     """
 
-    def __init__(self, state_dim: int = 2, dtype: torch.dtype = torch.float64) -> None:
+    def __init__(self, state_dim: int = 2, dtype: torch.dtype = torch.float64, normalise: bool = True) -> None:
         super().__init__()
         if not isinstance(state_dim, int) or state_dim < 1:
             raise ValueError(f"state_dim must be a positive int, got {state_dim!r}")
         self.state_dim = state_dim
+        self.normalise = bool(normalise)
         self.register_buffer("scale", torch.ones((), dtype=dtype))
         self.register_buffer("fitted", torch.zeros((), dtype=torch.bool))
         self.train_seconds = float("nan")
@@ -157,8 +159,10 @@ class WSAQFLyapunov(LyapunovFunction):
     ``z^T P_l (z - eps_l) >= 0``; ``z = x / s``. ``L = 3`` gives 18 parameters in 2-D.
     """
 
-    def __init__(self, state_dim: int = 2, num_terms: int = 3, floor: float = 0.01, dtype: torch.dtype = torch.float64) -> None:
-        super().__init__(state_dim, dtype)
+    def __init__(
+        self, state_dim: int = 2, num_terms: int = 3, floor: float = 0.01, dtype: torch.dtype = torch.float64, normalise: bool = True
+    ) -> None:
+        super().__init__(state_dim, dtype, normalise)
         if not isinstance(num_terms, int) or num_terms < 0:
             raise ValueError(f"num_terms must be a non-negative int, got {num_terms!r}")
         self.num_terms = num_terms
@@ -207,7 +211,7 @@ class WSAQFLyapunov(LyapunovFunction):
         x_k, x_k1 = self._check_pairs(x_k, x_k1)
         t0 = time.perf_counter()
         with torch.no_grad():
-            self.scale.copy_(x_k.norm(dim=-1).max().clamp_min(1e-12))
+            self.scale.copy_(x_k.norm(dim=-1).max().clamp_min(1e-12) if self.normalise else torch.ones_like(self.scale))
         _fit_parametric(self, x_k, x_k1, steps, lr, restarts, generator)
         self.train_seconds = time.perf_counter() - t0
         self.fitted.fill_(True)
@@ -225,8 +229,8 @@ class SOSLyapunov(LyapunovFunction):
     """Sum-of-squares Lyapunov function eq. (22) ([8] of paper 2): ``V(x) = m(z)^T P0 m(z)`` with
     the monomials of degree 1 and 2 of ``z = x / s`` (5 in 2-D, so 15 free parameters)."""
 
-    def __init__(self, state_dim: int = 2, floor: float = 0.01, dtype: torch.dtype = torch.float64) -> None:
-        super().__init__(state_dim, dtype)
+    def __init__(self, state_dim: int = 2, floor: float = 0.01, dtype: torch.dtype = torch.float64, normalise: bool = True) -> None:
+        super().__init__(state_dim, dtype, normalise)
         n = state_dim + state_dim * (state_dim + 1) // 2
         self.P = PDMatrix(n, floor, 1.0, dtype)
 
@@ -264,7 +268,7 @@ class SOSLyapunov(LyapunovFunction):
         x_k, x_k1 = self._check_pairs(x_k, x_k1)
         t0 = time.perf_counter()
         with torch.no_grad():
-            self.scale.copy_(x_k.norm(dim=-1).max().clamp_min(1e-12))
+            self.scale.copy_(x_k.norm(dim=-1).max().clamp_min(1e-12) if self.normalise else torch.ones_like(self.scale))
         _fit_parametric(self, x_k, x_k1, steps, lr, restarts, generator)
         self.train_seconds = time.perf_counter() - t0
         self.fitted.fill_(True)
@@ -277,7 +281,8 @@ class NonparametricLyapunov(LyapunovFunction):
     ``V_inf(x) = lambda^T (k(X_k, x) - k(X_{k+1}, x))`` (eq. (12)) with
     ``lambda = kappa^{-1} l(X_{k+1})`` (eq. (14)) and kappa of eq. (15), i.e. the GP-regression
     solution of the Bellman equation ``V_inf(x) - V_inf(f(x)) = l(f(x))`` on the training pairs.
-    ``V(x) = l(x) + max{0, V_inf(x) - V_inf(0)}`` (eq. (16)) with ``l(x) = z^T P0 z``.
+    ``V(x) = l(x) + max{0, V_inf(x) - V_inf(0)}`` (eq. (16)) with ``l(x) = z^T P0 z``, by default
+    in data units (``normalise=False``: ``z = x``, the paper's ``l(x) = x^T P0 x``, ``P0 >= 0.01 I``).
 
     Note on eq. (16): the paper prints ``+ V_inf(0)`` but states the intent "enforce V(0) = 0";
     only the shift ``- V_inf(0)`` gives ``V(0) = 0`` for every fit, so that is what is used.
@@ -303,8 +308,9 @@ class NonparametricLyapunov(LyapunovFunction):
         signal_std: float = 1.0,
         lengthscale_bounds: tuple[float, float] = (0.25, 1.25),
         dtype: torch.dtype = torch.float64,
+        normalise: bool = False,
     ) -> None:
-        super().__init__(state_dim, dtype)
+        super().__init__(state_dim, dtype, normalise)
         lo, hi = (float(b) for b in lengthscale_bounds)
         if lengthscale is None:
             lengthscale = 0.5 * (lo + hi)
@@ -414,7 +420,7 @@ class NonparametricLyapunov(LyapunovFunction):
         t0 = time.perf_counter()
         try:
             with torch.no_grad():
-                self.scale.copy_(x_k.norm(dim=-1).max().clamp_min(1e-12))
+                self.scale.copy_(x_k.norm(dim=-1).max().clamp_min(1e-12) if self.normalise else torch.ones_like(self.scale))
             if optimise:
                 params = [self.raw_lengthscale, self.log_signal_std, self.P0.raw]
                 opt = torch.optim.LBFGS(params, lr=1.0, max_iter=max_iter, line_search_fn="strong_wolfe")
