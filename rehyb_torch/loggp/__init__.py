@@ -1,6 +1,14 @@
 """rehyb_torch.loggp: locally growing random trees of Gaussian processes (paper 1 Sec. III-B,
-paper 3 Sec. III-B/C).  See ``docs/loggp.md``."""
+paper 3 Sec. III-B/C).  See ``docs/loggp.md``.
 
+* :class:`LoGGP` -- the model (rank-one leaf updates, eq. (6) routing, RPROP step, MoE/gPoE,
+  error bound, leaf export/import, restricted prediction).
+* :class:`BlasThreadLimit` -- context manager pinning numpy's/scipy's OpenBLAS to one thread.
+* :mod:`rehyb_torch.loggp.data` -- ``TwoLinkResidualStream``, the 7-D two-link residual stream
+  used by the tests and ``benchmarks/loggp.py``.
+"""
+
+from ._backend import BlasThreadLimit
 from .model import LoGGP
 
-__all__ = ["LoGGP"]
+__all__ = ["LoGGP", "BlasThreadLimit"]
