@@ -671,9 +671,14 @@ class LoGGP(nn.Module):
         a["split_val"][leaf] = sv
         a["overlap"][leaf] = o
         self._sd[leaf], self._sv[leaf], self._ov[leaf] = j, sv, o
-        for r in range(n):
-            pr = self._prob_right(leaf, float(Xs[r, j]))
-            right.append(pr >= 1.0 or (pr > 0.0 and self._uniform() < pr))
+        u = self._uniform
+        if o > 0.0:  # eq. (6); a uniform is drawn only inside the ramp, in sample order
+            for xv in Xs[:, j].tolist():
+                pr = 0.5 + (xv - sv) / o
+                right.append(pr >= 1.0 or (pr > 0.0 and u() < pr))
+        else:
+            for xv in Xs[:, j].tolist():
+                right.append(xv > sv or (xv == sv and u() < 0.5))
         s2 = self._new_slot()
         a = self._a
         nn_ = int(a["meta"][0])
