@@ -92,7 +92,7 @@ def make_pairs(demos: Tensor) -> tuple[Tensor, Tensor]:
     return demos[:, :-1].reshape(-1, d), demos[:, 1:].reshape(-1, d)
 
 
-def thin_trajectories(demos: Tensor, min_separation: float, start_separation: float = 0.25) -> list[Tensor]:
+def thin_trajectories(demos: Tensor, min_separation: float, start_separation: float = 0.02) -> list[Tensor]:
     """Drop states that lie closer than ``min_separation`` to an already kept state.
 
     LASA demonstrations of one shape nearly coincide in places (starts, crossings, the slow approach

@@ -35,7 +35,7 @@ def test_thinning_keeps_chains_ending_at_origin(sshape):
         assert torch.equal(t[-1], torch.zeros(2, dtype=t.dtype))
     inputs = torch.cat([torch.zeros(1, 2, dtype=x_k.dtype), x_k])
     D = torch.cdist(inputs, inputs) + torch.eye(inputs.shape[0], dtype=x_k.dtype) * 1e9
-    assert float(D.min()) >= 0.25  # initial states: start_separation * min_separation
+    assert float(D.min()) >= 0.02  # initial states: start_separation * min_separation
     is_start = torch.zeros(inputs.shape[0], dtype=torch.bool)
     for t in thinned:
         is_start |= (inputs == t[0]).all(-1)
