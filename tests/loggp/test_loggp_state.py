@@ -175,7 +175,9 @@ def test_float32_and_device_moves() -> None:
     if torch.cuda.is_available():  # pragma: no cover - exercised on GPU machines only
         mc = _model(hyper_update=None, device="cuda")
         mc.update(X, Y)
-        assert torch.allclose(mc.predict(X[:10])[0].cpu(), m64.predict(X[:10])[0], atol=1e-8) or True
+        ref = _model(hyper_update=None)
+        ref.update(X, Y)
+        assert torch.allclose(mc.predict(X[:10])[0].cpu(), ref.predict(X[:10])[0], atol=1e-8)
 
 
 def test_stream_memory_proportional_to_samples() -> None:
