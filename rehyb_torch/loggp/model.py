@@ -177,6 +177,13 @@ class LoGGP(nn.Module):
         self.register_buffer("init_log_ls", ls.log().clone().to(dtype))
         self.register_buffer("init_log_sf", sf.log().to(dtype))
         self.register_buffer("init_log_sn", sn.log().to(dtype))
+        # box for the adapted log-hyperparameters theta~ = [log l, log sigma_f, log sigma_n]
+        r_lo, r_hi = math.log(float(hyper_range[0])), math.log(float(hyper_range[1]))
+        th0 = torch.cat([ls.log(), sf.log()[:, None], sn.log()[:, None]], 1)  # [p, d + 2]
+        th_lo = th0 + r_lo
+        th_lo[:, d + 1] = torch.clamp_min(th_lo[:, d + 1], math.log(float(noise_min)))
+        self.register_buffer("theta_lo", th_lo.to(dtype))
+        self.register_buffer("theta_hi", (th0 + r_hi).to(dtype))
 
         S = max(1, int(initial_slots) if max_leaves is None else min(int(initial_slots), max_leaves))
         dev = torch.device(device) if device is not None else torch.device("cpu")
@@ -266,7 +273,7 @@ class LoGGP(nn.Module):
 
     def _refresh(self) -> None:
         """(Re)create the backend views after allocation, ``.to()`` or loading."""
-        names = (*self._slot_shapes(1), *self._node_shapes(1), "meta", "rng_pool", "rng_idx", "init_log_ls", "init_log_sf", "init_log_sn")
+        names = (*self._slot_shapes(1), *self._node_shapes(1), "meta", "rng_pool", "rng_idx", "init_log_ls", "init_log_sf", "init_log_sn", "theta_lo", "theta_hi")
         use_numpy = self.X.device.type == "cpu" and self.backend_name in ("auto", "numpy")
         if self.backend_name == "numpy" and self.X.device.type != "cpu":
             raise ValueError("backend='numpy' needs the buffers on the CPU")
@@ -751,84 +758,95 @@ class LoGGP(nn.Module):
         g[self.input_dim + 1] = sn2 * tr_w
         return g
 
-    def _hyper_step(self, s: int) -> bool:  # noqa: C901 - one sequential numerical recipe
+    def _hyper_step(self, s: int) -> bool:
         """One RPROP (iRprop-) or steepest-ascent step of the leaf's LML per output, eq. (8).
 
-        The leaf is refactorised with the new hyperparameters; if that fails the old
-        hyperparameters and factor are kept.  Returns True if a step was accepted for all outputs.
+        The gradients of all outputs are stacked and the step rule, bounds and bookkeeping run
+        once on ``[p, d + 2]`` arrays; then every output is refactorised with its new
+        hyperparameters.  An output whose gradient is not finite or whose new kernel matrix is
+        not positive definite keeps its old hyperparameters and factor (and halves its RPROP
+        steps).  Returns True if a step was accepted for all outputs.
         """
         a, be, xp = self._a, self._be, self._xp
         n = self._cnt[s]
         if n < 2:
             return False
-        d = self.input_dim
+        d, p = self.input_dim, self.output_dim
         Xs = a["X"][s, :n]
         Xc = Xs - Xs.mean(0)
-        lo, hi = math.log(self.hyper_range[0]), math.log(self.hyper_range[1])
-        lo_n = math.log(self.noise_min)
         smin, smax = self.rprop_step_bounds
         kf = self._kf
         cache = self._kf_cache if (kf[0] == s and kf[1] == n) else None
         kf[0] = -1  # rewritten below once every output has a new factor
-        ok_all = True
-        for i in range(self.output_dim):
-            g = self._lml_grad(s, i, None if cache is None else cache[i, :n, :n], Xc)
-            if not be.all_finite(g):
-                ok_all = False
+        G = be.zeros(p, d + 2)
+        for i in range(p):
+            G[i] = self._lml_grad(s, i, None if cache is None else cache[i, :n, :n], Xc)
+        theta = be.zeros(p, d + 2)
+        theta[:, :d] = a["log_ls"][s]
+        theta[:, d] = a["log_sf"][s]
+        theta[:, d + 1] = a["log_sn"][s]
+        rprop = self.hyper_update == "rprop"
+        if rprop:
+            prod = G * a["rp_prev"][s]
+            pos, neg = prod > 0, prod < 0
+            step = a["rp_step"][s]
+            step = be.clip(xp.where(pos, step * _ETA_PLUS, xp.where(neg, step * _ETA_MINUS, step)), smin, smax)
+            g_eff = G * (~neg)  # iRprop-: no step (and no memory) after a sign change
+            new = theta + xp.sign(g_eff) * step
+        else:
+            g_eff = G
+            step = None
+            new = theta + self.lr * G
+        new = xp.minimum(xp.maximum(new, a["theta_lo"]), a["theta_hi"])
+        inv_ls = xp.exp(-new[:, :d])
+        sf2 = xp.exp(2.0 * new[:, d])
+        sn2 = xp.exp(2.0 * new[:, d + 1])
+        ok = [False] * p
+        for i in range(p):
+            if not be.all_finite(G[i]):
                 continue
-            theta = be.zeros(d + 2)
-            theta[:d] = a["log_ls"][s, i]
-            theta[d] = a["log_sf"][s, i]
-            theta[d + 1] = a["log_sn"][s, i]
-            if self.hyper_update == "rprop":
-                prod = g * a["rp_prev"][s, i]
-                pos, neg = prod > 0, prod < 0
-                step = a["rp_step"][s, i]
-                step = be.clip(xp.where(pos, step * _ETA_PLUS, xp.where(neg, step * _ETA_MINUS, step)), smin, smax)
-                g_eff = g * (~neg)  # iRprop-: no step (and no memory) after a sign change
-                new = theta + xp.sign(g_eff) * step
-            else:
-                g_eff = g
-                step = None
-                new = theta + self.lr * g
-            t0 = self._a["init_log_ls"][i]
-            new[:d] = xp.minimum(xp.maximum(new[:d], t0 + lo), t0 + hi)
-            f0 = float(self._a["init_log_sf"][i])
-            n0 = float(self._a["init_log_sn"][i])
-            new[d] = min(max(float(new[d]), f0 + lo), f0 + hi)
-            new[d + 1] = min(max(float(new[d + 1]), max(n0 + lo, lo_n)), n0 + hi)
-            inv_ls = xp.exp(-new[:d])
-            sf2 = math.exp(2.0 * float(new[d]))
-            sn2 = math.exp(2.0 * float(new[d + 1]))
-            Kf = self._kmat(Xc, inv_ls, sf2, centred=True)
+            Kf = self._kmat(Xc, inv_ls[i], float(sf2[i]), centred=True)
             K = be.copy(Kf)
-            be.add_diag_(K, sn2)
+            be.add_diag_(K, float(sn2[i]))
             Lc = be.cholesky(K)
             if Lc is None:
-                ok_all = False
-                if step is not None:
-                    a["rp_step"][s, i] = be.clamp_min(a["rp_step"][s, i] * _ETA_MINUS, smin)
-                    a["rp_prev"][s, i] = 0.0
                 continue
+            ok[i] = True
             self._kf_cache[i, :n, :n] = Kf
             a["L"][s, i, :n, :n] = Lc
             a["L"][s, i, :n, n:] = 0.0
             a["z"][s, i, :n] = be.solve(s, i, n, a["Y"][s, :n, i])
-            a["log_ls"][s, i] = new[:d]
-            a["log_sf"][s, i] = new[d]
-            a["log_sn"][s, i] = new[d + 1]
-            a["inv_ls"][s, i] = inv_ls
-            a["nhil2"][s, i] = -0.5 * inv_ls * inv_ls
-            a["sf2"][s, i] = sf2
-            a["sn2"][s, i] = sn2
-            if step is not None:
-                a["rp_step"][s, i] = step
-                a["rp_prev"][s, i] = g_eff
-        if ok_all:
+        if all(ok):
+            a["log_ls"][s] = new[:, :d]
+            a["log_sf"][s] = new[:, d]
+            a["log_sn"][s] = new[:, d + 1]
+            a["inv_ls"][s] = inv_ls
+            a["nhil2"][s] = -0.5 * inv_ls * inv_ls
+            a["sf2"][s] = sf2
+            a["sn2"][s] = sn2
+            if rprop:
+                a["rp_step"][s] = step
+                a["rp_prev"][s] = g_eff
             # noise-free K of this leaf at its new hyperparameters: the next rank-one add extends
             # it by the kernel row it computes anyway, so the next step needs no kernel matrix
             kf[0], kf[1] = s, n
-        return ok_all
+            return True
+        for i in range(p):
+            if ok[i]:
+                a["log_ls"][s, i] = new[i, :d]
+                a["log_sf"][s, i] = new[i, d]
+                a["log_sn"][s, i] = new[i, d + 1]
+                a["inv_ls"][s, i] = inv_ls[i]
+                a["nhil2"][s, i] = -0.5 * inv_ls[i] * inv_ls[i]
+                a["sf2"][s, i] = sf2[i]
+                a["sn2"][s, i] = sn2[i]
+                if rprop:
+                    a["rp_step"][s, i] = step[i]
+                    a["rp_prev"][s, i] = g_eff[i]
+            elif rprop:
+                a["rp_step"][s, i] = be.clamp_min(a["rp_step"][s, i] * _ETA_MINUS, smin)
+                a["rp_prev"][s, i] = 0.0
+        return False
 
     # ------------------------------------------------------------------------------------------
     # public: update
