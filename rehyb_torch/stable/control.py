@@ -109,7 +109,13 @@ class StabilisedModel(nn.Module):
         """
         if x.dim() != 2 or x.shape[1] != self.nominal.state_dim:
             raise ValueError(f"x must have shape [n, {self.nominal.state_dim}], got {tuple(x.shape)}")
-        x = x.to(self.candidates.dtype)
+        self.lyapunov.freeze()
+        try:
+            return self._control(x.to(self.candidates.dtype))
+        finally:
+            self.lyapunov.unfreeze()
+
+    def _control(self, x: Tensor) -> tuple[Tensor, ControlInfo]:
         V = self.lyapunov
         mu = self.nominal(x)
         b = self.bound(V(x))

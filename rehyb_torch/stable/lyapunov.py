@@ -97,6 +97,13 @@ class LyapunovFunction(nn.Module):
         """Eq. (23) objective: ``sum_m max(0, V(x_{k+1}^(m)) - V(x_k^(m)))`` (scalar)."""
         return torch.relu(self(x_k1) - self(x_k)).sum()
 
+    def freeze(self) -> None:
+        """Cache parameter-derived constants for repeated evaluation (no gradients to parameters);
+        :meth:`unfreeze` drops the cache. The default implementation caches nothing."""
+
+    def unfreeze(self) -> None:
+        """Drop the cache made by :meth:`freeze`."""
+
     def value_and_grad(self, x: Tensor) -> tuple[Tensor, Tensor]:
         """``V(x) [n]`` and ``dV/dx [n, d]`` for independent points ``x [n, d]`` (autograd)."""
         with torch.enable_grad():
@@ -330,6 +337,7 @@ class NonparametricLyapunov(LyapunovFunction):
         self.register_buffer("w", torch.zeros(0, dtype=dtype))  # [U] merged [lambda; -lambda]
         self.register_buffer("v_inf0", torch.zeros((), dtype=dtype))
         self.register_buffer("jitter", torch.zeros((), dtype=dtype))
+        self._frozen: tuple[Tensor, Tensor, Tensor, Tensor] | None = None
 
     @property
     def lengthscale(self) -> Tensor:
@@ -345,7 +353,8 @@ class NonparametricLyapunov(LyapunovFunction):
     def stage_cost(self, x: Tensor) -> Tensor:
         """``l(x) = z^T P0 z``, ``z = x / s``: ``[..., d]`` -> ``[...]``."""
         z = x / self.scale
-        return torch.einsum("...i,ij,...j->...", z, self.P0(), z)
+        P0 = self._frozen[2] if self._frozen is not None else self.P0()
+        return torch.einsum("...i,ij,...j->...", z, P0, z)
 
     def kappa(self, x_k: Tensor, x_k1: Tensor) -> Tensor:
         """Eq. (15): ``kappa_mn = k(x_k^m, x_k^n) - k(x_{k+1}^m, x_k^n) - k(x_k^m, x_{k+1}^n)
@@ -373,7 +382,11 @@ class NonparametricLyapunov(LyapunovFunction):
         """Eq. (12): ``[..., d]`` -> ``[...]``."""
         batch = x.shape[:-1]
         xf = x.reshape(-1, self.state_dim)
-        k = se_ard_kernel(xf, self.Z, self.lengthscale, self.signal_var)
+        if self._frozen is not None:
+            ls, sf2, _, Zs = self._frozen
+            k = self._kernel_scaled(xf / ls, Zs, sf2)
+        else:
+            k = se_ard_kernel(xf, self.Z, self.lengthscale, self.signal_var)
         return (k @ self.w).reshape(batch)
 
     def value_and_grad(self, x: Tensor) -> tuple[Tensor, Tensor]:
@@ -384,17 +397,37 @@ class NonparametricLyapunov(LyapunovFunction):
             raise RuntimeError("NonparametricLyapunov.fit must be called before evaluation")
         with torch.no_grad():
             x = x.to(self.scale.dtype)
-            ls2 = self.lengthscale**2
+            ls, sf2, P0, Zs = self._consts()
             z = x / self.scale
-            P0 = self.P0()
             l_val = torch.einsum("ni,ij,nj->n", z, P0, z)
             l_grad = 2.0 * (z @ P0) / self.scale
-            kw = se_ard_kernel(x, self.Z, self.lengthscale, self.signal_var) * self.w  # [n, 2M]
+            kw = self._kernel_scaled(x / ls, Zs, sf2) * self.w  # [n, U]
             vinf = kw.sum(-1)
-            ginf = -(vinf[:, None] * x - kw @ self.Z) / ls2
+            ginf = -(vinf[:, None] * x - kw @ self.Z) / (ls * ls)
             on = vinf > self.v_inf0
             v = l_val + torch.where(on, vinf - self.v_inf0, torch.zeros_like(vinf))
             return v, l_grad + on[:, None].to(x.dtype) * ginf
+
+    def _consts(self) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """``(lengthscale [d], sigma_f^2, P0 [d, d], Z / lengthscale [U, d])``, cached if frozen."""
+        if self._frozen is not None:
+            return self._frozen
+        ls = self.lengthscale
+        return ls, self.signal_var, self.P0(), self.Z / ls
+
+    @staticmethod
+    def _kernel_scaled(a: Tensor, b: Tensor, sf2: Tensor) -> Tensor:
+        """SE kernel eq. (6) on pre-scaled inputs ``a [n, d]``, ``b [U, d]`` -> ``[n, U]``."""
+        return se_ard_kernel(a, b, torch.ones(a.shape[-1], dtype=a.dtype, device=a.device), sf2)
+
+    def freeze(self) -> None:
+        """Cache length-scales, sigma_f^2, P0 and the scaled data (used by the control solver)."""
+        self._frozen = None
+        with torch.no_grad():
+            self._frozen = tuple(t.detach() for t in self._consts())
+
+    def unfreeze(self) -> None:
+        self._frozen = None
 
     def _value(self, x: Tensor) -> Tensor:
         if self.Z.shape[0] == 0:
@@ -416,6 +449,7 @@ class NonparametricLyapunov(LyapunovFunction):
         x_k, x_k1 = self._check_pairs(x_k, x_k1)
         if bool(((x_k - x_k1).norm(dim=-1) == 0).any()):
             raise ValueError("x_k and x_k1 must differ in every pair (a pair (x, x) makes kappa singular)")
+        self.unfreeze()
         old = {k: v.detach().clone() for k, v in self.state_dict().items()}
         t0 = time.perf_counter()
         try:
@@ -465,6 +499,7 @@ class NonparametricLyapunov(LyapunovFunction):
         self.v_inf0 = self.v_inf(zero)[0]
 
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):  # type: ignore[override]
+        self._frozen = None
         for name in ("Z", "w"):
             key = prefix + name
             if key in state_dict:
