@@ -11,7 +11,7 @@ import torch
 
 from rehyb_torch.gp import ExactGP, SEARDKernel, psd_cholesky
 
-gpytorch = pytest.importorskip("gpytorch")
+import gpytorch  # dev extra: oracle only
 
 D64 = torch.float64
 

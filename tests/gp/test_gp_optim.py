@@ -9,7 +9,7 @@ import torch
 
 from rehyb_torch.gp import ExactGP, RPROPState, fit_hyperparameters, rprop_step
 
-gpytorch = pytest.importorskip("gpytorch")
+import gpytorch  # dev extra: oracle only
 
 D64 = torch.float64
 

@@ -69,7 +69,7 @@ def test_single_leaf_equals_exact_gp(aggregation: str) -> None:
 
 
 def test_single_leaf_equals_gpytorch() -> None:
-    gpytorch = pytest.importorskip("gpytorch")
+    import gpytorch  # dev extra: oracle only
     X, Y = _data(80, seed=3)
     Xq = np.random.default_rng(6).uniform(-1, 1, (25, D))
     m = LoGGP(D, 1, n_bar=100, lengthscale=torch.tensor(LS[0]), signal_std=SF[0], noise_std=SN[0])
