@@ -47,7 +47,7 @@ def test_random_self_intersecting_polygon_vs_raster(seed):
 
 
 def test_against_similaritymeasures_on_lasa():
-    sm = pytest.importorskip("similaritymeasures")  # dev dependency, see docs/stable.md
+    import similaritymeasures as sm  # dev dependency (not imported by the library), see docs/stable.md
     s = load_lasa_shape("Sshape")
     a, b = s.demos[0].numpy(), s.demos[1].numpy()
     ours = area_between_curves(a, b)
