@@ -3,6 +3,8 @@ Theorem 1 (training data reproduced, trajectories reach the target)."""
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 import torch
@@ -141,3 +143,16 @@ def test_stabilised_model_round_trip_weights_only(fitted, sshape):
         fresh.load_state_dict(torch.load(buf, weights_only=True))
         x = x_k[:20] + 2.0
         torch.testing.assert_close(fresh(x), model(x), rtol=0, atol=0)
+
+
+def test_evaluate_shape_pipeline_small():
+    """The Sec. IV protocol end to end on one small shape (NP only, no grid timing)."""
+    from rehyb_torch.stable.evaluation import evaluate_shape
+
+    res = evaluate_shape("Multi_Models_1", methods=("np",), time_grid=False)
+    mr = res.methods["np"]
+    assert res.max_reproduction_error < 1e-8
+    assert all(mr.converged) and mr.violations == 0
+    assert len(mr.areas) == 7 and all(a >= 0 for a in mr.areas)
+    assert sum(mr.areas) / 7 < 3.0  # measured 1.02 (WSAQF 1.55, SOS 1.68 on this shape)
+    assert math.isnan(mr.t_test_ms) and mr.t_train_s > 0
