@@ -15,6 +15,8 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
+from rehyb_torch.gp.numerics import psd_cholesky as _gp_psd_cholesky
+
 __all__ = ["se_ard_kernel", "psd_cholesky", "GPSSM", "check_points"]
 
 
@@ -71,37 +73,24 @@ def se_ard_kernel(x1: Tensor, x2: Tensor, lengthscale: Tensor, signal_var: Tenso
 def psd_cholesky(
     K: Tensor, regulariser: float, max_tries: int = 12, growth: float = 10.0
 ) -> tuple[Tensor, Tensor]:
-    """Cholesky factor of ``K + jitter I`` with bounded jitter escalation.
-
-    Starts with ``jitter = regulariser`` (the paper's diagonal regulariser, 1e-14) and multiplies it
-    by ``growth`` up to ``max_tries`` times (per batch element) if the factorisation fails.
+    """Cholesky factor of ``K + jitter I``: the paper's diagonal regulariser (1e-14) first, then the
+    bounded jitter escalation of :func:`rehyb_torch.gp.psd_cholesky` if the factorisation fails.
 
     Args:
         K: ``[..., n, n]`` symmetric positive semi-definite.
-        regulariser: initial diagonal jitter (> 0).
+        regulariser: diagonal regulariser always added (> 0).
+        max_tries, growth: jitter escalation (relative to the mean diagonal, see the GP core).
 
     Returns:
         ``(L [..., n, n], jitter [...])`` with ``L L^T = K + jitter I``.
 
     Raises:
-        ValueError: if ``K`` is not finite, or no jitter within the bound gives a factorisation.
+        ValueError: if ``K`` is not finite, or no jitter within the bound gives a factorisation
+            (the message names the matrix size and its smallest eigenvalue estimate).
     """
-    if not bool(torch.isfinite(K).all()):
-        raise ValueError("K must be finite (no NaN or inf) for a Cholesky factorisation")
-    n = K.shape[-1]
-    eye = torch.eye(n, dtype=K.dtype, device=K.device)
-    batch = K.shape[:-2]
-    jitter = torch.full(batch, float(regulariser), dtype=K.dtype, device=K.device)
-    for _ in range(max_tries + 1):
-        L, info = torch.linalg.cholesky_ex(K + jitter[..., None, None] * eye)
-        bad = info != 0
-        if not bool(bad.any()):
-            return L, jitter
-        jitter = torch.where(bad, jitter * growth, jitter)
-    raise ValueError(
-        f"matrix is not positive definite even with diagonal jitter {float(jitter.max()):.3g} "
-        f"(regulariser={regulariser}, max_tries={max_tries}); check for repeated inputs"
-    )
+    eye = torch.eye(K.shape[-1], dtype=K.dtype, device=K.device)
+    L, added = _gp_psd_cholesky(K + regulariser * eye, max_tries=max_tries, growth=growth, name="GP-SSM kernel matrix")
+    return L, added + regulariser
 
 
 class GPSSM(nn.Module):
