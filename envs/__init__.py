@@ -8,34 +8,27 @@ entry points, so importing is cheap)::
 
     env = gym.make("rehyb/Manipulandum-v0")
 
-Ids: ``rehyb/Manipulandum-v0``, ``rehyb/TwoLinkArm-v0``, ``rehyb/ExoArm4-v0``, ``rehyb/FESElbow-v0``
-(the last one when ``rehyb_envs/fes_elbow.py`` is present). See ``docs/envs.md``.
+Ids: ``rehyb/Manipulandum-v0``, ``rehyb/TwoLinkArm-v0``, ``rehyb/ExoArm4-v0``, ``rehyb/FESElbow-v0``.
+See ``docs/envs.md``.
 """
 
 from __future__ import annotations
-
-import os
 
 from gymnasium.envs.registration import register, registry
 
 __all__ = ["ENV_IDS"]
 
-_HERE = os.path.dirname(os.path.abspath(__file__))
-
 _SPECS = [
-    # id, entry point, max_episode_steps (None: the env truncates itself at the end of its reference)
-    ("rehyb/Manipulandum-v0", "rehyb_envs.manipulandum:ManipulandumEnv", "manipulandum.py"),
-    ("rehyb/TwoLinkArm-v0", "rehyb_envs.two_link_arm:TwoLinkArmEnv", "two_link_arm.py"),
-    ("rehyb/ExoArm4-v0", "rehyb_envs.exo_arm:ExoArm4Env", "exo_arm.py"),
-    ("rehyb/FESElbow-v0", "rehyb_envs.fes_elbow:FESElbowEnv", "fes_elbow.py"),
+    # id, lazy entry point (each env truncates itself at the end of its reference)
+    ("rehyb/Manipulandum-v0", "rehyb_envs.manipulandum:ManipulandumEnv"),
+    ("rehyb/TwoLinkArm-v0", "rehyb_envs.two_link_arm:TwoLinkArmEnv"),
+    ("rehyb/ExoArm4-v0", "rehyb_envs.exo_arm:ExoArm4Env"),
+    ("rehyb/FESElbow-v0", "rehyb_envs.fes_elbow:FESElbowEnv"),
 ]
 
-ENV_IDS: list[str] = []
-"""The ids registered by this import (only those whose module file exists)."""
+ENV_IDS: list[str] = [env_id for env_id, _ in _SPECS]
+"""Every id registered by this import."""
 
-for _id, _entry, _file in _SPECS:
-    if not os.path.exists(os.path.join(_HERE, _file)):
-        continue
+for _id, _entry in _SPECS:
     if _id not in registry:
         register(id=_id, entry_point=_entry)
-    ENV_IDS.append(_id)
