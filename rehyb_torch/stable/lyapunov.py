@@ -19,7 +19,7 @@ from torch import Tensor, nn
 
 from rehyb_torch.stable.gpssm import check_points, psd_cholesky, se_ard_kernel
 
-__all__ = ["PDMatrix", "LyapunovFunction", "NonparametricLyapunov", "WSAQFLyapunov", "SOSLyapunov"]
+__all__ = ["PDMatrix", "LyapunovFunction", "ParametricLyapunov", "NonparametricLyapunov", "WSAQFLyapunov", "SOSLyapunov"]
 
 
 class PDMatrix(nn.Module):
@@ -113,53 +113,64 @@ class LyapunovFunction(nn.Module):
         return v.detach(), g
 
 
-def _fit_parametric(
-    model: LyapunovFunction,
-    x_k: Tensor,
-    x_k1: Tensor,
-    steps: int,
-    lr: float,
-    restarts: int,
-    generator: torch.Generator | None,
-) -> None:
-    """Minimise eq. (23) with Adam from ``restarts`` random starts (the first from the default init);
-    keeps the best parameters. Everything runs on the normalised states."""
-    gen = generator if generator is not None else torch.Generator().manual_seed(0)
-    params = [p for p in model.parameters()]
-    best_loss = float("inf")
-    best = [p.detach().clone() for p in params]
-    init = [p.detach().clone() for p in params]
-    for r in range(max(1, restarts)):
+class ParametricLyapunov(LyapunovFunction):
+    """Base of the parametric baselines (WSAQF, SOS): parameters fitted by eq. (23)."""
+
+    def _randomise(self, gen: torch.Generator) -> None:
+        """A random restart: re-draw every PD matrix (subclasses add their own parameters)."""
+        for mod in self.modules():
+            if isinstance(mod, PDMatrix):
+                mod.randomise(gen, 0.7)
+
+    def fit(
+        self,
+        x_k: Tensor,
+        x_k1: Tensor,
+        steps: int = 200,
+        lr: float = 0.05,
+        restarts: int = 3,
+        generator: torch.Generator | None = None,
+    ) -> "ParametricLyapunov":
+        """Fit the parameters by eq. (23): Adam from ``restarts`` starts (the first from the default
+        init, the others from :meth:`_randomise`), keeping the best. ``x_k, x_k1``: ``[M, d]``."""
+        x_k, x_k1 = self._check_pairs(x_k, x_k1)
+        t0 = time.perf_counter()
         with torch.no_grad():
-            for p, p0 in zip(params, init):
-                p.copy_(p0)
-            if r > 0:
-                for mod in model.modules():
-                    if isinstance(mod, PDMatrix):
-                        mod.randomise(gen, 0.7)
-                if isinstance(model, WSAQFLyapunov):
-                    e = torch.randn(model.eps.shape, generator=gen, dtype=model.eps.dtype) * 0.5
-                    model.eps.copy_(e.to(model.eps.device))
-        opt = torch.optim.Adam(params, lr=lr)
-        for _ in range(steps):
-            opt.zero_grad()
-            loss = model.decrease_violation(x_k, x_k1)
-            if loss.item() == 0.0:
-                break
-            loss.backward()
-            opt.step()
+            self.scale.copy_(x_k.norm(dim=-1).max().clamp_min(1e-12) if self.normalise else torch.ones_like(self.scale))
+        gen = generator if generator is not None else torch.Generator().manual_seed(0)
+        params = list(self.parameters())
+        best_loss = float("inf")
+        best = [p.detach().clone() for p in params]
+        init = [p.detach().clone() for p in params]
+        for r in range(max(1, restarts)):
+            with torch.no_grad():
+                for p, p0 in zip(params, init):
+                    p.copy_(p0)
+                if r > 0:
+                    self._randomise(gen)
+            opt = torch.optim.Adam(params, lr=lr)
+            for _ in range(steps):
+                opt.zero_grad()
+                loss = self.decrease_violation(x_k, x_k1)
+                if loss.item() == 0.0:
+                    break
+                loss.backward()
+                opt.step()
+            with torch.no_grad():
+                final = float(self.decrease_violation(x_k, x_k1))
+            if final < best_loss and math.isfinite(final):
+                best_loss = final
+                best = [p.detach().clone() for p in params]
         with torch.no_grad():
-            final = float(model.decrease_violation(x_k, x_k1))
-        if final < best_loss and math.isfinite(final):
-            best_loss = final
-            best = [p.detach().clone() for p in params]
-    with torch.no_grad():
-        for p, b in zip(params, best):
-            p.copy_(b)
-    model.final_loss = best_loss
+            for p, b in zip(params, best):
+                p.copy_(b)
+        self.final_loss = best_loss
+        self.train_seconds = time.perf_counter() - t0
+        self.fitted.fill_(True)
+        return self
 
 
-class WSAQFLyapunov(LyapunovFunction):
+class WSAQFLyapunov(ParametricLyapunov):
     """Weighted sum of asymmetric quadratic functions, eqs. (20)-(21) ([7] of paper 2):
 
     ``V(x) = z^T P0 z + sum_{l=1}^L beta_l(z) (z^T P_l (z - eps_l))^2``, ``beta_l = 1`` iff
@@ -179,6 +190,11 @@ class WSAQFLyapunov(LyapunovFunction):
             with torch.no_grad():  # spread the asymmetry centres for a non-degenerate start
                 ang = torch.arange(num_terms, dtype=dtype) * (2 * math.pi / num_terms)
                 self.eps.copy_(0.3 * torch.stack([ang.cos(), ang.sin()], -1)[:, :state_dim])
+
+    def _randomise(self, gen: torch.Generator) -> None:
+        super()._randomise(gen)
+        e = torch.randn(self.eps.shape, generator=gen, dtype=self.eps.dtype) * 0.5
+        self.eps.copy_(e.to(self.eps.device))
 
     def _value(self, x: Tensor) -> Tensor:
         z = x / self.scale
@@ -205,25 +221,6 @@ class WSAQFLyapunov(LyapunovFunction):
                 g = g + torch.where(on, 2.0 * s, torch.zeros_like(s))[:, None] * ((2.0 * z - self.eps[l]) @ Pl)
             return v, g / self.scale
 
-    def fit(
-        self,
-        x_k: Tensor,
-        x_k1: Tensor,
-        steps: int = 200,
-        lr: float = 0.05,
-        restarts: int = 3,
-        generator: torch.Generator | None = None,
-    ) -> "WSAQFLyapunov":
-        """Fit ``P_0..P_L`` and ``eps_l`` by eq. (23). ``x_k, x_k1``: ``[M, d]``."""
-        x_k, x_k1 = self._check_pairs(x_k, x_k1)
-        t0 = time.perf_counter()
-        with torch.no_grad():
-            self.scale.copy_(x_k.norm(dim=-1).max().clamp_min(1e-12) if self.normalise else torch.ones_like(self.scale))
-        _fit_parametric(self, x_k, x_k1, steps, lr, restarts, generator)
-        self.train_seconds = time.perf_counter() - t0
-        self.fitted.fill_(True)
-        return self
-
 
 def _monomials_deg2(z: Tensor) -> Tensor:
     """``[..., d]`` -> all monomials of degree 1 and 2, ``[..., d + d (d + 1) / 2]`` (eq. (22))."""
@@ -232,7 +229,7 @@ def _monomials_deg2(z: Tensor) -> Tensor:
     return torch.cat([z, torch.stack(quad, -1)], -1)
 
 
-class SOSLyapunov(LyapunovFunction):
+class SOSLyapunov(ParametricLyapunov):
     """Sum-of-squares Lyapunov function eq. (22) ([8] of paper 2): ``V(x) = m(z)^T P0 m(z)`` with
     the monomials of degree 1 and 2 of ``z = x / s`` (5 in 2-D, so 15 free parameters)."""
 
@@ -261,25 +258,6 @@ class SOSLyapunov(LyapunovFunction):
                     g[:, j] += 2.0 * pm[:, col] * z[:, i]
                     col += 1
             return (m * pm).sum(-1), g / self.scale
-
-    def fit(
-        self,
-        x_k: Tensor,
-        x_k1: Tensor,
-        steps: int = 200,
-        lr: float = 0.05,
-        restarts: int = 3,
-        generator: torch.Generator | None = None,
-    ) -> "SOSLyapunov":
-        """Fit ``P0`` by eq. (23). ``x_k, x_k1``: ``[M, d]``."""
-        x_k, x_k1 = self._check_pairs(x_k, x_k1)
-        t0 = time.perf_counter()
-        with torch.no_grad():
-            self.scale.copy_(x_k.norm(dim=-1).max().clamp_min(1e-12) if self.normalise else torch.ones_like(self.scale))
-        _fit_parametric(self, x_k, x_k1, steps, lr, restarts, generator)
-        self.train_seconds = time.perf_counter() - t0
-        self.fitted.fill_(True)
-        return self
 
 
 class NonparametricLyapunov(LyapunovFunction):
