@@ -23,15 +23,6 @@ from rehyb_torch.lagrangian import (
 DT = torch.float64
 
 
-@pytest.fixture(autouse=True)
-def _float64_default():
-    """float64 inside these tests only (restored afterwards for other areas)."""
-    old = torch.get_default_dtype()
-    torch.set_default_dtype(torch.float64)
-    yield
-    torch.set_default_dtype(old)
-
-
 def _gen(seed: int = 0) -> torch.Generator:
     return torch.Generator().manual_seed(seed)
 

@@ -26,14 +26,6 @@ from rehyb_torch.lagrangian.baselines import IndependentJointGP, NominalModel
 DT = torch.float64
 
 
-@pytest.fixture(autouse=True)
-def _float64_default():
-    old = torch.get_default_dtype()
-    torch.set_default_dtype(torch.float64)
-    yield
-    torch.set_default_dtype(old)
-
-
 def _gen(seed: int) -> torch.Generator:
     return torch.Generator().manual_seed(seed)
 
