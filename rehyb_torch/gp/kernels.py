@@ -42,6 +42,15 @@ def scaled_sqdist(z1: Tensor, z2: Tensor) -> Tensor:
     return d2.clamp_min_(0.0)
 
 
+
+def _positive_broadcast(value: float | Sequence[float] | Tensor, name: str, shape: torch.Size) -> Tensor:
+    """``value`` as a positive, finite float64 tensor broadcast to ``shape``; ``ValueError`` naming ``name``."""
+    t = check_positive(torch.as_tensor(value, dtype=torch.float64).detach().cpu(), name)
+    try:
+        return t.broadcast_to(shape)
+    except RuntimeError as e:
+        raise ValueError(f"{name} must broadcast to shape {tuple(shape)}, got {tuple(t.shape)}") from e
+
 class StationaryKernel(nn.Module):
     """Interface of the kernels used by :class:`~rehyb_torch.gp.ExactGP`.
 
@@ -125,23 +134,8 @@ class SEARDKernel(StationaryKernel):
         Raises ``ValueError`` (and changes nothing) if a value is non-finite, <= 0 or of a shape that
         does not broadcast.
         """
-        new_ls = new_sf = None
-        if lengthscale is not None:
-            t = check_positive(torch.as_tensor(lengthscale, dtype=torch.float64).detach().cpu(), "lengthscale")
-            try:
-                new_ls = t.broadcast_to(self.raw_log_lengthscale.shape)
-            except RuntimeError as e:
-                raise ValueError(
-                    f"lengthscale must broadcast to shape {tuple(self.raw_log_lengthscale.shape)}, got {tuple(t.shape)}"
-                ) from e
-        if signal_std is not None:
-            t = check_positive(torch.as_tensor(signal_std, dtype=torch.float64).detach().cpu(), "signal_std")
-            try:
-                new_sf = t.broadcast_to(self.raw_log_signal_std.shape)
-            except RuntimeError as e:
-                raise ValueError(
-                    f"signal_std must broadcast to shape {tuple(self.raw_log_signal_std.shape)}, got {tuple(t.shape)}"
-                ) from e
+        new_ls = None if lengthscale is None else _positive_broadcast(lengthscale, "lengthscale", self.raw_log_lengthscale.shape)
+        new_sf = None if signal_std is None else _positive_broadcast(signal_std, "signal_std", self.raw_log_signal_std.shape)
         with torch.no_grad():
             if new_ls is not None:
                 self.raw_log_lengthscale.copy_(new_ls.log())
