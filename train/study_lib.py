@@ -49,7 +49,6 @@ __all__ = [
     "GPController",
     "PDController",
     "PolicyController",
-    "StageDynamics",
     "StudyConfig",
     "explain",
     "gp_input_scale",
@@ -157,71 +156,20 @@ def _force_limit(env: gym.Env) -> np.ndarray:
     return np.asarray(env.unwrapped.u_max, dtype=float).copy()
 
 
-class StageDynamics:
-    """Known model of the manipulandum (paper 1 Assumption 1): two orthogonal linear stages, so
-    ``H = diag(m_x + m_y, m_y)`` is constant, ``C = 0`` and ``g = 0`` (horizontal plane).
-
-    :meth:`from_env` reads ``H`` from the env's torch model and *verifies* the structure at random
-    states (raises ``ValueError`` otherwise); the study then evaluates eqs. (11) and (14) in closed
-    form, far faster than the generic chain model inside the 200 Hz Python loop. Torch methods
-    follow the ``rehyb_torch.dynamics`` contract (``[..., d]`` batched).
-    """
-
-    def __init__(self, H: np.ndarray) -> None:
-        H = np.asarray(H, dtype=float)
-        if H.ndim != 2 or H.shape[0] != H.shape[1] or not np.all(np.isfinite(H)):
-            raise ValueError(f"H must be a finite square matrix, got shape {H.shape}")
-        if not np.allclose(H, H.T) or np.any(np.linalg.eigvalsh(H) <= 0):
-            raise ValueError("H must be symmetric positive definite")
-        self.H = H
-        self.dof = H.shape[0]
-        self._Ht = torch.as_tensor(H, dtype=torch.float64)
-
-    @classmethod
-    def from_env(cls, env: gym.Env, n_checks: int = 4, seed: int = 0, atol: float = 1e-8) -> StageDynamics:
-        dyn = env.unwrapped.dynamics
-        d = int(env.unwrapped.dof)
-        H = dyn.inertia(torch.zeros(d, dtype=torch.float64)).detach().numpy().astype(float)
-        g = torch.Generator().manual_seed(seed)
-        for _ in range(n_checks):
-            q, qd, qdd = (0.2 * torch.randn(d, generator=g, dtype=torch.float64) for _ in range(3))
-            ref = dyn.inverse_dynamics(q, qd, qdd).detach().numpy()
-            if not np.allclose(ref, H @ qdd.numpy(), atol=atol, rtol=1e-9):
-                raise ValueError("env dynamics is not a constant-inertia stage model (H qdd + C qd + g != H0 qdd)")
-        return cls(H)
-
-    def inertia(self, q: torch.Tensor) -> torch.Tensor:
-        """``H`` ``[..., d, d]``."""
-        return self._Ht.to(q.dtype).expand(*q.shape[:-1], self.dof, self.dof)
-
-    def coriolis(self, q: torch.Tensor, qd: torch.Tensor) -> torch.Tensor:
-        """``C = 0`` ``[..., d, d]``."""
-        return torch.zeros(*q.shape[:-1], self.dof, self.dof, dtype=q.dtype)
-
-    def gravity(self, q: torch.Tensor) -> torch.Tensor:
-        """``g = 0`` ``[..., d]``."""
-        return torch.zeros_like(q)
-
-    def inverse_dynamics(self, q: torch.Tensor, qd: torch.Tensor, qdd: torch.Tensor) -> torch.Tensor:
-        """Eq. (11): ``u_hat = H qdd + C qd + g = H qdd``: ``[..., d]``."""
-        return qdd @ self._Ht.to(qdd.dtype).T
-
-    def ctc(self, q: np.ndarray, qd: np.ndarray, qd_ref: np.ndarray, qdd_ref: np.ndarray) -> np.ndarray:
-        """Eq. (14) in numpy: ``H qdd_ref + C qd_ref + g = H qdd_ref``: ``[d]``."""
-        return self.H @ qdd_ref
-
-
 # --------------------------------------------------------------------------- controllers
 class PDController:
     """CTC + PD, eqs. (14)-(15): ``u = H qdd_ref + C qd_ref + g - k_p e - k_d e_dot``, ``e = q - q_ref``.
 
-    Evaluated in numpy with :class:`StageDynamics` (tests check it equals
-    ``rehyb_torch.control.CTCPD`` on the env's torch model).
+    Evaluated in numpy from the env's rigid-body model (``env.unwrapped.dynamics``, the Pinocchio
+    fast path of :func:`rehyb_torch.dynamics.load_dynamics`: ``numpy_terms`` gives ``H``, ``C qd_ref``
+    and ``g`` per tick); tests check it equals ``rehyb_torch.control.CTCPD`` on the torch model.
     """
 
     learns = False
 
-    def __init__(self, dynamics: StageDynamics, kp: float, kd: float) -> None:
+    def __init__(self, dynamics: Any, kp: float, kd: float) -> None:
+        if not callable(getattr(dynamics, "numpy_terms", None)):
+            raise TypeError("dynamics must provide numpy_terms(q, qd, v) -> (H, C v, g), as rehyb_torch.dynamics.load_dynamics does")
         if not (math.isfinite(kp) and math.isfinite(kd) and kp >= 0 and kd >= 0):
             raise ValueError(f"kp, kd must be finite and >= 0, got {kp}, {kd}")
         self.dyn = dynamics
@@ -232,7 +180,8 @@ class PDController:
 
     def act(self, q: np.ndarray, qd: np.ndarray, ref: Mapping[str, np.ndarray], t: float, obs: Any) -> np.ndarray:
         e, ed = q - ref["q_ref"], qd - ref["qd_ref"]
-        return self.dyn.ctc(q, qd, ref["qd_ref"], ref["qdd_ref"]) - self.kp * e - self.kd * ed
+        H, Cv, g = self.dyn.numpy_terms(q, qd, ref["qd_ref"])  # eq. (14): H qdd_ref + C qd_ref + g
+        return H @ ref["qdd_ref"] + Cv + g - self.kp * e - self.kd * ed
 
     def observe(self, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray, t: float, u: np.ndarray) -> None:
         pass
@@ -252,7 +201,7 @@ class GPController(PDController):
 
     learns = True
 
-    def __init__(self, dynamics: StageDynamics, kp: float, kd: float, input_scale: torch.Tensor, seed: int,
+    def __init__(self, dynamics: Any, kp: float, kd: float, input_scale: torch.Tensor, seed: int,
                  n_bar: int = 50, persist: bool = True, gp_kwargs: Mapping[str, Any] | None = None,
                  learner_kwargs: Mapping[str, Any] | None = None) -> None:
         super().__init__(dynamics, kp, kd)
@@ -736,7 +685,7 @@ class SessionTask:
     specs: list[Any]
     cfg: StudyConfig
     gains: dict[str, tuple[float, float]]
-    dynamics: StageDynamics
+    dynamics: Any
     gp_scale: torch.Tensor
     u_max: np.ndarray
     policies: dict[str, str]
@@ -833,7 +782,7 @@ def run_study(cfg: StudyConfig, out: Path, progress: bool = True) -> dict[str, A
 
     # reference, dynamics, tuned-PD search on the surrogate
     sur_env = make_study_env(surrogate, cfg)
-    dynamics = StageDynamics.from_env(sur_env)
+    dynamics = sur_env.unwrapped.dynamics  # Pinocchio fast path (rehyb_torch.dynamics.load_dynamics)
     gp_scale = gp_input_scale(cfg, int(sur_env.unwrapped.dof))
     kp_t, kd_t, tuning = (gains["tuned_pd"][0], gains["tuned_pd"][1], [])
     if "tuned_pd" in cfg.controllers:

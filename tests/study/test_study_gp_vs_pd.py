@@ -16,7 +16,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "train"))
 from study_lib import (
     GPController,
     PDController,
-    StageDynamics,
     StudyConfig,
     gp_input_scale,
     gp_kwargs,
@@ -33,10 +32,10 @@ def setup():
 
     cfg = StudyConfig()
     env = make_study_env(make_participants(3, seed=0)[2], cfg)  # P03 of the default study seed
-    return cfg, env, StageDynamics.from_env(env)
+    return cfg, env, env.unwrapped.dynamics
 
 
-def test_stage_model_and_numpy_ctcpd_match_torch_ctcpd(setup):
+def test_numpy_ctcpd_matches_torch_ctcpd(setup):
     from rehyb_torch.control import CTCPD
 
     cfg, env, dyn = setup
@@ -52,14 +51,27 @@ def test_stage_model_and_numpy_ctcpd_match_torch_ctcpd(setup):
             np.testing.assert_allclose(u, u_ref, rtol=1e-9, atol=1e-9)
 
 
-def test_stage_model_rejects_non_stage_dynamics():
+def test_pd_controller_rejects_dynamics_without_numpy_terms():
+    with pytest.raises(TypeError, match="numpy_terms"):
+        PDController(object(), 1.0, 0.1)
+
+
+def test_numpy_ctcpd_matches_torch_ctcpd_on_a_configuration_dependent_model():
+    """On the two-link arm (H, C, g all depend on q) the numpy path equals CTCPD on the torch chain."""
     import gymnasium as gym
     import rehyb_envs  # noqa: F401
+    from rehyb_torch.control import CTCPD
+    from rehyb_torch.dynamics import load_dynamics
 
-    arm = gym.make("rehyb/TwoLinkArm-v0")
-    with pytest.raises(ValueError, match="constant-inertia"):
-        StageDynamics.from_env(arm)
-
+    arm = gym.make("rehyb/TwoLinkArm-v0").unwrapped
+    fast, chain = arm.dynamics, load_dynamics(arm.xml_path, backend="torch")
+    g = torch.Generator().manual_seed(2)
+    ref, mine = CTCPD(chain, 20.0, 2.0), PDController(fast, 20.0, 2.0)
+    for _ in range(3):
+        q, qd, qr, qdr, qddr = (0.5 * torch.randn(2, generator=g, dtype=torch.float64) for _ in range(5))
+        u_ref = ref(q, qd, qr, qdr, qddr).detach().numpy()
+        u = mine.act(q.numpy(), qd.numpy(), {"q_ref": qr.numpy(), "qd_ref": qdr.numpy(), "qdd_ref": qddr.numpy()}, 0.0, None)
+        np.testing.assert_allclose(u, u_ref, rtol=1e-9, atol=1e-9)
 
 def test_gp_tracks_better_than_same_low_gain_pd_on_legacy_participants(setup):
     """On the legacy participant model (volitional force toward a biased target, no hand impedance)
