@@ -76,6 +76,7 @@ class ExactGP(TransactionalLoad, nn.Module):
 
     train_X: Tensor
     train_Y: Tensor
+    _resizable_buffers = {"train_X": (0,), "train_Y": (0,)}  # [N, d], [N, p]: N follows the data
 
     def __init__(
         self,
@@ -319,8 +320,8 @@ class ExactGP(TransactionalLoad, nn.Module):
         unexpected_keys: list[str],
         error_msgs: list[str],
     ) -> None:
-        # The data buffers change size with the data set: resize them before the default copy.
-        # Everything is validated before any buffer is touched.
+        # The data buffers change size with the data set (``_resizable_buffers``: re-allocated by
+        # TransactionalLoad). Everything is validated before any buffer is touched.
         for key, v in state_dict.items():
             if key.startswith(prefix) and isinstance(v, Tensor) and v.is_floating_point() and not bool(
                 torch.isfinite(v).all()
@@ -339,8 +340,6 @@ class ExactGP(TransactionalLoad, nn.Module):
                 f"state_dict train_X and train_Y must have the same number of rows, got "
                 f"{tuple(new_shapes['train_X'])} and {tuple(new_shapes['train_Y'])}"
             )
-        for name, shape in new_shapes.items():
-            setattr(self, name, torch.empty(shape, dtype=self.dtype, device=self.device))
         super()._load_from_state_dict(
             state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs
         )

@@ -375,6 +375,10 @@ class LoGGP(nn.Module):
     # ------------------------------------------------------------------------------------------
     # state dict
     # ------------------------------------------------------------------------------------------
+    # its _load_from_state_dict validates the whole checkpoint itself (capacity-dependent shapes,
+    # checksum, tree pointers): the generic pre-check of rehyb_torch.gp._state skips it
+    _state_validated_by_module = True
+
     def _checksum_names(self) -> list[str]:
         return [k for k in self._buffers if k != "checksum"]
 
