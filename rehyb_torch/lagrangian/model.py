@@ -27,6 +27,7 @@ import torch
 from torch import Tensor, nn
 from torch.func import hessian, jacfwd, jacrev, vmap
 
+from rehyb_torch.gp._state import TransactionalLoad
 from rehyb_torch.lagrangian.operators import (
     elastic_kernel,
     gravity_kernel,
@@ -74,7 +75,7 @@ def _chol_from_raw(raw: Tensor) -> Tensor:
     return torch.triu(torch.exp(raw))
 
 
-class LagrangianGP(nn.Module):
+class LagrangianGP(TransactionalLoad, nn.Module):
     """Physically consistent L-GP of paper 4 (eqs. (9)-(23), (26), (40), (42)-(44)).
 
     Args:
@@ -643,17 +644,32 @@ class LagrangianGP(nn.Module):
                 p.requires_grad_(f)
         return {"lml_start": lml0, "lml_end": lml1, "steps": float(steps)}
 
-    def load_state_dict(self, state_dict: Any, strict: bool = True, assign: bool = False):  # type: ignore[override]
-        """Load, resizing the data buffers to the stored sizes, then rebuild the caches."""
-        for name in ("Q", "Qd", "Qdd", "Y", "chol", "alpha"):
-            if name in state_dict:
-                setattr(self, name, torch.empty_like(state_dict[name], dtype=self.raw_chol_T.dtype, device=self.raw_chol_T.device))
-        out = super().load_state_dict(state_dict, strict=strict, assign=assign)
+    # ------------------------------------------------------------------ state dict
+    # data [D, N] and factor/weights [M, M], [M] (M = D N, plus N + 1 with gravity) follow the data;
+    # loads are transactional and validated (TransactionalLoad), checkpoints carry a CRC-32
+    _resizable_buffers = {"Q": (0,), "Qd": (0,), "Qdd": (0,), "Y": (0,), "chol": (0, 1), "alpha": (0,)}
+    _state_checksum = True
+
+    def _validate_loaded(self) -> None:
+        """After a load: data, factor and weights consistent, factor usable; rebuild the caches."""
         self._basis_cache = None
+        self._vel_cache = None
         self._fast = None
-        if self.num_data > 0 and self.alpha.numel() > 0:
+        D, n = self.num_data, self.dof
+        for name in ("Qd", "Qdd", "Y"):
+            if getattr(self, name).shape[0] != D:
+                raise ValueError(f"loaded {name} has {getattr(self, name).shape[0]} rows, Q has {D}")
+        M = D * n + (n + 1 if self.gravity_on and D else 0)
+        if self.chol.shape != (M, M) or self.alpha.shape != (M,):
+            raise ValueError(
+                f"loaded chol {list(self.chol.shape)} / alpha {list(self.alpha.shape)} do not match "
+                f"{D} data points of dof {n}: expected [{M}, {M}] / [{M}]"
+            )
+        if D:
+            diag = torch.diagonal(self.chol)
+            if not bool((diag > 0).all()) or not torch.equal(self.chol, torch.tril(self.chol)):
+                raise ValueError("loaded chol is not a lower-triangular Cholesky factor with positive diagonal")
             self._build_fast()
-        return out
 
     # ------------------------------------------------------------------ analytic (fast) path
     def _require_data(self) -> None:

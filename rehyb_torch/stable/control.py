@@ -29,6 +29,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from rehyb_torch.gp._state import TransactionalLoad
 from rehyb_torch.stable.gpssm import GPSSM
 from rehyb_torch.stable.lyapunov import LyapunovFunction
 
@@ -50,7 +51,7 @@ class ControlInfo:
     feasible: Tensor
 
 
-class StabilisedModel(nn.Module):
+class StabilisedModel(TransactionalLoad, nn.Module):
     """Stabilised GP-SSM, eq. (2), with the optimal virtual control of eqs. (19)/(24).
 
     Args:
@@ -221,12 +222,17 @@ class StabilisedModel(nn.Module):
             total += int(res.nit)
         return out, total
 
-    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):  # type: ignore[override]
-        for name in ("candidates", "candidate_values"):
-            key = prefix + name
-            if key in state_dict:
-                setattr(self, name, torch.empty_like(state_dict[key]).to(getattr(self, name)))
-        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+    # warm-start candidates [C, d] and their values [C]; loads are transactional and validated
+    # (TransactionalLoad), checkpoints carry a CRC-32
+    _resizable_buffers = {"candidates": (0,), "candidate_values": (0,)}
+    _state_checksum = True
+
+    def _validate_loaded(self) -> None:
+        if self.candidate_values.shape[0] != self.candidates.shape[0]:
+            raise ValueError(
+                f"loaded candidates {list(self.candidates.shape)} and candidate_values "
+                f"{list(self.candidate_values.shape)} must hold the same number of states"
+            )
 
     @torch.no_grad()
     def forward(self, x: Tensor) -> Tensor:

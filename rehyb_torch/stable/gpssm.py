@@ -15,6 +15,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
+from rehyb_torch.gp._state import TransactionalLoad
 from rehyb_torch.gp.numerics import psd_cholesky as _gp_psd_cholesky
 
 __all__ = ["se_ard_kernel", "psd_cholesky", "GPSSM", "check_points"]
@@ -93,7 +94,7 @@ def psd_cholesky(
     return L, added + regulariser
 
 
-class GPSSM(nn.Module):
+class GPSSM(TransactionalLoad, nn.Module):
     """Noise-free GP state-space model ``x_{k+1} = mu(x_k)`` (eqs. (7)-(11)).
 
     One GP per output dimension ``i`` with its own SE-ARD hyperparameters ``psi_i = [l, sigma_f]``,
@@ -387,9 +388,15 @@ class GPSSM(nn.Module):
         mean = self._mean(xf) + torch.einsum("inN,iN->ni", k, self.alpha)
         return mean.reshape(*batch, self.state_dim)
 
-    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):  # type: ignore[override]
-        for name in ("X", "Y", "alpha", "jitter"):
-            key = prefix + name
-            if key in state_dict:
-                setattr(self, name, torch.empty_like(state_dict[key]).to(getattr(self, name)))
-        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+    # conditioning data [N, d] and weights [d, N] follow the data; loads are transactional and
+    # validated (TransactionalLoad), checkpoints carry a CRC-32
+    _resizable_buffers = {"X": (0,), "Y": (0,), "alpha": (1,)}
+    _state_checksum = True
+
+    def _validate_loaded(self) -> None:
+        N = self.num_data
+        if self.Y.shape[0] != N or self.alpha.shape[1] != N:
+            raise ValueError(
+                f"loaded X {list(self.X.shape)}, Y {list(self.Y.shape)} and alpha {list(self.alpha.shape)} "
+                f"must hold the same number of points"
+            )

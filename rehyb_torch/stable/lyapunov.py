@@ -17,6 +17,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from rehyb_torch.gp._state import TransactionalLoad
 from rehyb_torch.stable.gpssm import check_points, psd_cholesky, se_ard_kernel
 
 __all__ = ["PDMatrix", "LyapunovFunction", "ParametricLyapunov", "NonparametricLyapunov", "WSAQFLyapunov", "SOSLyapunov"]
@@ -58,11 +59,15 @@ class PDMatrix(nn.Module):
         self.raw.copy_(r.to(self.raw.device))
 
 
-class LyapunovFunction(nn.Module):
+class LyapunovFunction(TransactionalLoad, nn.Module):
     """Base class: ``V(x)`` for ``x [..., d]`` -> ``[...]``, with ``V(0) = 0`` and ``V > 0`` elsewhere.
 
-    Subclasses implement :meth:`_value` on normalised states and :meth:`fit`.
+    Subclasses implement :meth:`_value` on normalised states and :meth:`fit`. Loads are
+    transactional and validated (:class:`~rehyb_torch.gp._state.TransactionalLoad`), checkpoints
+    carry a CRC-32.
     """
+
+    _state_checksum = True
 
     def __init__(self, state_dim: int = 2, dtype: torch.dtype = torch.float64, normalise: bool = True) -> None:
         super().__init__()
@@ -527,10 +532,10 @@ class NonparametricLyapunov(LyapunovFunction):
         zero = torch.zeros(1, self.state_dim, dtype=x_k.dtype, device=x_k.device)
         self.v_inf0 = self.v_inf(zero)[0]
 
-    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):  # type: ignore[override]
+    # merged centres [U, d] and weights [U] follow the data
+    _resizable_buffers = {"Z": (0,), "w": (0,)}
+
+    def _validate_loaded(self) -> None:
         self._frozen = None
-        for name in ("Z", "w"):
-            key = prefix + name
-            if key in state_dict:
-                setattr(self, name, torch.empty_like(state_dict[key]).to(getattr(self, name)))
-        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+        if self.w.shape[0] != self.Z.shape[0]:
+            raise ValueError(f"loaded Z {list(self.Z.shape)} and w {list(self.w.shape)} must hold the same number of centres")
