@@ -19,6 +19,8 @@ import math
 import torch
 from torch import Tensor, nn
 
+from rehyb_torch.gp._state import TransactionalLoad
+
 __all__ = ["RecruitmentCurveMap", "staircase_levels"]
 
 
@@ -30,12 +32,15 @@ def staircase_levels(start: float = 15.0, step: float = 3.0, stop: float = 51.0)
     return [start + k * step for k in range(max(n, 1))]
 
 
-class RecruitmentCurveMap(nn.Module):
+class RecruitmentCurveMap(TransactionalLoad, nn.Module):
     """Fixed recruitment-curve map ``f_cal(q, qd, I) = A relu(I - theta) + c0 + c1 q``.
 
     Buffers (float64 scalars): ``gain`` A [N m / mA], ``threshold`` theta [mA], ``c0`` [N m],
     ``c1`` [N m / rad]; ``fitted`` (bool). ``qd`` is accepted for interface parity and unused.
+    Loads are transactional and validated (finite, CRC-32 checked).
     """
+
+    _state_checksum = True
 
     def __init__(self, dtype: torch.dtype = torch.float64) -> None:
         super().__init__()

@@ -39,6 +39,7 @@ from torch import Tensor, nn
 
 from rehyb_torch.fes.calibration import RecruitmentCurveMap
 from rehyb_torch.fes.elbow import ElbowDynamics
+from rehyb_torch.gp._state import TransactionalLoad
 
 __all__ = ["StimulationSafety", "MapController", "PIDStimController", "parse_observation"]
 
@@ -61,11 +62,19 @@ def parse_observation(obs: Any, qdd: Any) -> tuple[Tensor, bool]:
     return x, bool(torch.isfinite(x).all())
 
 
-class StimulationSafety(nn.Module):
+class StimulationSafety(TransactionalLoad, nn.Module):
     """Stimulator bounds and rate limit: ``I in [0, stim_max]``, ``|I - I_prev| <= rate_limit dt``.
 
     Buffers: ``stim_max`` [mA], ``rate_limit`` [mA/s], ``dt`` [s], ``stim_prev`` [mA].
     """
+
+    def _validate_loaded(self) -> None:
+        """A loaded safety layer must have positive limits and a last command within them."""
+        for name in ("stim_max", "rate_limit", "dt"):
+            if not float(getattr(self, name)) > 0.0:
+                raise ValueError(f"loaded {name} must be > 0, got {float(getattr(self, name))}")
+        if not 0.0 <= float(self.stim_prev) <= float(self.stim_max):
+            raise ValueError(f"loaded stim_prev must lie in [0, stim_max = {float(self.stim_max)}], got {float(self.stim_prev)}")
 
     def __init__(self, stim_max: float, rate_limit: float, dt: float) -> None:
         super().__init__()
@@ -90,7 +99,7 @@ class StimulationSafety(nn.Module):
         return s
 
 
-class MapController(nn.Module):
+class MapController(TransactionalLoad, nn.Module):
     """CTC + PD -> desired torque -> stimulation map inverse -> activation compensation -> safety.
 
     Args:
@@ -111,7 +120,13 @@ class MapController(nn.Module):
         q_range, qd_limit: plausible angle [rad] and ``|qd|`` [rad/s]; a finite measurement outside
             them is handled like a sensor fault (no learning, stimulation held and decayed,
             ``measurement_rejected``).
+
+    ``load_state_dict`` is transactional and validated (CRC-32 included); ``stim_eff_prev`` is NaN
+    until the first tick (a sentinel, the only non-finite value a checkpoint may hold).
     """
+
+    _state_checksum = True
+    _nonfinite_ok = ("stim_eff_prev",)
 
     def __init__(
         self,
@@ -242,14 +257,17 @@ class MapController(nn.Module):
         return self.stim_map(q, qd, stim)
 
 
-class PIDStimController(nn.Module):
+class PIDStimController(TransactionalLoad, nn.Module):
     """Model-free PID on the elbow angle: ``I = I_bias + K_p e + K_i int e + K_d e_dot``, ``e = q_ref - q``.
 
     Anti-windup by conditional integration (the integrator freezes while the output saturates).
     Same safety layer (bounds, rate limit, sensor-fault hold) as :class:`MapController`.
     Gains in mA/rad, mA/(rad s), mA s/rad; the defaults come from a grid search on the nominal
     patient (60 s session, best full-session RMSE among stable settings; twice the gains oscillate).
+    ``load_state_dict`` is transactional and validated (CRC-32 included).
     """
+
+    _state_checksum = True
 
     def __init__(
         self,

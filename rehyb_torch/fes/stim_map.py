@@ -38,6 +38,7 @@ import torch
 from torch import Tensor, nn
 
 from rehyb_torch.fes.calibration import RecruitmentCurveMap
+from rehyb_torch.gp._state import TransactionalLoad
 from rehyb_torch.loggp import LoGGP
 
 __all__ = ["OnlineStimulationMap"]
@@ -50,7 +51,7 @@ def _scalar(v: Any, name: str) -> Tensor:
     return t[0]
 
 
-class OnlineStimulationMap(nn.Module):
+class OnlineStimulationMap(TransactionalLoad, nn.Module):
     """Calibration prior + LoG-GP residual in ``(q, qd, I, t)``; learned every tick, invertible.
 
     Args:
@@ -69,7 +70,12 @@ class OnlineStimulationMap(nn.Module):
             widened by this fraction of its width on each side (so ``upper`` must cover the session
             length). Samples outside the plausible range are *outliers*:
             :meth:`update` refuses them (returns False, counted in ``n_outliers``), the map is unchanged.
+
+    ``load_state_dict`` is transactional and validated (every buffer of the map, the calibration
+    and the LoG-GP checked, CRC-32 included); on any failure the map is left bit-identical.
     """
+
+    _state_checksum = True
 
     def __init__(
         self,

@@ -82,7 +82,7 @@ def validate_state_dict(root: nn.Module, state_dict: Any, strict: bool = True) -
     if not isinstance(state_dict, Mapping):
         raise ValueError(f"state_dict must be a mapping of names to tensors, got {type(state_dict).__name__}")
     missing: list[str] = []
-    for name, mod in root.named_modules():
+    for name, mod in root.named_modules(remove_duplicate=False):
         if getattr(mod, "_state_validated_by_module", False):
             continue
         prefix = f"{name}." if name else ""
