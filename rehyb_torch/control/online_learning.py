@@ -62,6 +62,8 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from rehyb_torch.gp._state import TransactionalLoad
+
 __all__ = [
     "InverseDynamics",
     "OnlineResidualLearner",
@@ -148,7 +150,7 @@ def hyper_at_bound_fraction(model: Any, rel_tol: float = 1e-6) -> dict[str, floa
     return out
 
 
-class OnlineResidualLearner(nn.Module):
+class OnlineResidualLearner(TransactionalLoad, nn.Module):
     """Learns ``f_i(x) = u - u_hat(x)`` online (eqs. (10)-(12)) and serves it as feedforward (eq. (13)).
 
     Args:
@@ -176,8 +178,13 @@ class OnlineResidualLearner(nn.Module):
 
     Buffers: ``input_scale``, ``input_offset``, ``feedforward_limit``, ``accel_state`` ``[d]``,
     ``num_updates``, ``num_rejected`` (all part of the ``state_dict``); the model is a registered
-    submodule when it is an ``nn.Module``.
+    submodule when it is an ``nn.Module``. ``load_state_dict`` is transactional and validated
+    (the learner's buffers and the model's, CRC-32 included): on any failure nothing changes.
+    ``feedforward_limit`` is ``inf`` where unbounded (the only non-finite value a checkpoint may hold).
     """
+
+    _state_checksum = True
+    _nonfinite_ok = ("feedforward_limit",)
 
     def __init__(
         self,
@@ -220,7 +227,6 @@ class OnlineResidualLearner(nn.Module):
         self._alpha = 1.0 if accel_cutoff_hz is None else 1.0 - math.exp(-2.0 * math.pi * accel_cutoff_hz * control_period)
         self.target_limit = target_limit
         self.input_limit = input_limit
-        self.dtype_ = dtype
         if model is None:
             model = make_loggp(dof, dtype=dtype, **model_kwargs)
         for name in ("update", "predict"):
@@ -249,6 +255,20 @@ class OnlineResidualLearner(nn.Module):
         self.register_buffer("num_rejected", torch.zeros((), dtype=torch.long))
         self.last_update_s = 0.0
         self.last_predict_s = 0.0
+
+    @property
+    def dtype_(self) -> torch.dtype:
+        """Floating dtype of the buffers and GP inputs (follows ``.to()``)."""
+        return self.input_scale.dtype
+
+    def _validate_loaded(self) -> None:
+        """A loaded learner needs positive finite scales, limits > 0 (or inf) and counts >= 0."""
+        if not bool((self.input_scale > 0).all()):
+            raise ValueError(f"loaded input_scale must be > 0, got {self.input_scale.tolist()}")
+        if bool(self.feedforward_limit.isnan().any()) or not bool((self.feedforward_limit > 0).all()):
+            raise ValueError(f"loaded feedforward_limit must be > 0 (inf: unbounded), got {self.feedforward_limit.tolist()}")
+        if bool((self.label_max < 0).any()) or int(self.num_updates) < 0 or int(self.num_rejected) < 0:
+            raise ValueError("loaded label_max, num_updates and num_rejected must be >= 0")
 
     # ------------------------------------------------------------------ helpers
     def _vec(self, name: str, v: Any, n: int | None = None) -> Tensor:
