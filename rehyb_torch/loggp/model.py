@@ -340,9 +340,18 @@ class LoGGP(nn.Module):
         self._kf_ok = [False] * self.output_dim  # per output: cache row valid for [slot, n]
 
     def _apply(self, fn: Any, recurse: bool = True) -> LoGGP:  # type: ignore[override]
+        old = self.X.dtype if "X" in self._buffers else None
         super()._apply(fn, recurse)
         if "X" in self._buffers:
             self._refresh()
+            if old is not None and self.X.dtype.is_floating_point and torch.finfo(self.X.dtype).eps < torch.finfo(old).eps:
+                # to a higher precision: caches and factors are recomputed in it, so the model (and
+                # its checkpoints) are as consistent as one trained in that precision
+                self._sync_derived(slice(None))
+                if hasattr(self, "_cnt"):
+                    with self._blas:
+                        for s in range(len(self._cnt)):
+                            self._refactor(s)
         return self
 
     def _sync_derived(self, s: int | slice) -> None:
