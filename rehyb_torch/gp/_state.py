@@ -74,6 +74,16 @@ def _crc_entry(state_dict: Mapping[str, Any], prefix: str) -> Tensor:
     return torch.tensor([tensor_crc(state_dict[k]) for k in keys], dtype=torch.int64)
 
 
+def _model_keys(root: nn.Module, prefix: str) -> set[str]:
+    """State-dict keys of the parameters and persistent buffers the model holds below ``prefix``."""
+    out = set()
+    for name, mod in root.named_modules(remove_duplicate=False):
+        p = f"{name}." if name else ""
+        if p.startswith(prefix):
+            out.update(p + k for k in _own_entries(mod))
+    return out
+
+
 def validate_state_dict(root: nn.Module, state_dict: Any, strict: bool = True) -> None:
     """Check ``state_dict`` against the module tree of ``root`` (step 1 of the module docstring).
 
@@ -118,6 +128,13 @@ def validate_state_dict(root: nn.Module, state_dict: Any, strict: bool = True) -
             continue
         prefix = key[: len(key) - len(CRC_KEY)]
         keys = _covered_keys(state_dict, prefix)
+        if isinstance(v, Tensor) and v.dim() == 1 and v.shape[0] != len(keys):
+            want = _model_keys(root, prefix)
+            lost, extra = sorted(want - set(keys)), sorted(set(keys) - want)
+            raise ValueError(
+                f"corrupted checkpoint: state_dict[{key!r}] covers {v.shape[0]} tensors, {len(keys)} are present"
+                + (f"; missing {lost[:8]}" if lost else "") + (f"; unexpected {extra[:8]}" if extra else "")
+            )
         if not isinstance(v, Tensor) or v.dtype != torch.int64 or v.shape != (len(keys),):
             raise ValueError(f"corrupted checkpoint: state_dict[{key!r}] must be int64 of shape [{len(keys)}]")
         bad = [k for k, c in zip(keys, v.tolist()) if tensor_crc(state_dict[k]) != c]

@@ -650,6 +650,15 @@ class LagrangianGP(TransactionalLoad, nn.Module):
     _resizable_buffers = {"Q": (0,), "Qd": (0,), "Qdd": (0,), "Y": (0,), "chol": (0, 1), "alpha": (0,)}
     _state_checksum = True
 
+    def _apply(self, fn: Any, recurse: bool = True) -> "LagrangianGP":  # type: ignore[override]
+        super()._apply(fn, recurse)
+        # query-independent tensors follow the parameters' new dtype/device
+        self._basis_cache = None
+        self._vel_cache = None
+        if self._fast is not None:
+            self._build_fast()
+        return self
+
     def _validate_loaded(self) -> None:
         """After a load: data, factor and weights consistent, factor usable; rebuild the caches."""
         self._basis_cache = None

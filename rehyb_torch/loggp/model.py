@@ -344,6 +344,8 @@ class LoGGP(nn.Module):
         super()._apply(fn, recurse)
         if "X" in self._buffers:
             self._refresh()
+            if hasattr(self, "_cnt"):
+                self._rebuild_lists()  # the routing mirrors must hold the (possibly rounded) buffer values
             if old is not None and self.X.dtype.is_floating_point and torch.finfo(self.X.dtype).eps < torch.finfo(old).eps:
                 # to a higher precision: caches and factors are recomputed in it, so the model (and
                 # its checkpoints) are as consistent as one trained in that precision

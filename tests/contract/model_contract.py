@@ -135,7 +135,7 @@ class ModelContract:
         cases["missing"] = ({n: v for n, v in sd.items() if n != k}, esc)
         cases["not_tensor"] = ({**sd, k: sd[k].tolist()}, esc)
         if self.checksummed:
-            v = sd[big].clone()
+            v = sd[big].clone().contiguous()  # (a factor may be stored column-major)
             u8 = v.reshape(-1).view(torch.uint8)
             stride = v.element_size()
             u8[::stride] ^= 0x5A  # the lowest mantissa byte of every element: finite, slightly changed

@@ -124,7 +124,7 @@ class TestNetworkedLoGGP(ModelContract):
     to_dtype_xfail = True
 
     def _make(self, dtype):
-        cfg = NetworkConfig(m_bar=300, bandwidth=2000.0, delay=0.05, n_bar=20, period=3.0, n_s=50, seed=0)
+        cfg = NetworkConfig(m_bar=300, bandwidth=2000.0, delay=0.05, n_bar=20, period=3.0, n_s=50, stop_rule="none", seed=0)
         return NetworkedLoGGP(GPHyper((0.5, 0.5), 1.0, 0.05), 1, cfg, reference=_Circle(), theta_const=0.15,
                               L_ref=2.1, dtype=dtype)
 
@@ -147,14 +147,16 @@ class TestNetworkedLoGGP(ModelContract):
         return self._make(dtype)
 
     def make_inputs(self, model):
-        return tuple(_probes(model.dtype)[:3])
+        a = torch.tensor([0.3, 1.2, 2.0], dtype=F64)  # on the reference circle, where the data are
+        return tuple(torch.stack([a.cos(), a.sin()], -1).to(model.dtype))
 
     def predict(self, model, inputs):
         outs = [model.predict(x) for x in inputs]
         return torch.stack([o[0] for o in outs]), torch.stack([o[1] for o in outs])
 
     def update(self, model):
-        self._drive(model, 200, 205, 3)
+        k = round(model._t_last / 0.01) + 1
+        self._drive(model, k, k + 5, 3)
 
     def bad_calls(self, model):
         x = torch.zeros(2, dtype=model.dtype)
@@ -279,9 +281,9 @@ class TestLagrangianGP(ModelContract):
 
 # ------------------------------------------------------------------------------ stable GP DS
 def _pairs(seed: int, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
-    """Three chains of a contracting spiral toward the origin, ``x_{k+1} = 0.85 R x_k``."""
-    c, s = math.cos(0.35), math.sin(0.35)
-    A = 0.85 * torch.tensor([[c, -s], [s, c]], dtype=F64)
+    """Three chains of a contracting, non-normal spiral toward the origin, ``x_{k+1} = A x_k``
+    (``|A| > 1``: ``|x|^2`` is not a Lyapunov function of it, so the candidates have to learn)."""
+    A = torch.tensor([[0.85, 0.5], [-0.1, 0.8]], dtype=F64)
     x = torch.randn(3, 2, generator=_gen(seed), dtype=F64)
     x = 1.5 * x / x.norm(dim=-1, keepdim=True)
     xs = [x]
@@ -337,6 +339,8 @@ class _LyapunovContract(_StableInputs):
 
 
 class TestNonparametricLyapunov(_LyapunovContract, ModelContract):
+    rtol32, atol32 = 1e-2, 1e-2  # eq. (14) solved in float32 with a 1e-6 regulariser
+
     def make_model(self, dtype, seed=0):
         return NonparametricLyapunov(2, dtype=dtype, regulariser=1e-6).fit(*_pairs(seed, dtype), optimise=False)
 
