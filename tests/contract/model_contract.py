@@ -11,11 +11,14 @@ A test class inherits :class:`ModelContract` and declares small factories:
   change the model;
 * ``bad_calls(model)``: ``(regex, fn)`` pairs; ``fn(model)`` must raise ``ValueError`` whose message
   matches ``regex`` (it names the argument) and leave the model unchanged;
-* ``update(model)``: a valid learning step (used to check that copies are independent).
+* ``update(model)``: a valid learning step (used to check that copies are independent);
+* ``inconsistent(sd)``: checkpoints that only the model's own post-load check rejects (they
+  exercise the rollback rather than the pre-check).
 
 and inherits the tests: ``state_dict`` round trip through ``torch.save`` /
 ``torch.load(weights_only=True)``; rejected corrupted checkpoints (NaN, inf, wrong shape, missing
-key, not a tensor, flipped bytes where checksummed) with every tensor bit-identical afterwards;
+key, not a tensor, flipped bytes where checksummed; inconsistent ones that are rolled back after
+loading) with every tensor bit-identical afterwards;
 rejected bad input with the model unchanged; float32 and float64; ``.to(dtype)`` moving every
 floating tensor; ``copy.deepcopy`` and ``pickle`` round trips predicting identically.
 """
@@ -142,6 +145,12 @@ class ModelContract:
             cases["flipped_bytes"] = ({**sd, big: v}, r"CRC|checksum|digest")
         return cases
 
+    def inconsistent(self, sd: dict[str, Any]) -> dict[str, tuple[dict[str, Any], str]]:
+        """Checkpoints that pass the per-tensor checks (right kinds and shapes, finite, no stale
+        checksum) but fail the model's own consistency check *after* the tensors are loaded, so
+        the rollback (not the pre-check) must restore the model; ``{}``: none for this model."""
+        return {}
+
     # ---------------------------------------------------------------- helpers
     def _pair(self, dtype: torch.dtype = F64) -> tuple[nn.Module, tuple[Any, ...], tuple[Tensor, ...]]:
         m = self.make_model(dtype)
@@ -183,6 +192,29 @@ class ModelContract:
         # the transaction left a working model: the good checkpoint still loads
         target.load_state_dict(good)
         assert same_outputs(self.predict(target, inputs), self.predict(other, inputs))
+
+    def test_inconsistent_checkpoint_is_rolled_back(self) -> None:
+        target, inputs, out = self._pair()
+        good = self._roundtrip(self.make_model(F64, seed=1).state_dict())
+        cases = self.inconsistent({k: v for k, v in good.items() if not k.endswith(CRC)})
+        if not cases:
+            pytest.skip("every inconsistency of this model is caught before anything is loaded")
+        twin = copy.deepcopy(target)
+        before = frozen(target)
+        for case, (bad, match) in cases.items():
+            with pytest.raises(ValueError, match=match):
+                target.load_state_dict(bad)
+            assert_unchanged(before, frozen(target))
+            assert same_outputs(self.predict(target, inputs), out), case
+        # the derived, unsaved state (caches, generators, routing mirrors) was rolled back too:
+        # the model goes on exactly like an untouched copy
+        try:
+            self.update(target)
+            self.update(twin)
+        except NotImplementedError:
+            return
+        assert same_outputs(self.predict(target, inputs), self.predict(twin, inputs))
+        assert_unchanged(frozen(twin), frozen(target))
 
     def test_bad_input_raises_value_error_and_leaves_model_unchanged(self) -> None:
         m, inputs, out = self._pair()

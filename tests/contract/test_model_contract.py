@@ -82,6 +82,11 @@ class TestExactGP(ModelContract):
             ("Xs", lambda m: m.predict(Xn)),
         ]
 
+    def inconsistent(self, sd):
+        # finite, but sigma_f^2 = exp(800) overflows: the loaded GP does not factorise
+        return {"no_factor": ({**sd, "kernel.raw_log_signal_std": torch.full_like(sd["kernel.raw_log_signal_std"], 400.0)},
+                              "factorise")}
+
 
 class TestLoGGP(ModelContract):
     def make_model(self, dtype, seed=0):
@@ -240,6 +245,12 @@ class TestOnlineResidualLearner(ModelContract):
             ("qd", lambda m: m.feedforward(z, n, 0.5)),
         ]
 
+    def inconsistent(self, sd):
+        # the LoG-GP submodule loads (buffers, generator, routing lists) before the learner's own
+        # check rejects the negative scale: all of it must be rolled back
+        return {"scale": ({**sd, "input_scale": -sd["input_scale"]}, "input_scale"),
+                "limit": ({**sd, "feedforward_limit": torch.zeros_like(sd["feedforward_limit"])}, "feedforward_limit")}
+
 
 # ------------------------------------------------------------------------------ Lagrangian GP
 class TestLagrangianGP(ModelContract):
@@ -277,6 +288,11 @@ class TestLagrangianGP(ModelContract):
             ("qd", lambda m: m.predict_torque(z, n, z)),
             ("q", lambda m: m.predict_torque(torch.zeros(4, 3, dtype=z.dtype), z, z)),
         ]
+
+    def inconsistent(self, sd):
+        return {"rows": ({**sd, "Y": sd["Y"][:-1]}, "rows"),
+                "factor": ({**sd, "chol": sd["chol"][:-1, :-1]}, "chol"),
+                "not_a_factor": ({**sd, "chol": -sd["chol"]}, "Cholesky")}
 
 
 # ------------------------------------------------------------------------------ stable GP DS
@@ -325,6 +341,9 @@ class TestGPSSM(_StableInputs, ModelContract):
             ("x must have shape", lambda m: m(torch.zeros(3, 3, dtype=xk.dtype))),
         ]
 
+    def inconsistent(self, sd):
+        return {"points": ({**sd, "alpha": sd["alpha"][:, :-1]}, "same number")}
+
 
 class _LyapunovContract(_StableInputs):
     def bad_calls(self, model):
@@ -349,6 +368,9 @@ class TestNonparametricLyapunov(_LyapunovContract, ModelContract):
 
     def update(self, model):
         model.fit(*_pairs(5, model.scale.dtype), optimise=False)
+
+    def inconsistent(self, sd):
+        return {"centres": ({**sd, "w": sd["w"][:-1]}, "same number")}
 
 
 class TestWSAQFLyapunov(_LyapunovContract, ModelContract):
@@ -391,6 +413,10 @@ class TestStabilisedModel(_StableInputs, ModelContract):
 
     def bad_calls(self, model):
         return [("x must have shape", lambda m: m.control(torch.zeros(3, dtype=m.candidates.dtype)))]
+
+    def inconsistent(self, sd):
+        return {"candidates": ({**sd, "candidate_values": sd["candidate_values"][:-1]}, "same number"),
+                "nominal": ({**sd, "nominal.Y": sd["nominal.Y"][:-1]}, "same number")}
 
 
 # ------------------------------------------------------------------------------ FES
@@ -504,6 +530,11 @@ class TestMapController(_Stepped, ModelContract):
 
     def make_fresh(self, dtype):
         return self._make(RecruitmentCurveMap())
+
+    def inconsistent(self, sd):
+        # the map and its LoG-GP load, then the safety layer's check rejects the limits
+        return {"stim_max": ({**sd, "safety.stim_max": -sd["safety.stim_max"]}, "stim_max"),
+                "stim_prev": ({**sd, "safety.stim_prev": sd["safety.stim_max"] + 1.0}, "stim_prev")}
 
 
 class TestPIDStimController(_Stepped, ModelContract):
