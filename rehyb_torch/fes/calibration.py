@@ -37,10 +37,10 @@ class RecruitmentCurveMap(TransactionalLoad, nn.Module):
 
     Buffers (float64 scalars): ``gain`` A [N m / mA], ``threshold`` theta [mA], ``c0`` [N m],
     ``c1`` [N m / rad]; ``fitted`` (bool). ``qd`` is accepted for interface parity and unused.
-    Loads are transactional and validated (finite, CRC-32 checked).
+    Loads are transactional and validated (finite scalars of the right kind); inside an
+    :class:`~rehyb_torch.fes.OnlineStimulationMap` or a controller the CRC-32 of the enclosing
+    checkpoint covers it too (its own ``state_dict`` stays five scalars).
     """
-
-    _state_checksum = True
 
     def __init__(self, dtype: torch.dtype = torch.float64) -> None:
         super().__init__()

@@ -126,7 +126,6 @@ class _Circle:
 class TestNetworkedLoGGP(ModelContract):
     # the leaves are plain tensors held by the scheme's stores, outside the module tree, and
     # the scheme's dtype is fixed at construction: .to(dtype) moves none of them
-    to_dtype_xfail = True
 
     def _make(self, dtype):
         cfg = NetworkConfig(m_bar=300, bandwidth=2000.0, delay=0.05, n_bar=20, period=3.0, n_s=50, stop_rule="none", seed=0)
@@ -435,6 +434,7 @@ def _fes_probe():
 
 class TestRecruitmentCurveMap(ModelContract):
     dtypes = (F64,)  # the stimulation pipeline computes in float64 by design
+    checksummed = False  # five scalars, covered by the CRC-32 of the map or controller around it
 
     def make_model(self, dtype, seed=0):
         return _cal(seed)
