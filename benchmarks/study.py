@@ -2,7 +2,7 @@
 
     python benchmarks/study.py [--out results/bench_study] [study.py knobs ...]
 
-Runs ``train/study.py``'s small default (``--full``: the paper-scale study) (9 participants + surrogate, low/high/tuned PD, GP with
+Runs the small default of ``train/study.py`` (:mod:`rehyb_envs.study`) (``--full``: the paper-scale study) (9 participants + surrogate, low/high/tuned PD, GP with
 RPROP, GP with fixed hyperparameters, PPO, SAC), prints a table, and ends stdout with one JSON line
 
     {"bench": "study", "controllers": {"low_gain": {"sae_mean", "max_force_mean", "failures",
@@ -28,12 +28,9 @@ import time
 from pathlib import Path
 from typing import Any
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "train"))
+from rehyb_envs.study.cli import build_parser, config_from_args
 
-from study import build_parser, config_from_args
-from study_lib import run_study
-from study_report import LABELS, fmt
+ROOT = Path(__file__).resolve().parents[1]
 
 __all__ = ["main"]
 
@@ -77,6 +74,9 @@ def main(argv: list[str] | None = None) -> dict:
     if "--no-progress" not in argv:
         argv.append("--no-progress")
     a = build_parser().parse_args(argv)
+    from rehyb_envs.study.experiment import run_study  # heavy imports after argument parsing
+    from rehyb_envs.study.report import LABELS, fmt
+
     t0 = time.perf_counter()
     res = run_study(config_from_args(a), a.out, progress=False)
     wall = time.perf_counter() - t0

@@ -33,7 +33,6 @@ import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 METHODS = ("wsaqf", "sos", "np")  # as rehyb_torch.stable.evaluation.METHODS (heavy imports after argparse)
 
 PAPER = {  # paper 2, Table I (old 24-motion LASA release: absolute areas not comparable)

@@ -22,11 +22,8 @@ def _run(args: list[str]) -> str:
     return r.stdout
 
 
-sys.path.insert(0, str(ROOT / "train"))
-
-
 def test_help_lists_knobs():
-    from study import build_parser
+    from rehyb_envs.study.cli import build_parser
 
     out = build_parser().format_help()
     for knob in ("--participants", "--repetitions", "--ppo-timesteps", "--sac-timesteps", "--seed", "--out", "--full", "--load-policies"):
@@ -63,7 +60,7 @@ def test_short_study_writes_report_with_finite_metrics(tmp_path):
     assert "Do the paper's findings hold" in md and "| GP |" in md
 
     # rerun (in process) evaluating the saved policies without retraining
-    from study import main
+    from rehyb_envs.study.cli import main
 
     out2 = tmp_path / "reuse"
     res2 = main([*SHORT, "--residual-rl", "--load-policies", str(out / "policies"), "--out", str(out2)])

@@ -4,16 +4,11 @@ better after learning than the same low-gain PD without the GP; the numpy CTC+PD
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
-
 import numpy as np
 import pytest
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "train"))
-
-from study_lib import (
+from rehyb_envs.study.experiment import (
     GPController,
     PDController,
     StudyConfig,
@@ -59,6 +54,7 @@ def test_pd_controller_rejects_dynamics_without_numpy_terms():
 def test_numpy_ctcpd_matches_torch_ctcpd_on_a_configuration_dependent_model():
     """On the two-link arm (H, C, g all depend on q) the numpy path equals CTCPD on the torch chain."""
     import gymnasium as gym
+
     import rehyb_envs  # noqa: F401
     from rehyb_torch.control import CTCPD
     from rehyb_torch.dynamics import load_dynamics

@@ -1,19 +1,15 @@
-"""Protocol schedule and metrics of the study (train/study_metrics.py) against numpy oracles."""
+"""Protocol schedule and metrics of the study (rehyb_envs.study.metrics) against numpy oracles."""
 
 from __future__ import annotations
 
 import math
-import sys
 from collections import Counter
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "train"))
-
-from study_metrics import (
+from rehyb_envs.study.metrics import (
     gp_beats_fraction,
     make_schedule,
     max_force_norm,
@@ -96,7 +92,7 @@ def test_gp_beats_fraction_and_tuning_cost():
 def test_adaptation_metrics_closed_form():
     """A step from 10 mm to 40 mm at the change that decays linearly back to 20 mm: pre, final,
     peak, excess, recovered fraction and the half-recovery time follow in closed form."""
-    from study_metrics import adaptation_metrics, moving_average
+    from rehyb_envs.study.metrics import adaptation_metrics, moving_average
 
     dt, tc, w = 0.01, 5.0, 2.0
     t = np.arange(0, 12.0, dt)
@@ -118,7 +114,7 @@ def test_adaptation_metrics_closed_form():
 
 
 def test_adaptation_kpi_and_safety_table_rules():
-    from study_lib import adaptation_kpi, safety_table
+    from rehyb_envs.study.experiment import adaptation_kpi, safety_table
 
     def e(fail, excess):
         return {"failure": fail, "excess_final": excess}

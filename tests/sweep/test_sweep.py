@@ -16,7 +16,6 @@ import torch
 from rehyb_torch.sweep import run_tasks
 
 ROOT = Path(__file__).resolve().parents[2]
-sys.path.insert(0, str(ROOT / "train"))
 
 
 def _draw(task: tuple[int, int]) -> tuple[int, torch.Tensor]:
@@ -83,10 +82,10 @@ def _rows(path: Path) -> list[dict[str, str]]:
 
 
 def test_study_with_two_workers_identical_to_serial(tmp_path, monkeypatch):
-    import study_report
-    from study import main
+    from rehyb_envs.study import report
+    from rehyb_envs.study.cli import main
 
-    monkeypatch.setattr(study_report, "plot_all", lambda *a, **k: [])  # figures: tests/study/test_study_e2e.py
+    monkeypatch.setattr(report, "plot_all", lambda *a, **k: [])  # figures: tests/study/test_study_e2e.py
 
     args = ["--participants", "2", "--repetitions", "1", "--lap-time", "3", "--test-runs", "1", "--train-runs", "0", "--controllers", "low_gain,gp",
             "--no-surrogate", "--no-adaptation", "--no-progress"]

@@ -19,7 +19,8 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
-from study_metrics import ControllerSummary, moving_average
+
+from .metrics import ControllerSummary, moving_average
 
 __all__ = ["findings", "fmt", "plot_all", "write_json", "write_rows_csv", "write_summary_md"]
 

@@ -28,7 +28,12 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import torch
-from study_metrics import (
+from tqdm.auto import tqdm
+
+from rehyb_torch.sweep import run_tasks
+
+from .config import StudyConfig
+from .metrics import (
     adaptation_metrics,
     gp_beats_fraction,
     gp_beats_fraction_per_tick,
@@ -38,9 +43,6 @@ from study_metrics import (
     summarise,
     tuning_cost,
 )
-from tqdm.auto import tqdm
-
-from rehyb_torch.sweep import run_tasks
 
 __all__ = [
     "ENV_ID",
@@ -71,67 +73,6 @@ def table_i_gains() -> dict[str, tuple[float, float]]:
     from rehyb_torch.control import GAINS_TABLE_I
 
     return {name: (float(GAINS_TABLE_I[k].kp), float(GAINS_TABLE_I[k].kd)) for name, k in _TABLE_I_KEYS.items()}
-
-
-@dataclass
-class StudyConfig:
-    """Knobs of the study; defaults are the small default (minutes on 2 cores)."""
-
-    n_participants: int = 9
-    repetitions: int = 1
-    train_runs: int = 1
-    test_runs: int = 2
-    seed: int = 0
-    control_rate: float = 200.0
-    controllers: tuple[str, ...] = ("low_gain", "high_gain", "gp", "gp_fixed", "tuned_pd", "ppo", "sac")
-    ppo_timesteps: int = 20_000
-    sac_timesteps: int = 3_000
-    lap_time: float = 10.0
-    rl_train_participants: int = 16
-    rl_episode_repetitions: int = 1
-    rl_residual_scale: float = 20.0
-    tune_kp_grid: tuple[float, ...] = (1.0, 5.0, 20.0, 35.0, 60.0, 100.0, 200.0, 350.0, 600.0)
-    tune_force_weight: float = 1.0
-    tune_tolerance: float = 0.05
-    gp_n_bar: int = 50
-    gp_length_q: float = 0.3
-    gp_length_qd: float = 0.3
-    gp_length_qdd: float = 2.0
-    gp_length_t: float = 1.0
-    gp_signal_std: float = 10.0
-    gp_noise_std: float = 0.1
-    gp_noise_min: float = 0.02
-    gp_hyper_range: tuple[float, float] = (1.0 / 30.0, 30.0)
-    gp_hyper_prior_std: float | None = 0.3
-    gp_aggregation: str = "gpoe"
-    gp_overlap_ratio: float = 0.3
-    gp_max_active_leaves: int = 6
-    gp_rprop_init_step: float = 0.005
-    gp_rprop_max_step: float = 0.05
-    gp_accel_feature: str = "reference"
-    gp_persist: bool = False
-    include_surrogate: bool = True
-    workers: int = 2
-    ray_address: str | None = None
-    full: bool = False
-    load_policies: str | None = None
-    trace_participant: int = 0
-    development_seed: int = 100
-    adapt: bool = True
-    adapt_kind: str = "fatigue_step"
-    adapt_magnitude: float = 0.4
-    adapt_repetitions: int = 2
-    adapt_change_lap: int = 1
-    adapt_controllers: tuple[str, ...] = ("gp", "gp_fixed", "low_gain")
-
-    @staticmethod
-    def full_scale(**kw: Any) -> StudyConfig:
-        """Paper-scale study: five laps per run, 1 training + 4 test runs, RL budgets of ``benchmarks/rl.py``
-        (PPO 100k, SAC 12k steps per baseline: residual PPO completes every held-out run there)."""
-        base = dict(repetitions=5, test_runs=4, ppo_timesteps=100_000, sac_timesteps=12_000, rl_episode_repetitions=1,
-                    rl_train_participants=32, full=True, adapt_repetitions=5, adapt_change_lap=2)
-        base.update(kw)
-        return StudyConfig(**base)
 
 
 # --------------------------------------------------------------------------- environment adapter
@@ -310,7 +251,7 @@ def tune_pd(env: gym.Env, dynamics: Any, cfg: StudyConfig, seed: int, progress: 
     """Documented gain search on the surrogate participant (paper 1 Sec. V-C).
 
     Grid over ``k_p`` (``cfg.tune_kp_grid``) with ``k_d = k_p / 10`` (the ratio of every column of
-    Table I); one run per gain with the same seed. Cost (``study_metrics.tuning_cost``)::
+    Table I); one run per gain with the same seed. Cost (:func:`rehyb_envs.study.metrics.tuning_cost`)::
 
         J(k) = SAE(k) / max_grid SAE + w * Fmax(k) / max_grid Fmax     (failed run: J = inf)
 
@@ -416,7 +357,6 @@ def rl_learning_curve_figure(out: Path, curves: Mapping[str, Any], cfg: StudyCon
     import rehyb_envs
     from rehyb_envs.patients import make_participants
     from rehyb_envs.rl import EVAL_POOL_SEED, evaluate_controller, plot_learning_curve
-
     from rehyb_torch.control import CTCPD
 
     env_kwargs = {"control_rate": cfg.control_rate, "lap_time": cfg.lap_time, "repetitions": cfg.rl_episode_repetitions}
@@ -425,7 +365,7 @@ def rl_learning_curve_figure(out: Path, curves: Mapping[str, Any], cfg: StudyCon
     env.close()
     ref = evaluate_controller(ctrl, make_participants(4, seed=EVAL_POOL_SEED), seeds=[0], env_kwargs=env_kwargs)
     minutes = {n: float(c["train_s"]) / 60.0 for n, c in curves.items()}
-    from study_report import COLORS
+    from .report import COLORS
 
     plot_learning_curve(curves, out / "rl_learning_curves.png", reference_return=ref["return_mean"],
                         reference_label=f"CTC + tuned PD (k_p = {kp:g})", minutes=minutes, colors=COLORS)
@@ -536,7 +476,7 @@ def run_adaptation(participant: Any, cfg: StudyConfig, make_controller: Callable
     ``cfg.adapt_repetitions`` laps per controller of ``cfg.adapt_controllers``, with the participant
     changed (``cfg.adapt_kind``, ``cfg.adapt_magnitude``; :func:`rehyb_envs.patients.with_change`) at
     the start of lap ``cfg.adapt_change_lap + 1``. Every controller starts the run fresh (the GP
-    learner with an empty model). Returns per controller the :func:`study_metrics.adaptation_metrics`
+    learner with an empty model). Returns per controller the :func:`rehyb_envs.study.metrics.adaptation_metrics`
     (``pre`` = the lap before the change, ``final`` = the last lap), ``failure`` and ``sae``."""
     from rehyb_envs.patients import with_change
 
@@ -758,7 +698,8 @@ def run_study(cfg: StudyConfig, out: Path, progress: bool = True) -> dict[str, A
     """Run the whole study and write the report folder ``out``; returns the results dict."""
 
     from rehyb_envs.patients import make_participants, surrogate_participant
-    from study_report import (
+
+    from .report import (
         plot_adaptation,
         plot_all,
         write_json,
