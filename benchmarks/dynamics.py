@@ -44,8 +44,8 @@ def main() -> None:
     import numpy as np
     import pinocchio as pin
     import torch
-    from rehyb_envs.base import ASSETS
 
+    from rehyb_envs.base import ASSETS
     from rehyb_torch.dynamics import ChainDynamics, load_dynamics
 
     torch.set_num_threads(1)

@@ -66,6 +66,7 @@ def run_return(env_id: str, act, kw: dict, seed: int = 0) -> tuple[float, bool, 
 def sane_controller(env_id: str, kw: dict):
     """CTC + tuned PD (Table I) as ``act(obs, info)``; FES: the PID stimulation controller."""
     import numpy as np
+
     import rehyb_envs
 
     env = rehyb_envs.make(env_id, **kw)
@@ -84,6 +85,7 @@ def sane_controller(env_id: str, kw: dict):
 
 def crash_check(quick: bool) -> dict:
     import numpy as np
+
     import rehyb_envs
 
     out = {}
@@ -104,8 +106,9 @@ def crash_check(quick: bool) -> dict:
 
 def main(argv: list[str] | None = None) -> dict:
     a = build_parser().parse_args(argv)
-    import rehyb_envs
     import torch
+
+    import rehyb_envs
     from rehyb_envs.patients import make_participants
     from rehyb_envs.rl import (
         EVAL_POOL_SEED,

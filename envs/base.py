@@ -40,16 +40,15 @@ only, never for control).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
-import dataclasses
 from typing import Any
 
 import gymnasium as gym
 import mujoco
 import numpy as np
 from gymnasium import spaces
-
 from gymnasium.envs.registration import EnvSpec
 
 from rehyb_envs.patients import Participant, make_participants, no_participant
@@ -354,7 +353,8 @@ class RehybMujocoEnv(_NormalisedSpec, gym.Env):
         """``rgb_array``: a ``[H, W, 3] uint8`` matplotlib drawing (no OpenGL needed)."""
         if self.render_mode is None:
             return None
-        from matplotlib.backends.backend_agg import FigureCanvasAgg  # explicit Agg canvas: headless, global backend untouched
+        # explicit Agg canvas: headless, global backend untouched
+        from matplotlib.backends.backend_agg import FigureCanvasAgg
         from matplotlib.figure import Figure
 
         if self._fig is None:

@@ -173,6 +173,7 @@ def tracking_error_peak_hz(p: Any, laps: int = 5, seed: int = 0, f_max: float = 
     A failed run (workspace limit) is analysed over its complete laps; fewer than 2: NaN.
     """
     import gymnasium as gym
+
     import rehyb_envs  # noqa: F401
     from rehyb_envs.references import rounded_rectangle
 
@@ -217,6 +218,7 @@ def low_gain_completion(participants: list, laps: int = 5, visual_delay: float =
     "max_abs_position_m": [per participant], "mean_error_m": [per participant], "n"}``.
     """
     import gymnasium as gym
+
     import rehyb_envs  # noqa: F401
     from rehyb_envs.references import rounded_rectangle
 
@@ -248,6 +250,7 @@ def force_vs_cocontraction(p: Any, scales: tuple[float, ...] = (0.0, 1.0, 2.0), 
     "mean_force_N", "max_force_N", "mean_error_m"}`` (force: ``|F_h|`` per tick, after the ramp).
     """
     import gymnasium as gym
+
     import rehyb_envs  # noqa: F401
     from rehyb_envs.references import rounded_rectangle
 

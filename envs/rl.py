@@ -362,10 +362,11 @@ class LoadedPolicy:
 def load_policy(path: str | os.PathLike) -> LoadedPolicy:
     """Load ``policy.zip`` (or its folder) saved by :func:`train_policy`, with its VecNormalize
     statistics (``policy_vecnormalize.pkl``) and ``policy.json``; no retraining, no env stepping."""
-    import rehyb_envs
     import torch
-    from rehyb_envs.wrappers import ctc_pd_base
     from stable_baselines3 import PPO, SAC
+
+    import rehyb_envs
+    from rehyb_envs.wrappers import ctc_pd_base
 
     p = Path(path)
     if p.is_dir():

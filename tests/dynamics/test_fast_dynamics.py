@@ -12,8 +12,8 @@ import numpy as np
 import pinocchio as pin
 import pytest
 import torch
-from rehyb_envs.base import ASSETS
 
+from rehyb_envs.base import ASSETS
 from rehyb_torch.control import CTCPD, FeedbackLinearization
 from rehyb_torch.dynamics import (
     ChainDynamics,

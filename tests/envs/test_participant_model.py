@@ -14,6 +14,7 @@ from dataclasses import replace
 import gymnasium as gym
 import numpy as np
 import pytest
+
 import rehyb_envs  # noqa: F401
 from rehyb_envs import participant_checks as pc
 from rehyb_envs.patients import (

@@ -9,8 +9,13 @@ import numpy as np
 import pytest
 
 import rehyb_envs  # noqa: F401
-from rehyb_envs.patients import (Participant, make_joint_participants, make_participants, no_participant,
-                                 surrogate_participant)
+from rehyb_envs.patients import (
+    Participant,
+    make_joint_participants,
+    make_participants,
+    no_participant,
+    surrogate_participant,
+)
 from rehyb_envs.references import SineReference, rounded_rectangle, rounded_rectangle_path
 
 

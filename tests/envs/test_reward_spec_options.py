@@ -6,8 +6,9 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 import pytest
-import rehyb_envs
 from gymnasium.envs.registration import EnvSpec
+
+import rehyb_envs
 from rehyb_envs.wrappers import ctc_pd_base
 
 IDS = list(rehyb_envs.ENV_IDS)

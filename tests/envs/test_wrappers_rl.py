@@ -8,6 +8,7 @@ import os
 
 import numpy as np
 import pytest
+
 import rehyb_envs
 from rehyb_envs.patients import make_participants
 from rehyb_envs.wrappers import (
@@ -123,8 +124,9 @@ def test_tracking_observation():
 
 
 def test_wrapped_stack_passes_env_checkers():
-    from rehyb_envs.rl import make_training_env
     from stable_baselines3.common.env_checker import check_env
+
+    from rehyb_envs.rl import make_training_env
 
     env = make_training_env("rehyb/Manipulandum-v0", make_participants(3, seed=200), seed=0, residual=True, env_kwargs=KW)
     check_env(env, warn=False)
@@ -167,9 +169,10 @@ def test_train_policy_writes_everything(tiny_ppo):
 
 
 def test_loaded_policy_acts_like_the_training_stack(tiny_ppo):
-    from rehyb_envs.rl import evaluate_controller, load_policy, make_training_env
     from stable_baselines3 import PPO
     from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+
+    from rehyb_envs.rl import evaluate_controller, load_policy, make_training_env
 
     pol = load_policy(tiny_ppo.policy_path)
     # oracle: the SB3 model and VecNormalize loaded SB3's way, stepping through the training wrappers

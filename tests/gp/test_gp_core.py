@@ -5,13 +5,12 @@ from __future__ import annotations
 import io
 import math
 
+import gpytorch  # dev extra: oracle only
 import numpy as np
 import pytest
 import torch
 
 from rehyb_torch.gp import ExactGP, SEARDKernel, psd_cholesky
-
-import gpytorch  # dev extra: oracle only
 
 D64 = torch.float64
 

@@ -4,12 +4,11 @@ from __future__ import annotations
 
 import math
 
+import gpytorch  # dev extra: oracle only
 import pytest
 import torch
 
 from rehyb_torch.gp import ExactGP, RPROPState, fit_hyperparameters, rprop_step
-
-import gpytorch  # dev extra: oracle only
 
 D64 = torch.float64
 
