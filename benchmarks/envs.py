@@ -33,6 +33,18 @@ import os
 import platform
 import time
 
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--quick", action="store_true", help="fewer steps (CI smoke run)")
+    ap.add_argument("--batch", type=int, default=1024, help="batch size of the dynamics evaluations")
+    ap.add_argument("--clock", choices=["cpu", "wall"], default="cpu", help="clock of the rates (default: process CPU time)")
+    return ap
+
+
+if __name__ == "__main__":
+    build_parser().parse_args()  # answers --help (and rejects bad arguments) before the heavy imports below
+
 import gymnasium as gym
 import mujoco
 import numpy as np
@@ -43,7 +55,6 @@ from rehyb_envs.base import ASSETS
 from rehyb_envs.two_link_arm import TWO_LINK_PARAMS
 from rehyb_torch.control import CTCPD, GAINS_TABLE_I, FeedbackLinearization
 from rehyb_torch.dynamics import ChainDynamics, PlanarTwoLink
-
 
 CLOCK = time.process_time
 
@@ -137,10 +148,7 @@ def bench_dynamics(batch: int, min_time: float) -> dict[str, float]:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--quick", action="store_true", help="fewer steps (CI smoke run)")
-    ap.add_argument("--batch", type=int, default=1024, help="batch size of the dynamics evaluations")
-    ap.add_argument("--clock", choices=["cpu", "wall"], default="cpu", help="clock of the rates (default: process CPU time)")
+    ap = build_parser()
     args = ap.parse_args()
     global CLOCK
     CLOCK = time.process_time if args.clock == "cpu" else time.perf_counter

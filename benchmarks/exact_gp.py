@@ -29,6 +29,25 @@ import math
 import os
 import time
 
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--n", type=int, default=2000)
+    ap.add_argument("--d", type=int, default=7)
+    ap.add_argument("--steps", type=int, default=30, help="Adam steps for both libraries")
+    ap.add_argument("--lr", type=float, default=0.05)
+    ap.add_argument("--m", type=int, default=1000, help="test points per prediction call")
+    ap.add_argument("--reps", type=int, default=3, help="prediction calls (first one is warm-up)")
+    ap.add_argument("--threads", type=int, nargs="+", default=[1, 2],
+                    help="thread counts run side by side (torch intra-op and OpenBLAS, all libraries)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--skip-gpytorch-default", action="store_true", help="skip GPyTorch's default CG mode")
+    return ap
+
+
+if __name__ == "__main__":
+    build_parser().parse_args()  # answers --help (and rejects bad arguments) before the heavy imports below
+
 import torch
 
 from rehyb_torch.gp import ExactGP, fit_hyperparameters
@@ -270,17 +289,7 @@ def run_one(args, threads: int, X, y, tests, f) -> dict:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--n", type=int, default=2000)
-    ap.add_argument("--d", type=int, default=7)
-    ap.add_argument("--steps", type=int, default=30, help="Adam steps for both libraries")
-    ap.add_argument("--lr", type=float, default=0.05)
-    ap.add_argument("--m", type=int, default=1000, help="test points per prediction call")
-    ap.add_argument("--reps", type=int, default=3, help="prediction calls (first one is warm-up)")
-    ap.add_argument("--threads", type=int, nargs="+", default=[1, 2],
-                    help="thread counts run side by side (torch intra-op and OpenBLAS, all libraries)")
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--skip-gpytorch-default", action="store_true", help="skip GPyTorch's default CG mode")
+    ap = build_parser()
     args = ap.parse_args()
     import gpytorch
     import sklearn

@@ -37,11 +37,29 @@ import json
 import os
 import time
 
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--duration", type=float, default=180.0, help="therapy session length incl. calibration [s]")
+    ap.add_argument("--patients", type=int, default=2, help="sampled (harder) patients run as extra scenarios")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--window", type=int, default=300, help="sample window of the exact-GP learner peer (= LoG-GP n_bar)")
+    ap.add_argument("--delay-ms", type=float, default=60.0, help="feedback-delay scenario: delay of q, qd, qdd [ms] (0: off)")
+    ap.add_argument("--noise", type=float, default=0.01,
+                    help="measurement-noise scenario: extra angle noise std [rad] (velocity 5x, acceleration 100x; 0: off)")
+    ap.add_argument("--scenario-duration", type=float, default=None, help="session length of the extra scenarios (default --duration)")
+    ap.add_argument("--pulse-width-us", type=float, default=300.0, help="pulse width for the charge [us]")
+    return ap
+
+
+if __name__ == "__main__":
+    build_parser().parse_args()  # answers --help (and rejects bad arguments) before the heavy imports below
+
 import numpy as np
 import torch
+
 from rehyb_envs.fes_elbow import FESElbowEnv
 from rehyb_envs.fes_muscle import sample_muscle_params
-
 from rehyb_torch.fes import (
     MapController,
     OnlineStimulationMap,
@@ -178,16 +196,7 @@ SCENARIO_KEYS = ("rmse_early", "rmse_late", "charge_mC", "fatigue_end", "mu_end"
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--duration", type=float, default=180.0, help="therapy session length incl. calibration [s]")
-    ap.add_argument("--patients", type=int, default=2, help="sampled (harder) patients run as extra scenarios")
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--window", type=int, default=300, help="sample window of the exact-GP learner peer (= LoG-GP n_bar)")
-    ap.add_argument("--delay-ms", type=float, default=60.0, help="feedback-delay scenario: delay of q, qd, qdd [ms] (0: off)")
-    ap.add_argument("--noise", type=float, default=0.01,
-                    help="measurement-noise scenario: extra angle noise std [rad] (velocity 5x, acceleration 100x; 0: off)")
-    ap.add_argument("--scenario-duration", type=float, default=None, help="session length of the extra scenarios (default --duration)")
-    ap.add_argument("--pulse-width-us", type=float, default=300.0, help="pulse width for the charge [us]")
+    ap = build_parser()
     args = ap.parse_args()
     torch.set_num_threads(1)
     sdur = args.duration if args.scenario_duration is None else args.scenario_duration

@@ -29,17 +29,31 @@ import math
 import os
 import sys
 import time
-from pathlib import Path
+
+DEFAULT = ("Sshape", "CShape", "Multi_Models_1")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--all", action="store_true", help="all 30 shapes (default: a 3-shape subset)")
+    p.add_argument("--shapes", default=",".join(DEFAULT))
+    p.add_argument("--protocols", default="paper,dense", help="comma-separated: paper, dense")
+    p.add_argument("--no-grid", action="store_true", help="skip the 100 x 100 t_test grid timing")
+    p.add_argument("--dense-perturbed", action="store_true", help="perturbed starts under the dense protocol too (slow)")
+    p.add_argument("--threads", type=int, default=1)
+    return p
+
+
+if __name__ == "__main__":
+    build_parser().parse_args()  # answers --help (and rejects bad arguments) before the heavy imports below
 
 import numpy as np
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from rehyb_torch.stable.control import StabilisedModel  # noqa: E402
-from rehyb_torch.stable.data import lasa_names, single_pattern_names  # noqa: E402
-from rehyb_torch.stable.evaluation import METHODS, evaluate_shape, grid_box  # noqa: E402
+from rehyb_torch.stable.control import StabilisedModel
+from rehyb_torch.stable.data import lasa_names, single_pattern_names
+from rehyb_torch.stable.evaluation import METHODS, evaluate_shape, grid_box
 
-DEFAULT = ("Sshape", "CShape", "Multi_Models_1")
 PAPER_RATIO = {"np/sos": {"S": 280.99 / 6107, "all": 415.6 / 1819.8}, "np/wsaqf": {"S": 280.99 / 14276, "all": 415.6 / 2377}}
 
 
@@ -138,13 +152,7 @@ def run_protocol(protocol: str, names: list[str], time_grid: bool, perturbed: in
 
 
 def main(argv: list[str] | None = None) -> dict:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--all", action="store_true", help="all 30 shapes (default: a 3-shape subset)")
-    p.add_argument("--shapes", default=",".join(DEFAULT))
-    p.add_argument("--protocols", default="paper,dense", help="comma-separated: paper, dense")
-    p.add_argument("--no-grid", action="store_true", help="skip the 100 x 100 t_test grid timing")
-    p.add_argument("--dense-perturbed", action="store_true", help="perturbed starts under the dense protocol too (slow)")
-    p.add_argument("--threads", type=int, default=1)
+    p = build_parser()
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
     names = lasa_names() if args.all else [s for s in args.shapes.split(",") if s]

@@ -35,6 +35,22 @@ import os
 import statistics
 import time
 
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--seed", type=int, default=0, help="data-noise seed")
+    p.add_argument("--reps", type=int, default=200, help="calls per timing block (single query)")
+    p.add_argument("--t-end", type=float, default=5.0, help="free-run length for the energy drift [s]")
+    p.add_argument("--dt", type=float, default=2e-3, help="RK4 step of the free runs [s]")
+    p.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
+    p.add_argument("--no-gpytorch", action="store_true", help="skip the GPyTorch peer")
+    p.add_argument("--mc", type=int, default=300, help="posterior data draws for Theorem 1's PD probability")
+    return p
+
+
+if __name__ == "__main__":
+    build_parser().parse_args()  # answers --help (and rejects bad arguments) before the heavy imports below
+
 import torch
 
 from rehyb_torch.lagrangian import (
@@ -186,14 +202,7 @@ def gpytorch_peer(X: torch.Tensor, Y: torch.Tensor, steps: int):
 
 
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--seed", type=int, default=0, help="data-noise seed")
-    p.add_argument("--reps", type=int, default=200, help="calls per timing block (single query)")
-    p.add_argument("--t-end", type=float, default=5.0, help="free-run length for the energy drift [s]")
-    p.add_argument("--dt", type=float, default=2e-3, help="RK4 step of the free runs [s]")
-    p.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
-    p.add_argument("--no-gpytorch", action="store_true", help="skip the GPyTorch peer")
-    p.add_argument("--mc", type=int, default=300, help="posterior data draws for Theorem 1's PD probability")
+    p = build_parser()
     args = p.parse_args()
     torch.set_num_threads(args.threads)
 

@@ -49,6 +49,41 @@ import resource
 import sys
 import time
 
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    ap.add_argument("--n", type=int, default=100_000, help="stream length (fixed hyperparameters)")
+    ap.add_argument("--n-hyp", type=int, default=20_000, help="stream length with the RPROP step on")
+    ap.add_argument("--n-bar", type=int, default=100, help="max samples per leaf")
+    ap.add_argument("--overlap", type=float, default=0.3, help="overlap ratio o_n / extent (chosen on development streams, docs/loggp.md)")
+    ap.add_argument("--aggregation", default="gpoe", choices=("moe", "gpoe"), help="aggregation of the leaf predictions")
+    ap.add_argument("--max-active-leaves", type=int, default=6, help="K: at most K leaves aggregated per prediction (continuous truncation)")
+    ap.add_argument("--hyper-outputs", default="cycle", choices=("all", "cycle"), help="RPROP: step all outputs or one per update")
+    ap.add_argument("--hyper-every", type=int, default=1, help="RPROP: step on every k-th sample added to a leaf")
+    ap.add_argument("--hyper-min-samples", type=int, default=2, help="RPROP: no step on leaves with fewer samples")
+    ap.add_argument("--hyper-prior-std", type=float, default=0.3, help="RPROP: std of the Gaussian prior on the log-hyperparameters around the fitted values (<= 0: none)")
+    ap.add_argument("--preq-system", default="pusher", help="MujocoResidualStream system of the prequential section")
+    ap.add_argument("--preq-seed", type=int, default=10, help="seed of that stream (development used seeds 0-1 of other systems)")
+    ap.add_argument("--preq-n", type=int, default=20_000, help="prequential stream length")
+    ap.add_argument("--preq-last", type=int, default=10_000, help="prequential nMSE over the last samples")
+    ap.add_argument("--monotone-n", type=int, default=40_000, help="samples of the monotone (time) input stream")
+    ap.add_argument("--dense-n", type=int, default=100_000, help="samples at one point")
+    ap.add_argument("--only", choices=("prequential", "cliffs", "rprop"), default=None, help="run one section only (prints its JSON); rprop: held-out nMSE fixed vs RPROP on the prequential stream")
+    ap.add_argument("--rate", type=float, default=200.0, help="sample rate of the stream [Hz]")
+    ap.add_argument("--n-test", type=int, default=2000, help="held-out points")
+    ap.add_argument("--exact-subset", type=int, default=4000, help="exact-GP subset size")
+    ap.add_argument("--fantasy-n", type=int, default=5000, help="GPyTorch fantasy model size (0: skip)")
+    ap.add_argument("--fantasy-reps", type=int, default=2)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--long", action="store_true", help="also stream 1,000,000 samples (memory/latency per 100k)")
+    ap.add_argument("--long-n", type=int, default=1_000_000)
+    ap.add_argument("--no-progress", action="store_true")
+    return ap
+
+
+if __name__ == "__main__":
+    build_parser().parse_args()  # answers --help (and rejects bad arguments) before the heavy imports below
+
 import numpy as np
 import torch
 
@@ -336,33 +371,7 @@ def reference_op_us(reps: int = 200) -> float:
 
 
 def main(argv: list[str] | None = None) -> dict[str, object]:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    ap.add_argument("--n", type=int, default=100_000, help="stream length (fixed hyperparameters)")
-    ap.add_argument("--n-hyp", type=int, default=20_000, help="stream length with the RPROP step on")
-    ap.add_argument("--n-bar", type=int, default=100, help="max samples per leaf")
-    ap.add_argument("--overlap", type=float, default=0.3, help="overlap ratio o_n / extent (chosen on development streams, docs/loggp.md)")
-    ap.add_argument("--aggregation", default="gpoe", choices=("moe", "gpoe"), help="aggregation of the leaf predictions")
-    ap.add_argument("--max-active-leaves", type=int, default=6, help="K: at most K leaves aggregated per prediction (continuous truncation)")
-    ap.add_argument("--hyper-outputs", default="cycle", choices=("all", "cycle"), help="RPROP: step all outputs or one per update")
-    ap.add_argument("--hyper-every", type=int, default=1, help="RPROP: step on every k-th sample added to a leaf")
-    ap.add_argument("--hyper-min-samples", type=int, default=2, help="RPROP: no step on leaves with fewer samples")
-    ap.add_argument("--hyper-prior-std", type=float, default=0.3, help="RPROP: std of the Gaussian prior on the log-hyperparameters around the fitted values (<= 0: none)")
-    ap.add_argument("--preq-system", default="pusher", help="MujocoResidualStream system of the prequential section")
-    ap.add_argument("--preq-seed", type=int, default=10, help="seed of that stream (development used seeds 0-1 of other systems)")
-    ap.add_argument("--preq-n", type=int, default=20_000, help="prequential stream length")
-    ap.add_argument("--preq-last", type=int, default=10_000, help="prequential nMSE over the last samples")
-    ap.add_argument("--monotone-n", type=int, default=40_000, help="samples of the monotone (time) input stream")
-    ap.add_argument("--dense-n", type=int, default=100_000, help="samples at one point")
-    ap.add_argument("--only", choices=("prequential", "cliffs", "rprop"), default=None, help="run one section only (prints its JSON); rprop: held-out nMSE fixed vs RPROP on the prequential stream")
-    ap.add_argument("--rate", type=float, default=200.0, help="sample rate of the stream [Hz]")
-    ap.add_argument("--n-test", type=int, default=2000, help="held-out points")
-    ap.add_argument("--exact-subset", type=int, default=4000, help="exact-GP subset size")
-    ap.add_argument("--fantasy-n", type=int, default=5000, help="GPyTorch fantasy model size (0: skip)")
-    ap.add_argument("--fantasy-reps", type=int, default=2)
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--long", action="store_true", help="also stream 1,000,000 samples (memory/latency per 100k)")
-    ap.add_argument("--long-n", type=int, default=1_000_000)
-    ap.add_argument("--no-progress", action="store_true")
+    ap = build_parser()
     args = ap.parse_args(argv)
     prog = not args.no_progress
     if args.only is not None:

@@ -38,11 +38,28 @@ import math
 import sys
 import time
 
-import numpy as np
-import torch
-
 SETTINGS = ["low_bandwidth", "medium_bandwidth", "high_bandwidth", "large_delay", "state_noise", "unconstrained", "no_learning"]
 NETWORKED = SETTINGS[:5]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--horizon", type=float, default=40.0, help="simulated seconds per setting (default 40)")
+    ap.add_argument("--settings", default=",".join(SETTINGS))
+    ap.add_argument("--n-test", type=int, default=300, help="held-out states for the peer RMSE")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--transport", choices=["simulated", "zmq"], default="simulated",
+                    help="simulated channel only (default), or also run over the ZeroMQ store server (Part 4)")
+    ap.add_argument("--zmq-horizon", type=float, default=12.0, help="simulated seconds of the closed loop over ZeroMQ (default 12)")
+    ap.add_argument("--no-lemma2", action="store_true", help="skip the Delta_T = Lemma 2 bound runs of Part 3")
+    return ap
+
+
+if __name__ == "__main__":
+    build_parser().parse_args()  # answers --help (and rejects bad arguments) before the heavy imports below
+
+import numpy as np
+import torch
 
 
 def fault_run(transport: str, seconds: float = 10.0, seed: int = 0) -> dict:
@@ -196,15 +213,7 @@ def zmq_part(setup, horizon: float, seed: int) -> dict:
 
 
 def main(argv: list[str] | None = None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--horizon", type=float, default=40.0, help="simulated seconds per setting (default 40)")
-    ap.add_argument("--settings", default=",".join(SETTINGS))
-    ap.add_argument("--n-test", type=int, default=300, help="held-out states for the peer RMSE")
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--transport", choices=["simulated", "zmq"], default="simulated",
-                    help="simulated channel only (default), or also run over the ZeroMQ store server (Part 4)")
-    ap.add_argument("--zmq-horizon", type=float, default=12.0, help="simulated seconds of the closed loop over ZeroMQ (default 12)")
-    ap.add_argument("--no-lemma2", action="store_true", help="skip the Delta_T = Lemma 2 bound runs of Part 3")
+    ap = build_parser()
     args = ap.parse_args(argv)
     import os
     torch.set_num_threads(1)
