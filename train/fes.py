@@ -13,14 +13,14 @@ and writes to ``--out`` (default ``results/fes``):
 
 * ``summary.md``          -- table: tracking RMSE (first/last third, all), stimulation mean/max,
                              charge delivered, fitness / fatigue at the end, fallback fraction,
-                             map relative error vs the hidden truth, tick time; PID vs online map
-                             (also written as ``results.md``);
+                             map relative error vs the hidden truth, tick time; PID vs online map;
 * ``tracking_error.png``  -- tracking error over time (RMS over one reference period) + fitness mu;
 * ``stimulation.png``     -- stimulation used over time, online fallbacks and error bound;
 * ``map_start_end.png``   -- learned (online), fixed and true stimulation-to-torque maps at the
                              start, early and end of the therapy;
-* ``timeseries.csv``      -- per tick: controller, t, q, q_ref, error, stimulation, fallback, eta, mu;
-* ``summary.json``        -- all numbers, calibration samples, patient parameters, map snapshots.
+* ``runs.csv``            -- per tick of every run: controller, t, q, q_ref, error, stimulation,
+                             fallback, eta, mu;
+* ``results.json``        -- all numbers, calibration samples, patient parameters, map snapshots.
 
 Default: a 180 s session (fitness drops to ~0.6; a few minutes on 2 cores); ``--full``: 600 s.
 """
@@ -154,7 +154,7 @@ def main(argv: list[str] | None = None) -> None:
                 if inb.any():
                     s_["rel_error_visited"] = float(np.linalg.norm(le[inb] - tr[inb]) / np.linalg.norm(tr[inb]))
 
-    # ---------------------------------------------------------------- results.md
+    # ---------------------------------------------------------------- summary.md
     lines = [
         f"# FES elbow therapy session ({duration:.0f} s, seed {args.seed}, "
         f"patient {env.participant_id})",
@@ -211,9 +211,8 @@ def main(argv: list[str] | None = None) -> None:
                          f"{relf_v:.4f} | {s['rel_error_grid']:.4f} | {relf_g:.4f} |")
     lines += ["", "Patient parameters (hidden from the controllers):", "", "| parameter | value |", "|---|---|"]
     lines += [f"| {k} | {v:.4g} |" for k, v in env.patient_parameters().items()]
-    for fname in ("summary.md", "results.md"):  # results.md: the name used by earlier versions
-        with open(os.path.join(args.out, fname), "w") as f:
-            f.write("\n".join(lines) + "\n")
+    with open(os.path.join(args.out, "summary.md"), "w") as f:
+        f.write("\n".join(lines) + "\n")
 
     # ---------------------------------------------------------------- figures
     colors = {"online": "tab:blue", "fixed": "tab:red", "pid": "tab:green"}
@@ -277,7 +276,7 @@ def main(argv: list[str] | None = None) -> None:
         plt.close(fig)
 
     # ---------------------------------------------------------------- raw data
-    with open(os.path.join(args.out, "timeseries.csv"), "w", newline="") as f:
+    with open(os.path.join(args.out, "runs.csv"), "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["controller", "t", "q", "q_ref", "err", "stim", "fallback", "eta", "mu"])
         for n in names:
@@ -293,11 +292,11 @@ def main(argv: list[str] | None = None) -> None:
         "calibration_map": {k: float(v) for k, v in logs[names[0]]["calibration_map"].state_dict().items()},
         "map_snapshots": {"q": q_probe, "stim_grid": grid.tolist(), **snaps},
     }
-    with open(os.path.join(args.out, "summary.json"), "w") as f:
+    with open(os.path.join(args.out, "results.json"), "w") as f:
         json.dump(summary, f, indent=1)
     print("\n".join(lines[:6 + len(names)]))
     print("\n".join(ln for ln in lines if ln.startswith("PID vs online map")))
-    print(f"wrote {args.out}/summary.md (= results.md), tracking_error.png, stimulation.png, map_start_end.png, timeseries.csv, summary.json")
+    print(f"wrote {args.out}/summary.md, results.json, runs.csv, tracking_error.png, stimulation.png, map_start_end.png")
 
 
 if __name__ == "__main__":

@@ -16,9 +16,9 @@ Both also roll out from perturbed starts (rings of 5 % and 20 % of ||s|| around 
 demonstration start s; --perturbed 0 skips them) and report the converged fraction and the time
 to reach the target ball.
 
-Writes to --out: table.md (Table I over all 30 and over the 26 single patterns, paper numbers and
-ratios, perturbed-start table), results.csv (per shape x method x demonstration),
-perturbed.csv (per shape x method x perturbed start), summary.json, plots/<shape>.png.
+Writes to --out: summary.md (Table I over all 30 and over the 26 single patterns, paper numbers and
+ratios, perturbed-start table), runs.csv (per shape x method x demonstration),
+perturbed.csv (per shape x method x perturbed start), results.json, plots/<shape>.png.
 """
 
 from __future__ import annotations
@@ -182,7 +182,7 @@ def table_md(summ_all: dict, summ_single: dict, delta_s: dict, meta: dict) -> st
         "Delta_rep: area between each demonstration and its simulated reproduction (integral of the absolute",
         "winding number of demo + reversed reproduction), mean over demos and shapes, data units; the",
         f"demonstration is {meta['reference']}.",
-        "summary.json also has `delta_rep_full_demo` (downsampled demo down to the origin) and",
+        "results.json also has `delta_rep_full_demo` (downsampled demo down to the origin) and",
         "`delta_rep_fullres` (full-resolution demo down to the origin, the same in both protocols).",
         "Paper numbers are from the old 24-motion release (about 50x larger areas): compare the ratios.",
         "",
@@ -226,7 +226,7 @@ def table_md(summ_all: dict, summ_single: dict, delta_s: dict, meta: dict) -> st
     lines += [
         "",
         "t_test grid: wall time of the batched control solve over the 100 x 100 grid / number of grid points",
-        "with a non-trivial control (u* != 0), on the shapes listed in summary.json (`t_test_shapes`);",
+        "with a non-trivial control (u* != 0), on the shapes listed in results.json (`t_test_shapes`);",
         "t_test single: mean latency of solving 20 of those points one at a time.",
         f"Timings taken on a shared 2-core CPU under load from other jobs; total wall time {meta['wall_s']:.0f} s.",
     ]
@@ -353,7 +353,7 @@ def main(argv: list[str] | None = None) -> dict:
 def write_outputs(
     out: Path, rows: list[dict], prows: list[dict], names: list[str], extra: dict, t_test_shapes: set, wall: float, args, argv, protocol
 ) -> tuple[dict, str]:
-    """(Re)write results.csv, perturbed.csv, summary.json and table.md from the shapes done so far."""
+    """(Re)write runs.csv, perturbed.csv, results.json and summary.md from the shapes done so far."""
     import numpy as np
 
     from rehyb_torch.stable.data import single_pattern_names
@@ -381,7 +381,7 @@ def write_outputs(
         "reference": reference,
         "demo_median_steps": float(np.median(demo_steps)) if demo_steps else float("nan"),
     }
-    with open(out / "results.csv", "w", newline="") as f:
+    with open(out / "runs.csv", "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(rows[0].keys()))
         w.writeheader()
         w.writerows(rows)
@@ -404,10 +404,10 @@ def write_outputs(
         "cpu_count": os.cpu_count(),
         "loadavg_end": os.getloadavg(),
     }
-    with open(out / "summary.json", "w") as f:
+    with open(out / "results.json", "w") as f:
         json.dump(summary, f, indent=1)
     md = table_md(summ_all, summ_single, delta_s, meta)
-    (out / "table.md").write_text(md)
+    (out / "summary.md").write_text(md)
     return summary, md
 
 

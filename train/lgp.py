@@ -18,8 +18,9 @@ Metrics: held-out torque RMSE on sinusoidal trajectories inside and outside the 
 relative eigenvalue errors of M_hat on [-pi/2, pi/2]^2, min eigenvalue of M_hat there, tracking
 error of PD vs PD + model feedforward (Fig. 1), energy drift of the unforced L-GP system (Fig. 3).
 
-Outputs in ``--out`` (default ``results/lgp``): ``summary.md`` (= ``results.md``), ``metrics.json``, ``fig1_tracking.png``,
-``fig2_eigen.png``, ``fig3_energy.png`` (and ``fig2b_``/``fig3b_`` for the excited-data L-GP), ``tracking.csv``, ``eigen_grid.csv``, ``free_trajectories.csv``.
+Outputs in ``--out`` (default ``results/lgp``): ``summary.md``, ``results.json``, ``runs.csv`` (every tracking run, per
+tick), ``fig1_tracking.png``, ``fig2_eigen.png``, ``fig3_energy.png`` (and ``fig2b_``/``fig3b_`` for the excited-data
+L-GP), ``eigen_grid.csv``, ``free_trajectories.csv``.
 """
 
 from __future__ import annotations
@@ -361,7 +362,7 @@ def main(argv: list[str] | None = None) -> dict:
     runs_x = free_runs(fig_models["L-GP (excited data)"], args.t_end, args.dt)  # type: ignore[arg-type]
     fig3(out / "fig3b_energy_excited.png", fig_models["L-GP (excited data)"], runs_x)  # type: ignore[arg-type]
     # raw data
-    with open(out / "tracking.csv", "w", newline="") as fh:
+    with open(out / "runs.csv", "w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(["controller", "t", "q1", "q2", "qd1", "qd2", "q1_ref", "q2_ref", "e", "ed"])
         for name, r in fig_trk.items():
@@ -454,11 +455,10 @@ def main(argv: list[str] | None = None) -> dict:
                for n in names if "pd_probability_grid" in per_seed[fig_seed][n]), ""]
     lg = per_seed[fig_seed]["L-GP"]
     md += [f"L-GP (seed {fig_seed}) fit time {lg['fit_s']:.2f} s, LML {lg['lml']:.2f}, Theorem-1 certified PD fraction of the grid {lg['pd_certified_fraction']:.3f}."]
-    (out / "results.md").write_text("\n".join(md) + "\n")
     (out / "summary.md").write_text("\n".join(md) + "\n")
     metrics = {"seeds": args.seeds, "fig_seed": fig_seed, "per_seed": {str(k): v for k, v in per_seed.items()}, "free_run_energy_drift": drift,
                "args": vars(args)}
-    (out / "metrics.json").write_text(json.dumps(metrics, indent=1))
+    (out / "results.json").write_text(json.dumps(metrics, indent=1))
     print("\n".join(md))
     return metrics
 

@@ -5,13 +5,13 @@ Runs the five Table I settings (low/medium/high bandwidth, large delay, state no
 unconstrained LoG-GP (M_bar = inf) and the no-learning baseline with the feedback-linearising
 law (19), and writes to ``--out``:
 
-* ``results.md``   -- table: T_s (ours vs paper), max local memory, lost samples, Theorem 1
+* ``summary.md``   -- table: T_s (ours vs paper), max local memory, lost samples, Theorem 1
                       agreement, tracking error, mean update / prediction time;
 * ``fig6_memory.png``, ``fig7_tracking_error.png`` -- local memory and tracking error over time;
 * ``fig_theta_and_dj.png`` -- theta of eq. (22) per Algorithm 1 window and |D_j| per interval
   against Theorem 2's threshold;
-* ``timeseries.csv`` (t, setting, tracking error, local memory) and ``summary.json`` (all numbers,
-  Theorem 3 diagnostics per interval, interval sizes |D_j|).
+* ``runs.csv`` (per 1 ms step of every run: setting, t, tracking error, local memory) and
+  ``results.json`` (all numbers, Theorem 3 diagnostics per interval, interval sizes |D_j|).
 
 Default: 40 s of simulated time per setting (a few minutes on 2 cores); ``--full``: 120 s.
 The plant is simulated with MuJoCo directly (1 kHz, torques in ``qfrc_applied``), not through
@@ -111,7 +111,7 @@ def main(argv: list[str] | None = None) -> dict:
     results = {r.name: r.summary for r in runs}
     series = {r.name: r for r in runs}
     # ---- raw data
-    with open(os.path.join(args.out, "timeseries.csv"), "w", newline="") as fh:
+    with open(os.path.join(args.out, "runs.csv"), "w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(["setting", "t", "tracking_error_rad", "local_memory_samples"])
         for name, r in series.items():
@@ -120,7 +120,7 @@ def main(argv: list[str] | None = None) -> dict:
     meta = {"horizon_s": horizon, "m_bar": args.m_bar, "n_s": args.n_s, "n_bar": args.n_bar, "L_f": setup.L_f,
             "L_xref": setup.L_ref, "lipschitz_mu": args.lipschitz_mu, "interval_mode": args.interval_mode, "seed": args.seed, "threads": args.threads,
             "workers": args.workers, "ray": args.ray}
-    with open(os.path.join(args.out, "summary.json"), "w") as fh:
+    with open(os.path.join(args.out, "results.json"), "w") as fh:
         json.dump({"meta": meta, "settings": results}, fh, indent=1, default=float)
     # ---- figures
     fig, ax = plt.subplots(figsize=(7, 4))
@@ -196,7 +196,7 @@ def main(argv: list[str] | None = None) -> dict:
     lines += ["", ("agree (Thm 1): fraction of 1 ms steps at which every leaf active at the state was local "
               "(then eq. (13) = eq. (8) exactly); agree numeric: local vs full-tree mean equal to 1e-10, "
               "checked every 50 steps."), "Paper: mean LoG-GP update 0.3 ms; no-learning error about 2e-2 rad.", ""]
-    with open(os.path.join(args.out, "results.md"), "w") as fh:
+    with open(os.path.join(args.out, "summary.md"), "w") as fh:
         fh.write("\n".join(lines))
     print("\n".join(lines))
     return results

@@ -106,9 +106,9 @@ def test_networked_with_two_workers_identical_to_serial(tmp_path):
     args = ["--horizon", "0.4", "--settings", "low_bandwidth,state_noise,no_learning", "--n-bar", "10"]
     mod.main([*args, "--out", str(tmp_path / "serial")])
     mod.main([*args, "--workers", "2", "--out", str(tmp_path / "par")])
-    sa = (tmp_path / "serial" / "timeseries.csv").read_text()
-    assert sa == (tmp_path / "par" / "timeseries.csv").read_text() and len(sa.splitlines()) == 1 + 3 * 40
-    ja, jb = (json.loads((tmp_path / d / "summary.json").read_text())["settings"] for d in ("serial", "par"))
+    sa = (tmp_path / "serial" / "runs.csv").read_text()
+    assert sa == (tmp_path / "par" / "runs.csv").read_text() and len(sa.splitlines()) == 1 + 3 * 40
+    ja, jb = (json.loads((tmp_path / d / "results.json").read_text())["settings"] for d in ("serial", "par"))
     assert list(ja) == list(jb) == ["low_bandwidth", "state_noise", "no_learning"]
     assert ja["low_bandwidth"]["n_samples"] > 0
     for name in ja:
