@@ -285,7 +285,7 @@ def main(argv: list[str] | None = None) -> None:
         out = {}
         for label, upd, pred in [
             ("networked_tree", lambda x, y: ours.observe(x, y, 0.0), lambda x: ours.predict(x)[0]),
-            ("loggp_issue3", lambda x, y: theirs.update(x, y), lambda x: theirs.predict(x)[0]),
+            ("loggp", lambda x, y: theirs.update(x, y), lambda x: theirs.predict(x)[0]),
         ]:
             tu, tp = [], []
             for i in range(X.shape[0]):
@@ -304,7 +304,7 @@ def main(argv: list[str] | None = None) -> None:
         peer = out
         print(f"\nPart 2: peers on the same {X.shape[0]}-sample stream (8 inputs, 4 outputs), RMS of f = {out['f_rms']:.3f}")
         print(f"{'model':16s} {'update[ms]':>10s} {'upd p99':>8s} {'predict[ms]':>11s} {'RMSE f':>8s}")
-        for label in ("networked_tree", "loggp_issue3"):
+        for label in ("networked_tree", "loggp"):
             o = out[label]
             print(f"{label:16s} {o['update_ms_mean']:10.3f} {o['update_ms_p99']:8.3f} {o['predict_ms_mean']:11.3f} {o['rmse_f']:8.4f}")
 

@@ -332,7 +332,7 @@ def write_summary_md(
     ak = extra.get("adaptation_kpi_fraction", float("nan"))
     if isinstance(ak, float) and math.isfinite(ak):
         L.append(f"- Adaptation KPI (the GP recovers better than its fixed-gain twin after a mid-run change; deliverable "
-                 f"goal: at least 80 % of cases, issue goal: all): **{'holds' if ak >= 0.8 else 'does not hold'}**, "
+                 f"goal: at least 80 % of cases; target here: all): **{'holds' if ak >= 0.8 else 'does not hold'}**, "
                  f"{ak * 100:.0f} % of the study participants (section below).")
     ad = extra.get("adaptation") or {}
     if ad:
