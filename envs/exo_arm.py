@@ -62,7 +62,28 @@ def exo_arm_task(horizon: float, period: float = 6.0) -> tuple[str, FourierRefer
 class ExoArm4Env(RehybMujocoEnv):
     """Human-exoskeleton arm tracking the hand ellipse.
 
-    Args:
+    Action space:
+        ``Box(-tau_max, tau_max, (4,), float32)`` with ``tau_max = (60, 60, 30, 30)`` N m
+        (``TORQUE_LIMITS``): torques of the three shoulder joints and the elbow; finite actions
+        outside the box are clipped, NaN/inf or a wrong shape raise ``ValueError``.
+
+    Observation space:
+        ``Box(-inf, inf, (21,))``: ``[q (4), qd (4), q_ref (4), qd_ref (4), qdd_ref (4), t]`` (rad,
+        rad/s, rad/s^2, s).
+
+    Rewards:
+        ``r = reward_alive + reward_tracking + reward_effort + reward_failure`` (all four in ``info``):
+        ``c_max = tracking_cap + effort_weight d`` for staying alive, minus the tracking error
+        ``min(||q - q_ref|| / error_scale, tracking_cap)``, minus ``effort_weight ||u / u_max||^2``,
+        and ``-(failure_penalty + N c_max)`` on a safety stop, so every failed run scores below every
+        completed one (:mod:`rehyb_envs.base`).
+
+    Episode end:
+        ``terminated`` when a joint leaves ``SAFETY_LIMITS`` (2.5, 2.5, 2.5, 2.8 rad; ``info["failure"]``)
+        or the state turns non-finite; ``truncated`` after the reference (2 s ramp + ``repetitions``
+        ellipse periods of 6 s: 61,000 steps at 1 kHz).
+
+    Arguments:
         participant: ``None`` or a 4-DoF joint-space participant, or the JSON forms ``"none"``,
             ``{"seed": s, "index": i}`` (joint-space participants).
         control_rate: controller rate [Hz] dividing 1000 Hz.

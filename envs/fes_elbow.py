@@ -69,15 +69,37 @@ _ASSET = os.path.join(os.path.dirname(os.path.abspath(__file__)), "assets", "fes
 
 
 class FESElbowEnv(_NormalisedSpec, gym.Env):
-    """FES-driven 1-DoF elbow (see the module docstring for spaces, reward and info keys).
+    """FES-driven 1-DoF elbow (the module docstring has the physical model and the ``info`` keys).
 
-    Args:
+    Action space:
+        ``Box([0], [stim_max], (1,), float32)``: pulse amplitude [mA]; finite values outside the
+        bounds are clipped (``info["action_clipped"]``), NaN/inf or a shape other than ``(1,)`` raise
+        ``ValueError``.
+
+    Observation space:
+        ``Box(low, high, (7,))``: ``[q, qd, q_ref, qd_ref, qdd_ref, t, stim_prev]`` (rad, rad/s, rad,
+        rad/s, rad/s^2, s, mA), bounded by ``low = (-1.5, -50, -1.5, -50, -500, 0, 0)``, ``high = (4, 50,
+        4, 50, 500, session_duration + 1, stim_max)``; ``q`` and ``qd`` carry seeded sensor noise
+        (``obs_noise``). No muscle state: only what a clinician could measure.
+
+    Rewards:
+        ``reward_tracking + reward_effort`` with ``reward_tracking = -|q - q_ref| / error_scale`` and
+        ``reward_effort = -effort_weight (stim / stim_max)^2``; there is no failure mode, so no run
+        scores better by ending early.
+
+    Episode end:
+        Truncated after the therapy session of ``session_duration`` seconds (9,000 steps at 50 Hz by
+        default); ``terminated`` is always False (the joint limit is anatomical and soft).
+
+    Arguments:
         muscle: hidden muscle parameters (:class:`MuscleParams` or a dict of its fields, the JSON
             form); default nominal, or drawn with :func:`sample_muscle_params` when ``patient_seed`` is given.
         patient_seed: seed of a sampled patient (ignored when ``muscle`` is given).
         control_rate: control frequency [Hz], a divisor of the 1 kHz simulation rate.
         session_duration: therapy session length [s] (episode truncation).
         stim_max: stimulator's maximum pulse amplitude [mA] (upper action bound).
+        ref_center, ref_amplitude, ref_period: reference ``q_ref(t) = ref_center - ref_amplitude
+            cos(2 pi t / ref_period)`` [rad, rad, s] (default 20 deg .. 89 deg every 6 s).
         obs_noise: standard deviations of the angle [rad] and velocity [rad/s] sensor noise.
         qdd_noise: standard deviation of the measured angular acceleration [rad/s^2].
         effort_weight: weight of the normalised stimulation in the reward.

@@ -34,7 +34,28 @@ FORCE_LIMIT = 150.0
 class ManipulandumEnv(RehybMujocoEnv):
     """Manipulandum + participant tracking the rounded rectangle.
 
-    Args:
+    Action space:
+        ``Box(-150, 150, (2,), float32)``: rail forces ``[F_x, F_y]`` [N] (``FORCE_LIMIT``); finite
+        actions outside the box are clipped (``info["action_clipped"]``), NaN/inf or a wrong shape
+        raise ``ValueError``.
+
+    Observation space:
+        ``Box(-inf, inf, (11,))``: ``[q (2), qd (2), q_ref (2), qd_ref (2), qdd_ref (2), t]`` (handle
+        position [m], velocity [m/s], reference position, velocity, acceleration, time [s]).
+
+    Rewards:
+        ``r = reward_alive + reward_tracking + reward_effort + reward_failure`` (all four in ``info``):
+        ``c_max = tracking_cap + effort_weight d`` for staying alive, minus the tracking error
+        ``min(||q - q_ref|| / error_scale, tracking_cap)``, minus ``effort_weight ||u / u_max||^2``,
+        and ``-(failure_penalty + N c_max)`` on a safety stop, so every failed run scores below every
+        completed one (:mod:`rehyb_envs.base`).
+
+    Episode end:
+        ``terminated`` when the handle leaves the +-0.20 m workspace (``WORKSPACE_LIMIT``, the device's
+        safety shutdown, ``info["failure"]``) or the state turns non-finite; ``truncated`` after the
+        reference (2 s ramp + ``repetitions`` laps of ``lap_time`` s: 10,200 steps at 200 Hz).
+
+    Arguments:
         participant: a :class:`~rehyb_envs.patients.Participant` (``None``: the surrogate participant;
             :func:`~rehyb_envs.patients.no_participant` for the device alone), or its JSON form
             ``"surrogate"``, ``"none"``, ``{"seed": s, "index": i}`` (see

@@ -35,7 +35,26 @@ TORQUE_LIMIT = 100.0
 class TwoLinkArmEnv(RehybMujocoEnv):
     """Two-link arm tracking ``a_d sin(omega t) 1``.
 
-    Args:
+    Action space:
+        ``Box(-100, 100, (2,), float32)``: joint torques [N m] (``TORQUE_LIMIT``); finite actions
+        outside the box are clipped, NaN/inf or a wrong shape raise ``ValueError``.
+
+    Observation space:
+        ``Box(-inf, inf, (11,))``: ``[q (2), qd (2), q_ref (2), qd_ref (2), qdd_ref (2), t]`` (rad,
+        rad/s, rad/s^2, s).
+
+    Rewards:
+        ``r = reward_alive + reward_tracking + reward_effort + reward_failure`` (all four in ``info``):
+        ``c_max = tracking_cap + effort_weight d`` for staying alive, minus the tracking error
+        ``min(||q - q_ref|| / error_scale, tracking_cap)``, minus ``effort_weight ||u / u_max||^2``,
+        and ``-(failure_penalty + N c_max)`` if the state turns non-finite (the arm has no safety
+        limits), so a failed run scores below every completed one (:mod:`rehyb_envs.base`).
+
+    Episode end:
+        ``terminated`` only when the state turns non-finite (no joint limits); ``truncated`` after
+        ``duration`` seconds (4 pi s: 12,566 steps at 1 kHz).
+
+    Arguments:
         participant: ``None`` (no human) or a 2-DoF joint-space participant, or the JSON forms
             ``"none"``, ``{"seed": s, "index": i}`` (joint-space participants).
         control_rate: controller rate [Hz], dividing 1000 Hz.
