@@ -11,7 +11,7 @@ import math
 
 import pytest
 import torch
-from model_contract import F32, F64, ModelContract
+from model_contract import F64, ModelContract
 
 from rehyb_torch.control.online_learning import OnlineResidualLearner
 from rehyb_torch.dynamics.planar_two_link import PlanarTwoLink, PlanarTwoLinkParams
