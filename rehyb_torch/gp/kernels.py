@@ -8,6 +8,12 @@ paper 1 eq. (2)::
 Hyperparameters are held through a log transform (``sigma_f = exp(raw)``, ``l_i = exp(raw_i)``),
 so they are positive by construction and the analytic gradient of the log marginal likelihood
 (paper 1 eq. (7)) is taken with respect to the log parameters.
+
+:func:`se_ard_kernel` is the same kernel as a function of explicit hyperparameter tensors; the
+module, the GP-SSM and Lyapunov functions of :mod:`rehyb_torch.stable` and the leaves of the
+networked scheme all evaluate it. The LoG-GP keeps an in-place numpy copy of the same formula on
+its hot path (``LoGGP._kmat`` / ``_kvec`` / ``_leaf_batch``), checked against this function by the
+tests.
 """
 
 from __future__ import annotations
@@ -21,7 +27,9 @@ from torch import Tensor, nn
 from ._state import TransactionalLoad
 from .numerics import check_positive
 
-__all__ = ["StationaryKernel", "SEARDKernel", "scaled_sqdist"]
+__all__ = ["StationaryKernel", "SEARDKernel", "scaled_sqdist", "se_ard_kernel"]
+
+_DIFF_LIMIT = 1 << 20
 
 
 def scaled_sqdist(z1: Tensor, z2: Tensor) -> Tensor:
@@ -42,6 +50,75 @@ def scaled_sqdist(z1: Tensor, z2: Tensor) -> Tensor:
     d2.mul_(-2.0).add_(an).add_(bn.transpose(-1, -2))
     return d2.clamp_min_(0.0)
 
+
+
+def se_ard_kernel(
+    x1: Tensor,
+    x2: Tensor,
+    lengthscale: Tensor,
+    signal_var: Tensor | float | None = None,
+    *,
+    log_signal_var: Tensor | None = None,
+    exact_diagonal: bool = False,
+) -> Tensor:
+    """Squared-exponential ARD kernel, paper 1 eq. (2) (paper 2 eq. (6))::
+
+        k(x, x') = sigma_f^2 exp(-1/2 sum_i ((x_i - x'_i) / l_i)^2)
+
+    Args:
+        x1: ``[..., n, d]``; x2: ``[..., m, d]``.
+        lengthscale: ``[..., d]`` length scales ``l`` (> 0; leading dimensions broadcast as a batch
+            of hyperparameter sets).
+        signal_var: ``sigma_f^2``, scalar or ``[...]``; or ``log_signal_var`` (``log sigma_f^2``)
+            instead: exactly one of the two.
+        exact_diagonal: squared distances by explicit differences for blocks of up to ``2^20``
+            entries, so that ``k(x, x) = sigma_f^2`` exactly (needed by the 1e-14 regulariser of the
+            noise-free GP-SSM); larger blocks, and ``False``, use the expansion
+            ``|a|^2 + |b|^2 - 2 a.b`` centred on the mean of ``x2`` (:func:`scaled_sqdist`).
+
+    Returns:
+        ``[..., n, m]``. Outside autograd and without ``exact_diagonal`` the exponent
+        ``a.b - |a|^2/2 - |b|^2/2 + log sigma_f^2`` is built in one buffer after a single GEMM and
+        clamped at ``log sigma_f^2`` (so ``k <= sigma_f^2``).
+    """
+    if (signal_var is None) == (log_signal_var is None):
+        raise ValueError("se_ard_kernel: give exactly one of signal_var and log_signal_var")
+    ls = lengthscale.unsqueeze(-2)  # [..., 1, d]
+    z1, z2 = x1 / ls, x2 / ls
+    if signal_var is not None:
+        signal_var = torch.as_tensor(signal_var, dtype=z1.dtype, device=z1.device)
+    if exact_diagonal and z1.shape[-2] * z2.shape[-2] <= _DIFF_LIMIT:
+        diff = z1.unsqueeze(-2) - z2.unsqueeze(-3)
+        sq = (diff * diff).sum(-1)
+    elif exact_diagonal or torch.is_grad_enabled():
+        sq = scaled_sqdist(z1, z2)
+    else:
+        return _se_ard_inference(z1, z2, signal_var.log() if log_signal_var is None else log_signal_var)
+    sf2 = log_signal_var.exp() if signal_var is None else signal_var
+    return sf2[..., None, None] * torch.exp(-0.5 * sq)
+
+
+def _se_ard_inference(z1: Tensor, z2: Tensor, log_sf2: Tensor) -> Tensor:
+    """No-grad path of :func:`se_ard_kernel` on scaled inputs: one ``n x m`` buffer, 3 passes after the GEMM."""
+    c = z2.mean(-2, keepdim=True)
+    a = z1 - c
+    b = z2 - c
+    half_an = 0.5 * (a * a).sum(-1, keepdim=True)  # [..., n, 1]
+    log_sf2 = log_sf2[..., None, None]
+    row = log_sf2 - 0.5 * (b * b).sum(-1, keepdim=True).transpose(-1, -2)  # [..., 1, m]
+    bt = b.transpose(-1, -2)
+    if a.dim() == 2 and bt.dim() == 2 and row.dim() <= 2:
+        K = torch.addmm(row.reshape(1, -1), a, bt)
+    else:
+        shape = torch.broadcast_shapes(a.shape[:-2], bt.shape[:-2], row.shape[:-2])
+        K = torch.baddbmm(
+            row.expand(*shape, 1, bt.shape[-1]).reshape(-1, 1, bt.shape[-1]),
+            a.expand(*shape, *a.shape[-2:]).reshape(-1, *a.shape[-2:]),
+            bt.expand(*shape, *bt.shape[-2:]).reshape(-1, *bt.shape[-2:]),
+        ).reshape(*shape, a.shape[-2], bt.shape[-1])
+    K.sub_(half_an)
+    torch.minimum(K, log_sf2, out=K)  # exponent <= log sf^2 (rounding guard, k <= sf^2)
+    return K.exp_()
 
 
 def _positive_broadcast(value: float | Sequence[float] | Tensor, name: str, shape: torch.Size) -> Tensor:
@@ -145,7 +222,7 @@ class SEARDKernel(StationaryKernel):
 
     # ------------------------------------------------------------------ evaluation
     def forward(self, x1: Tensor, x2: Tensor) -> Tensor:
-        """Kernel matrix ``k(x1, x2)``, eq. (2).
+        """Kernel matrix ``k(x1, x2)``, eq. (2), by :func:`se_ard_kernel`.
 
         Args:
             x1: ``[n, d]`` (or ``[*batch, n, d]``); x2: ``[m, d]`` (or ``[*batch, m, d]``).
@@ -157,32 +234,9 @@ class SEARDKernel(StationaryKernel):
             raise ValueError(
                 f"kernel inputs must have last dimension d={self.input_dim}, got {tuple(x1.shape)} and {tuple(x2.shape)}"
             )
-        ls = self.lengthscale.to(x1.dtype).unsqueeze(-2)  # [*batch, 1, d]
-        z1, z2 = x1 / ls, x2 / ls
-        sf2 = (2.0 * self.raw_log_signal_std).exp().to(x1.dtype)
-        if torch.is_grad_enabled():
-            return sf2[..., None, None] * torch.exp(-0.5 * scaled_sqdist(z1, z2))
-        # inference path: one n x m buffer, 3 passes over it after the GEMM:
-        # log k = a.b - |a|^2/2 - |b|^2/2 + log sf^2  (centred as in scaled_sqdist)
-        c = z2.mean(-2, keepdim=True)
-        a = z1 - c
-        b = z2 - c
-        half_an = 0.5 * (a * a).sum(-1, keepdim=True)  # [..., n, 1]
-        log_sf2 = (2.0 * self.raw_log_signal_std).to(x1.dtype)[..., None, None]
-        row = log_sf2 - 0.5 * (b * b).sum(-1, keepdim=True).transpose(-1, -2)  # [..., 1, m]
-        bt = b.transpose(-1, -2)
-        if a.dim() == 2 and bt.dim() == 2 and row.dim() <= 2:
-            K = torch.addmm(row.reshape(1, -1), a, bt)
-        else:
-            shape = torch.broadcast_shapes(a.shape[:-2], bt.shape[:-2], row.shape[:-2])
-            K = torch.baddbmm(
-                row.expand(*shape, 1, bt.shape[-1]).reshape(-1, 1, bt.shape[-1]),
-                a.expand(*shape, *a.shape[-2:]).reshape(-1, *a.shape[-2:]),
-                bt.expand(*shape, *bt.shape[-2:]).reshape(-1, *bt.shape[-2:]),
-            ).reshape(*shape, a.shape[-2], bt.shape[-1])
-        K.sub_(half_an)
-        torch.minimum(K, log_sf2, out=K)  # exponent <= log sf^2 (rounding guard, k <= sf^2)
-        return K.exp_()
+        return se_ard_kernel(
+            x1, x2, self.lengthscale.to(x1.dtype), log_signal_var=(2.0 * self.raw_log_signal_std).to(x1.dtype)
+        )
 
     def diag(self, x: Tensor) -> Tensor:
         """Prior variance ``k(x, x) = sigma_f^2``, shape ``[*batch, n]`` for ``x [n, d]``."""

@@ -817,6 +817,10 @@ class LoGGP(nn.Module):
     def _kmat(self, Xs: Any, inv_ls: Any, sf2: float, centred: bool = False) -> Any:
         """Noise-free kernel matrix ``[n, n]`` of eq. (2) for one output.
 
+        In-place numpy fast path of :func:`rehyb_torch.gp.kernels.se_ard_kernel` (as are
+        :meth:`_kvec` and :meth:`_leaf_batch`); ``tests/gp/test_gp_kernel_floor.py`` checks that
+        they agree.
+
         ``exp(u_a.u_b - |u_a|^2/2 - |u_b|^2/2)`` with ``u = (x - mean) / l`` (one GEMM, in-place
         elementwise ops, the exponent clamped at 0).
         """

@@ -32,6 +32,8 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor
 
+from rehyb_torch.gp.kernels import se_ard_kernel
+
 __all__ = ["GPHyper", "LeafGP", "TreeStructure", "aggregate", "aggregate_batch"]
 
 
@@ -59,16 +61,13 @@ class GPHyper:
         return len(self.lengthscale)
 
     def kernel(self, X1: Tensor, X2: Tensor) -> Tensor:
-        """k(x, x') = sigma_f^2 exp(-sum_i (x_i - x'_i)^2 / (2 l_i^2)): ``[n, d], [m, d] -> [n, m]``."""
+        """k(x, x') of :func:`rehyb_torch.gp.kernels.se_ard_kernel` (exact diagonal): ``[n, d], [m, d] -> [n, m]``."""
         key = (X1.dtype, X1.device)
-        cache = self.__dict__.setdefault("_inv_ls", {})
-        inv = cache.get(key)
-        if inv is None:
-            inv = cache[key] = 1.0 / torch.tensor(self.lengthscale, dtype=X1.dtype, device=X1.device)
-        a = X1 * inv
-        b = X2 * inv
-        d2 = (a.unsqueeze(-2) - b.unsqueeze(-3)).pow(2).sum(-1)
-        return (self.signal_std**2) * torch.exp(-0.5 * d2)
+        cache = self.__dict__.setdefault("_ls", {})
+        ls = cache.get(key)
+        if ls is None:
+            ls = cache[key] = torch.tensor(self.lengthscale, dtype=X1.dtype, device=X1.device)
+        return se_ard_kernel(X1, X2, ls, self.signal_std**2, exact_diagonal=True)
 
     @property
     def kernel_lipschitz(self) -> float:
@@ -163,7 +162,11 @@ class LeafGP:
         return mean, var
 
     def _solve_k(self, x: Tensor, hyp: GPHyper) -> Tensor:
-        """v = L^{-1} k(X, x) for one input ``x [d]`` -> ``[n]``."""
+        """v = L^{-1} k(X, x) for one input ``x [d]`` -> ``[n]``.
+
+        The kernel row is the single-point fast path of :meth:`GPHyper.kernel` (one GEMV with
+        ``1 / l^2``, no ``[n, 1, d]`` difference tensor); the tests check that both agree.
+        """
         n = self.n
         key = (x.dtype, x.device)
         cache = hyp.__dict__.setdefault("_inv_ls2", {})

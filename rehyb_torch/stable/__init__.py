@@ -34,7 +34,7 @@ from rehyb_torch.stable.evaluation import (
     get_protocol,
     make_lyapunov,
 )
-from rehyb_torch.stable.gpssm import GPSSM, psd_cholesky, se_ard_kernel
+from rehyb_torch.stable.gpssm import GPSSM, psd_cholesky
 from rehyb_torch.stable.lyapunov import (
     LyapunovFunction,
     NonparametricLyapunov,
@@ -53,7 +53,6 @@ from rehyb_torch.stable.metrics import (
 
 __all__ = [
     "GPSSM",
-    "se_ard_kernel",
     "psd_cholesky",
     "LyapunovFunction",
     "NonparametricLyapunov",

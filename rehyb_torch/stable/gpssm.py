@@ -15,12 +15,10 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
+from rehyb_torch.gp.kernels import se_ard_kernel
 from rehyb_torch.gp.numerics import psd_cholesky as _gp_psd_cholesky
 
-__all__ = ["se_ard_kernel", "psd_cholesky", "GPSSM", "check_points"]
-
-
-_DIFF_LIMIT = 1 << 20
+__all__ = ["psd_cholesky", "GPSSM", "check_points"]
 
 
 def check_points(name: str, x: Any, dim: int | None = None, min_rows: int = 1) -> Tensor:
@@ -42,32 +40,6 @@ def check_points(name: str, x: Any, dim: int | None = None, min_rows: int = 1) -
     if not bool(torch.isfinite(x).all()):
         raise ValueError(f"{name} must be finite (no NaN or inf)")
     return x
-
-
-def se_ard_kernel(x1: Tensor, x2: Tensor, lengthscale: Tensor, signal_var: Tensor) -> Tensor:
-    """Squared-exponential ARD kernel, eq. (6): ``sf^2 exp(-1/2 sum_i ((x_i - x'_i) / l_i)^2)``.
-
-    Args:
-        x1: ``[..., n, d]``.
-        x2: ``[..., m, d]``.
-        lengthscale: ``[..., d]`` (positive).
-        signal_var: ``[...]`` the signal variance ``sigma_f^2``.
-
-    Returns:
-        ``[..., n, m]``. For blocks up to ``2^20`` entries (all training matrices here) squared
-        distances come from explicit differences (no ``|a|^2 + |b|^2 - 2ab`` cancellation), so
-        ``k(x, x) = sigma_f^2`` exactly; larger prediction blocks use the matmul expansion.
-    """
-    ls = lengthscale.unsqueeze(-2)
-    a = x1 / ls
-    b = x2 / ls
-    if a.shape[-2] * b.shape[-2] <= _DIFF_LIMIT:
-        diff = a.unsqueeze(-2) - b.unsqueeze(-3)
-        sq = (diff * diff).sum(-1)
-    else:  # large blocks: |a|^2 + |b|^2 - 2 a.b (memory O(n m), ~1e-14 relative error)
-        sq = (a * a).sum(-1, keepdim=True) + (b * b).sum(-1).unsqueeze(-2) - 2.0 * (a @ b.transpose(-1, -2))
-        sq = sq.clamp_min(0.0)
-    return signal_var[..., None, None] * torch.exp(-0.5 * sq)
 
 
 def psd_cholesky(
@@ -205,7 +177,7 @@ class GPSSM(nn.Module):
 
     def _kernel(self, x1: Tensor, x2: Tensor) -> Tensor:
         """``[d_out, n, m]`` kernel matrices of all output GPs."""
-        return se_ard_kernel(x1.unsqueeze(0), x2.unsqueeze(0), self.lengthscale, self.signal_var)
+        return se_ard_kernel(x1.unsqueeze(0), x2.unsqueeze(0), self.lengthscale, self.signal_var, exact_diagonal=True)
 
     def log_marginal_likelihood(self, X: Tensor, Y: Tensor, noise_var: float | None = None) -> Tensor:
         """Eq. (10) for each output GP: ``-1/2 y^T K^-1 y - 1/2 log|K| - N/2 log 2 pi``.

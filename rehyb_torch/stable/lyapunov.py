@@ -17,7 +17,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from rehyb_torch.stable.gpssm import check_points, psd_cholesky, se_ard_kernel
+from rehyb_torch.gp.kernels import se_ard_kernel
+from rehyb_torch.stable.gpssm import check_points, psd_cholesky
 
 __all__ = ["PDMatrix", "LyapunovFunction", "ParametricLyapunov", "NonparametricLyapunov", "WSAQFLyapunov", "SOSLyapunov"]
 
@@ -356,7 +357,7 @@ class NonparametricLyapunov(LyapunovFunction):
         of its proof). ``[M, d]`` x2 -> ``[M, M]``."""
         M = x_k.shape[0]
         Zs = torch.cat([x_k, x_k1])
-        K = se_ard_kernel(Zs, Zs, self.lengthscale, self.signal_var)
+        K = se_ard_kernel(Zs, Zs, self.lengthscale, self.signal_var, exact_diagonal=True)
         k11, k12, k21, k22 = K[:M, :M], K[:M, M:], K[M:, :M], K[M:, M:]
         kap = k11 - k21 - k12 + k22
         return 0.5 * (kap + kap.T)
@@ -380,7 +381,7 @@ class NonparametricLyapunov(LyapunovFunction):
             ls, sf2, _, Zs = self._frozen
             k = self._kernel_scaled(xf / ls, Zs, sf2)
         else:
-            k = se_ard_kernel(xf, self.Z, self.lengthscale, self.signal_var)
+            k = se_ard_kernel(xf, self.Z, self.lengthscale, self.signal_var, exact_diagonal=True)
         return (k @ self.w).reshape(batch)
 
     def value_and_grad(self, x: Tensor) -> tuple[Tensor, Tensor]:
@@ -412,7 +413,7 @@ class NonparametricLyapunov(LyapunovFunction):
     @staticmethod
     def _kernel_scaled(a: Tensor, b: Tensor, sf2: Tensor) -> Tensor:
         """SE kernel eq. (6) on pre-scaled inputs ``a [n, d]``, ``b [U, d]`` -> ``[n, U]``."""
-        return se_ard_kernel(a, b, torch.ones(a.shape[-1], dtype=a.dtype, device=a.device), sf2)
+        return se_ard_kernel(a, b, torch.ones(a.shape[-1], dtype=a.dtype, device=a.device), sf2, exact_diagonal=True)
 
     def freeze(self) -> None:
         """Cache length-scales, sigma_f^2, P0 and the scaled data (used by the control solver)."""

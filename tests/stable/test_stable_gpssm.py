@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from rehyb_torch.stable.data import lasa_names, load_lasa_shape, make_pairs, single_pattern_names, thin_trajectories
-from rehyb_torch.stable.gpssm import GPSSM, psd_cholesky, se_ard_kernel
+from rehyb_torch.stable.gpssm import GPSSM, psd_cholesky
 
 
 def _np_kernel(a, b, ls, sf2):
@@ -92,16 +92,6 @@ def test_log_marginal_likelihood_matches_numpy():
         y = Y[:, i].numpy()
         ref = -0.5 * y @ np.linalg.solve(K, y) - 0.5 * np.linalg.slogdet(K)[1] - 15 * math.log(2 * math.pi)
         assert lml[i] == pytest.approx(ref, rel=1e-10)
-
-
-def test_kernel_paths_agree():
-    g = torch.Generator().manual_seed(2)
-    a = torch.randn(1100, 2, generator=g, dtype=torch.float64)
-    b = torch.randn(1000, 2, generator=g, dtype=torch.float64)
-    ls = torch.tensor([0.7, 1.9], dtype=torch.float64)
-    big = se_ard_kernel(a, b, ls, torch.tensor(2.0, dtype=torch.float64))  # matmul path (> 2^20)
-    small = torch.cat([se_ard_kernel(a[i : i + 100], b, ls, torch.tensor(2.0, dtype=torch.float64)) for i in range(0, 1100, 100)])
-    assert (big - small).abs().max() < 1e-12
 
 
 def test_psd_cholesky_escalates_and_bounds():
