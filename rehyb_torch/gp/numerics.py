@@ -6,6 +6,8 @@ All solves in :mod:`rehyb_torch.gp` go through a Cholesky factor of the regulari
 
 from __future__ import annotations
 
+import math
+import warnings
 from typing import Sequence
 
 import torch
@@ -22,7 +24,11 @@ __all__ = [
     "check_matrix",
     "check_positive",
     "default_jitter",
+    "jitter_events",
 ]
+
+#: Number of :func:`psd_cholesky` calls, process-wide, that needed jitter beyond the regulariser.
+jitter_events = 0
 
 
 class CholeskyError(ValueError):
@@ -89,10 +95,14 @@ def psd_cholesky(
     growth: float = 10.0,
     name: str = "matrix",
     check_finite: bool = True,
+    regulariser: float = 0.0,
+    warn: bool = False,
 ) -> tuple[Tensor, Tensor]:
     """Lower Cholesky factor of a (batch of) symmetric positive (semi-)definite matrices.
 
-    First tries the plain factorisation. If it fails for any batch element, a diagonal jitter
+    The one Cholesky entry point of the package (exact GP, GP-SSM, Lyapunov functions). A fixed
+    ``regulariser`` (e.g. the 1e-14 of paper 2) is always added to the diagonal first. Then the
+    plain factorisation is tried. If it fails for any batch element, a diagonal jitter
     ``eps * mean(diag(A))`` is added with ``eps = jitter * growth**k``, ``k = 0 .. max_tries - 1``
     (bounded escalation; each try only touches the failing batch elements). If the matrix is still
     not positive definite, a :class:`CholeskyError` (a ``ValueError``) is raised that names the
@@ -106,25 +116,34 @@ def psd_cholesky(
         name: name used in the error message.
         check_finite: scan ``A`` for NaN/inf first (``False``: only the factor's diagonal is
             checked, which any NaN in the lower triangle reaches).
+        regulariser: absolute diagonal always added (>= 0, included in ``added``).
+        warn: issue a :class:`NumericalWarning` naming ``name`` when jitter beyond the
+            regulariser was needed (callers that report it themselves leave this off).
 
     Returns:
         ``(L, added)`` with ``L`` of shape ``[..., n, n]`` (lower triangular, ``L L^T = A + added I``)
-        and ``added`` of shape ``[...]``: the absolute jitter added per batch element (0 if none).
+        and ``added`` of shape ``[...]``: the absolute diagonal added per batch element
+        (``regulariser`` plus the escalated jitter; 0 if none). Every escalation is counted in
+        :data:`jitter_events`.
     """
     if A.dim() < 2 or A.shape[-1] != A.shape[-2]:
         raise ValueError(f"{name}: expected a square matrix of shape [..., n, n], got {tuple(A.shape)}")
     if check_finite and not torch.isfinite(A).all():
         raise ValueError(f"{name}: contains NaN or inf entries (shape {tuple(A.shape)})")
+    if not (regulariser >= 0.0 and math.isfinite(regulariser)):
+        raise ValueError(f"regulariser must be finite and >= 0, got {regulariser!r}")
     n = A.shape[-1]
     batch = A.shape[:-2]
     added = torch.zeros(batch, dtype=A.dtype, device=A.device)
     if n == 0:
         return A.clone(), added
+    if regulariser > 0.0:
+        A = A + regulariser * torch.eye(n, dtype=A.dtype, device=A.device)
     L, info = torch.linalg.cholesky_ex(A)
     if not check_finite and not torch.isfinite(L.diagonal(dim1=-2, dim2=-1)).all():
         raise ValueError(f"{name}: contains NaN or inf entries (shape {tuple(A.shape)})")
     if not bool((info != 0).any()):
-        return L, added
+        return L, added + regulariser
     eps0 = default_jitter(A.dtype) if jitter is None else float(jitter)
     diag_mean = A.diagonal(dim1=-2, dim2=-1).abs().mean(-1).clamp_min(torch.finfo(A.dtype).tiny)
     eye = torch.eye(n, dtype=A.dtype, device=A.device)
@@ -141,7 +160,16 @@ def psd_cholesky(
             added = torch.where(newly_ok, jit, added)
         failed = failed & (info_k != 0)
         if not bool(failed.any()):
-            return L, added
+            global jitter_events
+            jitter_events += 1
+            if warn:
+                warnings.warn(
+                    f"{name} of size {n}x{n}: added diagonal jitter up to {float(added.max()):.1e} "
+                    f"(beyond the regulariser {regulariser:.1e}); the matrix is not numerically positive definite",
+                    NumericalWarning,
+                    stacklevel=2,
+                )
+            return L, added + regulariser
     # Estimate the smallest eigenvalue of the failing elements for the error message.
     with torch.no_grad():
         sym = 0.5 * (A + A.transpose(-1, -2))

@@ -34,7 +34,7 @@ from rehyb_torch.stable.evaluation import (
     get_protocol,
     make_lyapunov,
 )
-from rehyb_torch.stable.gpssm import GPSSM, psd_cholesky
+from rehyb_torch.stable.gpssm import GPSSM
 from rehyb_torch.stable.lyapunov import (
     LyapunovFunction,
     NonparametricLyapunov,
@@ -53,7 +53,6 @@ from rehyb_torch.stable.metrics import (
 
 __all__ = [
     "GPSSM",
-    "psd_cholesky",
     "LyapunovFunction",
     "NonparametricLyapunov",
     "WSAQFLyapunov",

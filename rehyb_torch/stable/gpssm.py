@@ -16,9 +16,12 @@ import torch
 from torch import Tensor, nn
 
 from rehyb_torch.gp.kernels import se_ard_kernel
-from rehyb_torch.gp.numerics import psd_cholesky as _gp_psd_cholesky
+from rehyb_torch.gp.numerics import psd_cholesky
 
-__all__ = ["psd_cholesky", "GPSSM", "check_points"]
+__all__ = ["GPSSM", "check_points"]
+
+#: jitter escalations of :func:`~rehyb_torch.gp.numerics.psd_cholesky` after the 1e-14 regulariser
+MAX_JITTER_TRIES = 12
 
 
 def check_points(name: str, x: Any, dim: int | None = None, min_rows: int = 1) -> Tensor:
@@ -42,29 +45,6 @@ def check_points(name: str, x: Any, dim: int | None = None, min_rows: int = 1) -
     return x
 
 
-def psd_cholesky(
-    K: Tensor, regulariser: float, max_tries: int = 12, growth: float = 10.0
-) -> tuple[Tensor, Tensor]:
-    """Cholesky factor of ``K + jitter I``: the paper's diagonal regulariser (1e-14) first, then the
-    bounded jitter escalation of :func:`rehyb_torch.gp.psd_cholesky` if the factorisation fails.
-
-    Args:
-        K: ``[..., n, n]`` symmetric positive semi-definite.
-        regulariser: diagonal regulariser always added (> 0).
-        max_tries, growth: jitter escalation (relative to the mean diagonal, see the GP core).
-
-    Returns:
-        ``(L [..., n, n], jitter [...])`` with ``L L^T = K + jitter I``.
-
-    Raises:
-        ValueError: if ``K`` is not finite, or no jitter within the bound gives a factorisation
-            (the message names the matrix size and its smallest eigenvalue estimate).
-    """
-    eye = torch.eye(K.shape[-1], dtype=K.dtype, device=K.device)
-    L, added = _gp_psd_cholesky(K + regulariser * eye, max_tries=max_tries, growth=growth, name="GP-SSM kernel matrix")
-    return L, added + regulariser
-
-
 class GPSSM(nn.Module):
     """Noise-free GP state-space model ``x_{k+1} = mu(x_k)`` (eqs. (7)-(11)).
 
@@ -76,7 +56,8 @@ class GPSSM(nn.Module):
     Args:
         state_dim: ``d``.
         regulariser: diagonal added to ``K_i`` for the final model (paper 1e-14); escalated by
-            :func:`psd_cholesky` only if the factorisation fails (the used value is in ``jitter``).
+            :func:`~rehyb_torch.gp.numerics.psd_cholesky` only if the factorisation fails (the used
+            value is in ``jitter``).
         fit_noise_var: noise variance (relative to ``sigma_f^2``) used while maximising eq. (10);
             the noise-free likelihood is numerically singular for smooth data, so hyperparameter
             fitting uses this floor and the final model the regulariser.
@@ -333,7 +314,7 @@ class GPSSM(nn.Module):
     @torch.no_grad()
     def _condition(self, X: Tensor, Y: Tensor) -> None:
         K = self._kernel(X, X)
-        L, jitter = psd_cholesky(K, self.regulariser)
+        L, jitter = psd_cholesky(K, regulariser=self.regulariser, max_tries=MAX_JITTER_TRIES, name="GP-SSM kernel matrix")
         alpha = torch.cholesky_solve((Y - self._mean(X)).T.unsqueeze(-1), L).squeeze(-1)  # [d, N]
         if not bool(torch.isfinite(alpha).all()):
             raise ValueError("conditioning produced non-finite weights; data may contain repeated inputs")

@@ -18,7 +18,8 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from rehyb_torch.gp.kernels import se_ard_kernel
-from rehyb_torch.stable.gpssm import check_points, psd_cholesky
+from rehyb_torch.gp.numerics import psd_cholesky
+from rehyb_torch.stable.gpssm import MAX_JITTER_TRIES, check_points
 
 __all__ = ["PDMatrix", "LyapunovFunction", "ParametricLyapunov", "NonparametricLyapunov", "WSAQFLyapunov", "SOSLyapunov"]
 
@@ -365,7 +366,7 @@ class NonparametricLyapunov(LyapunovFunction):
     def negative_log_likelihood(self, x_k: Tensor, x_k1: Tensor) -> Tensor:
         """Negative of eq. (18): ``1/2 l^T kappa^-1 l + 1/2 log|kappa| + M/2 log 2 pi`` (scalar)."""
         kap = self.kappa(x_k, x_k1)
-        _, jit_t = psd_cholesky(kap.detach(), self.regulariser)
+        _, jit_t = psd_cholesky(kap.detach(), regulariser=self.regulariser, max_tries=MAX_JITTER_TRIES, name="kappa (eq. (15))")
         jit = float(jit_t)
         L = torch.linalg.cholesky(kap + jit * torch.eye(kap.shape[0], dtype=kap.dtype, device=kap.device))
         y = self.stage_cost(x_k1).unsqueeze(-1)
@@ -513,7 +514,7 @@ class NonparametricLyapunov(LyapunovFunction):
     @torch.no_grad()
     def _condition(self, x_k: Tensor, x_k1: Tensor) -> None:
         kap = self.kappa(x_k, x_k1)
-        L, jit = psd_cholesky(kap, self.regulariser)
+        L, jit = psd_cholesky(kap, regulariser=self.regulariser, max_tries=MAX_JITTER_TRIES, name="kappa (eq. (15))")
         lam = torch.cholesky_solve(self.stage_cost(x_k1).unsqueeze(-1), L).squeeze(-1)
         if not bool(torch.isfinite(lam).all()):
             raise ValueError("eq. (14) produced non-finite weights; check for repeated pairs")

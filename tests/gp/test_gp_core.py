@@ -244,6 +244,29 @@ def test_psd_cholesky_jitter_and_error():
     assert torch.equal(L[0], torch.eye(6, dtype=D64))
 
 
+def test_psd_cholesky_regulariser_warning_and_counter():
+    import warnings
+
+    from rehyb_torch.gp import numerics
+
+    ones = torch.diag(torch.tensor([1.0, -1e-10], dtype=D64))  # the 1e-14 regulariser alone does not factorise it
+    before = numerics.jitter_events
+    with pytest.warns(numerics.NumericalWarning, match="rank-one"):
+        L, added = psd_cholesky(ones, regulariser=1e-14, name="rank-one", warn=True)
+    assert numerics.jitter_events == before + 1
+    assert added.item() > 1e-14
+    torch.testing.assert_close(L @ L.T, ones + added * torch.eye(2, dtype=D64))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # a regulariser that suffices is no jitter event
+        L, added = psd_cholesky(torch.eye(3, dtype=D64), regulariser=1e-14, warn=True)
+    assert added.item() == 1e-14 and numerics.jitter_events == before + 1
+    torch.testing.assert_close(L, (1.0 + 1e-14) ** 0.5 * torch.eye(3, dtype=D64))
+    with pytest.raises(ValueError, match="positive definite"):
+        psd_cholesky(-torch.eye(3, dtype=D64), regulariser=1e-14, max_tries=2)
+    with pytest.raises(ValueError, match="regulariser"):
+        psd_cholesky(torch.eye(2, dtype=D64), regulariser=-1.0)
+
+
 def test_swapping_the_mean_callable_refreshes_the_cache():
     X, Y, Xs = _data(p=1)
     gp = _make_gp(3, 1, LS[:1], SF[:1], SN[:1]).set_data(X, Y)

@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from rehyb_torch.stable.data import lasa_names, load_lasa_shape, make_pairs, single_pattern_names, thin_trajectories
-from rehyb_torch.stable.gpssm import GPSSM, psd_cholesky
+from rehyb_torch.stable.gpssm import GPSSM
 
 
 def _np_kernel(a, b, ls, sf2):
@@ -92,14 +92,6 @@ def test_log_marginal_likelihood_matches_numpy():
         y = Y[:, i].numpy()
         ref = -0.5 * y @ np.linalg.solve(K, y) - 0.5 * np.linalg.slogdet(K)[1] - 15 * math.log(2 * math.pi)
         assert lml[i] == pytest.approx(ref, rel=1e-10)
-
-
-def test_psd_cholesky_escalates_and_bounds():
-    A = torch.ones(4, 4, dtype=torch.float64)  # rank one
-    L, jit = psd_cholesky(A, 1e-14)
-    assert torch.allclose(L @ L.T, A + jit * torch.eye(4, dtype=torch.float64))
-    with pytest.raises(ValueError, match="positive definite"):
-        psd_cholesky(-torch.eye(3, dtype=torch.float64), 1e-14, max_tries=2)
 
 
 def test_bad_input_rejected_and_model_unchanged(fitted):

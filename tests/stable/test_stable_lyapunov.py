@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 import torch
 
-from rehyb_torch.stable.gpssm import psd_cholesky
+from rehyb_torch.gp import psd_cholesky
+from rehyb_torch.stable.gpssm import MAX_JITTER_TRIES
 from rehyb_torch.stable.lyapunov import LyapunovFunction, NonparametricLyapunov, PDMatrix, SOSLyapunov, WSAQFLyapunov
 
 
@@ -63,7 +64,7 @@ def test_nll_matches_eq18_numpy(sshape, fitted):
     kap = V.kappa(xa, xb).detach().numpy()
     lv = V.stage_cost(xb).detach().numpy()
     got = float(V.negative_log_likelihood(xa, xb).detach())
-    _, jit = psd_cholesky(torch.as_tensor(kap), V.regulariser)  # same bounded jitter as the model
+    _, jit = psd_cholesky(torch.as_tensor(kap), regulariser=V.regulariser, max_tries=MAX_JITTER_TRIES)  # same bounded jitter as the model
     kj = kap + float(jit) * np.eye(30)
     ref = 0.5 * lv @ np.linalg.solve(kj, lv) + 0.5 * np.linalg.slogdet(kj)[1] + 15 * math.log(2 * math.pi)
     assert got == pytest.approx(ref, rel=1e-6)
