@@ -188,8 +188,11 @@ def check_finite(x: Tensor, name: str) -> None:
         raise ValueError(f"{name} contains NaN or inf values (shape {tuple(x.shape)}); all entries must be finite")
 
 
-def check_matrix(x: Tensor, name: str, cols: int | None = None, min_rows: int = 0) -> None:
-    """Raise ``ValueError`` unless ``x`` is a finite ``[n, cols]`` tensor with ``n >= min_rows``."""
+def check_matrix(x: Tensor, name: str, cols: int | None = None, min_rows: int = 0) -> Tensor:
+    """The input validator of the GP models: ``x`` must be a finite floating ``[n, cols]`` tensor
+    with ``n >= min_rows``; otherwise ``ValueError`` naming ``name`` and the expected shape.
+
+    Returns ``x`` unchanged (no copy, no dtype conversion)."""
     if not isinstance(x, Tensor):
         raise ValueError(f"{name} must be a torch.Tensor of shape [n, {cols if cols is not None else 'd'}], got {type(x).__name__}")
     if x.dim() != 2 or (cols is not None and x.shape[1] != cols):
@@ -201,6 +204,7 @@ def check_matrix(x: Tensor, name: str, cols: int | None = None, min_rows: int = 
     if not x.is_floating_point():
         raise ValueError(f"{name} must be a floating point tensor, got dtype {x.dtype}")
     check_finite(x, name)
+    return x
 
 
 def check_positive(value: Tensor | float | Sequence[float], name: str) -> Tensor:

@@ -10,39 +10,17 @@ regulariser, 1e-14 in the paper).
 from __future__ import annotations
 
 import math
-from typing import Any
 
 import torch
 from torch import Tensor, nn
 
 from rehyb_torch.gp.kernels import se_ard_kernel
-from rehyb_torch.gp.numerics import psd_cholesky
+from rehyb_torch.gp.numerics import check_matrix, psd_cholesky
 
-__all__ = ["GPSSM", "check_points"]
+__all__ = ["GPSSM"]
 
 #: jitter escalations of :func:`~rehyb_torch.gp.numerics.psd_cholesky` after the 1e-14 regulariser
 MAX_JITTER_TRIES = 12
-
-
-def check_points(name: str, x: Any, dim: int | None = None, min_rows: int = 1) -> Tensor:
-    """Validate a ``[N, d]`` point matrix: a finite real tensor with ``d == dim`` and ``N >= min_rows``.
-
-    Raises:
-        ValueError: naming ``name`` and the expected shape, for a wrong type, shape, NaN or inf.
-    """
-    if not isinstance(x, Tensor):
-        raise ValueError(f"{name} must be a torch.Tensor of shape [N, d], got {type(x).__name__}")
-    if x.dim() != 2:
-        raise ValueError(f"{name} must have shape [N, d], got {tuple(x.shape)}")
-    if dim is not None and x.shape[1] != dim:
-        raise ValueError(f"{name} must have shape [N, {dim}], got {tuple(x.shape)}")
-    if x.shape[0] < min_rows:
-        raise ValueError(f"{name} must have at least {min_rows} rows, got {x.shape[0]}")
-    if not (x.is_floating_point()):
-        raise ValueError(f"{name} must be a floating point tensor, got {x.dtype}")
-    if not bool(torch.isfinite(x).all()):
-        raise ValueError(f"{name} must be finite (no NaN or inf)")
-    return x
 
 
 class GPSSM(nn.Module):
@@ -203,8 +181,8 @@ class GPSSM(nn.Module):
             ValueError: bad shapes / non-finite data; the model is left unchanged.
         """
         d = self.state_dim
-        check_points("x_k", x_k, d)
-        check_points("x_k1", x_k1, d)
+        check_matrix(x_k, "x_k", d, min_rows=1)
+        check_matrix(x_k1, "x_k1", d, min_rows=1)
         if x_k.shape != x_k1.shape:
             raise ValueError(f"x_k and x_k1 must have the same shape [M, {d}], got {tuple(x_k.shape)} and {tuple(x_k1.shape)}")
         dtype, dev = self.log_signal_std.dtype, self.log_signal_std.device

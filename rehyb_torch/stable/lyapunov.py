@@ -18,8 +18,8 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from rehyb_torch.gp.kernels import se_ard_kernel
-from rehyb_torch.gp.numerics import psd_cholesky
-from rehyb_torch.stable.gpssm import MAX_JITTER_TRIES, check_points
+from rehyb_torch.gp.numerics import check_matrix, psd_cholesky
+from rehyb_torch.stable.gpssm import MAX_JITTER_TRIES
 
 __all__ = ["PDMatrix", "LyapunovFunction", "ParametricLyapunov", "NonparametricLyapunov", "WSAQFLyapunov", "SOSLyapunov"]
 
@@ -77,8 +77,8 @@ class LyapunovFunction(nn.Module):
         self.train_seconds = float("nan")
 
     def _check_pairs(self, x_k: Tensor, x_k1: Tensor) -> tuple[Tensor, Tensor]:
-        check_points("x_k", x_k, self.state_dim)
-        check_points("x_k1", x_k1, self.state_dim)
+        check_matrix(x_k, "x_k", self.state_dim, min_rows=1)
+        check_matrix(x_k1, "x_k1", self.state_dim, min_rows=1)
         if x_k.shape != x_k1.shape:
             raise ValueError(
                 f"x_k and x_k1 must have the same shape [M, {self.state_dim}], got {tuple(x_k.shape)} and {tuple(x_k1.shape)}"

@@ -102,7 +102,7 @@ def test_bad_input_rejected_and_model_unchanged(fitted):
     bad[2, 1] = float("nan")
     with pytest.raises(ValueError, match="x_k1"):
         nominal.fit(x, bad)
-    with pytest.raises(ValueError, match=r"x_k must have shape \[N, 2\]"):
+    with pytest.raises(ValueError, match=r"x_k must have shape \[n, 2\]"):
         nominal.fit(torch.zeros(5, 3, dtype=torch.float64), x)
     with pytest.raises(ValueError, match="same shape"):
         nominal.fit(x, x[:4])
