@@ -9,7 +9,9 @@
   ``eta+ = 1.2``, ``eta- = 0.5``, initial step 0.1, step bounds ``[1e-6, 50]``. It is the "Rprop-"
   variant (no weight backtracking; after a sign change the gradient is treated as 0), the same rule
   as :class:`torch.optim.Rprop`, but functional, batched over any leading dimensions (e.g. over many
-  local models at once) and ascending the likelihood.
+  local models at once) and ascending the likelihood. The LoG-GP's per-leaf step
+  (``LoGGP._hyper_step``) is the in-place numpy form of :func:`rprop_step` with the same constants
+  (:data:`RPROP_ETA_PLUS`, :data:`RPROP_ETA_MINUS`); the tests check that both give the same step.
 """
 
 from __future__ import annotations
@@ -25,7 +27,10 @@ from torch import Tensor, nn
 from ._state import TransactionalLoad
 from .exact import ExactGP
 
-__all__ = ["fit_hyperparameters", "FitResult", "rprop_step", "RPROPState"]
+__all__ = ["fit_hyperparameters", "FitResult", "rprop_step", "RPROPState", "RPROP_ETA_PLUS", "RPROP_ETA_MINUS"]
+
+#: RPROP step growth / shrink factors (the LoG-GP Simulink block's values, eq. (8)).
+RPROP_ETA_PLUS, RPROP_ETA_MINUS = 1.2, 0.5
 
 
 def rprop_step(
@@ -34,8 +39,8 @@ def rprop_step(
     prev_grad: Tensor,
     step_size: Tensor,
     *,
-    eta_plus: float = 1.2,
-    eta_minus: float = 0.5,
+    eta_plus: float = RPROP_ETA_PLUS,
+    eta_minus: float = RPROP_ETA_MINUS,
     step_min: float = 1e-6,
     step_max: float = 50.0,
     maximize: bool = True,
@@ -83,8 +88,8 @@ class RPROPState(TransactionalLoad, nn.Module):
         self,
         shape: torch.Size | tuple[int, ...],
         step_init: float = 0.1,
-        eta_plus: float = 1.2,
-        eta_minus: float = 0.5,
+        eta_plus: float = RPROP_ETA_PLUS,
+        eta_minus: float = RPROP_ETA_MINUS,
         step_min: float = 1e-6,
         step_max: float = 50.0,
         dtype: torch.dtype = torch.float64,

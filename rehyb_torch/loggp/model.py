@@ -40,6 +40,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from ..gp.optim import RPROP_ETA_MINUS, RPROP_ETA_PLUS
 from ._backend import BlasThreadLimit, NumpyBackend, TorchBackend
 
 __all__ = ["LoGGP"]
@@ -48,8 +49,9 @@ _SLOT_BUFFERS = ("X", "Y", "L", "z", "count", "log_ls", "log_sf", "log_sn", "rp_
 _NODE_BUFFERS = ("split_dim", "split_val", "overlap", "child", "parent", "node_slot")
 _POOL = 1024
 
-# RPROP constants of the authors' Simulink block (see docs/loggp.md)
-_ETA_PLUS, _ETA_MINUS = 1.2, 0.5
+# RPROP constants of the authors' Simulink block (see docs/loggp.md); _hyper_step is the in-place
+# numpy form of rehyb_torch.gp.optim.rprop_step
+_ETA_PLUS, _ETA_MINUS = RPROP_ETA_PLUS, RPROP_ETA_MINUS
 
 
 def _as_float_tuple(v: Any, n: int, name: str) -> list[float]:

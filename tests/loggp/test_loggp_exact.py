@@ -205,3 +205,27 @@ def test_cached_kernel_matrix_path_equals_recomputation() -> None:
     assert a._kf == [0, 80]
     for k in ("log_ls", "log_sf", "log_sn", "L", "z", "rp_step"):
         assert torch.allclose(getattr(a, k), getattr(b, k), atol=1e-10, rtol=0), k
+
+
+def test_hyper_step_is_the_floor_rprop_step() -> None:
+    """``LoGGP._hyper_step`` (in-place numpy RPROP of eq. (8)) equals ``rehyb_torch.gp.rprop_step``
+    on the same gradient, followed by the model's hyperparameter box."""
+    from rehyb_torch.gp import rprop_step
+
+    X, Y = _data(30, seed=4)
+    m = LoGGP(D, P, n_bar=60, lengthscale=torch.tensor(LS), signal_std=torch.tensor(SF), noise_std=torch.tensor(SN),
+              hyper_update="rprop", backend="numpy")
+    m.update(torch.tensor(X), torch.tensor(Y))  # one leaf, 30 RPROP steps already taken
+    a, s, d = m._a, 0, D
+    theta = np.concatenate([a["log_ls"][s], a["log_sf"][s][:, None], a["log_sn"][s][:, None]], 1).copy()
+    prev, step = a["rp_prev"][s].copy(), a["rp_step"][s].copy()
+    G = np.stack([m._lml_grad(s, i) for i in range(P)])
+    assert m._hyper_step(s)
+    new, g_eff, new_step = rprop_step(torch.tensor(theta), torch.tensor(G), torch.tensor(prev), torch.tensor(step),
+                                      step_min=m.rprop_step_bounds[0], step_max=m.rprop_step_bounds[1])
+    new = torch.minimum(torch.maximum(new, m.theta_lo), m.theta_hi).numpy()
+    got = np.concatenate([a["log_ls"][s], a["log_sf"][s][:, None], a["log_sn"][s][:, None]], 1)
+    np.testing.assert_allclose(got, new, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(a["rp_step"][s], new_step.numpy(), rtol=1e-14)
+    np.testing.assert_allclose(a["rp_prev"][s], g_eff.numpy(), rtol=1e-8, atol=1e-10)
+    assert (np.sign(prev * G) < 0).any() or (np.sign(prev * G) > 0).any()  # the step rule was exercised
