@@ -23,6 +23,7 @@ from torch import Tensor, nn
 
 from ..threads import hot_path
 from ._state import TransactionalLoad
+from .constraints import Positive, register_constraint
 from .kernels import SEARDKernel, StationaryKernel
 from .numerics import (
     CholeskyError,
@@ -106,6 +107,7 @@ class ExactGP(TransactionalLoad, nn.Module):
             raise ValueError(f"kernel.batch_shape must be () or ({output_dim},), got {kb}")
         self.kernel = kernel
         self.raw_log_noise_std = nn.Parameter(torch.zeros(output_dim, dtype=dtype, device=device))
+        register_constraint(self, "raw_log_noise_std", Positive())
         self.noise_std = noise_std
         if mean is not None and not callable(mean):
             raise ValueError(f"mean must be an nn.Module or a callable [n, d] -> [n, p], got {type(mean).__name__}")
@@ -134,7 +136,7 @@ class ExactGP(TransactionalLoad, nn.Module):
     @property
     def noise_std(self) -> Tensor:
         """Observation noise standard deviation ``sigma_on``, shape ``[p]``."""
-        return self.raw_log_noise_std.exp()
+        return self.raw_log_noise_std_constraint.transform(self.raw_log_noise_std)
 
     @noise_std.setter
     def noise_std(self, value: float | Tensor) -> None:
@@ -144,7 +146,7 @@ class ExactGP(TransactionalLoad, nn.Module):
         except RuntimeError as e:
             raise ValueError(f"noise_std must be a scalar or of shape [{self.output_dim}], got {tuple(t.shape)}") from e
         with torch.no_grad():
-            self.raw_log_noise_std.copy_(t.log())
+            self.raw_log_noise_std.copy_(self.raw_log_noise_std_constraint.inverse_transform(t))
 
     @property
     def num_data(self) -> int:

@@ -25,6 +25,7 @@ import torch
 from torch import Tensor, nn
 
 from ._state import TransactionalLoad
+from .constraints import Positive, register_constraint
 from .numerics import check_positive
 
 __all__ = ["StationaryKernel", "SEARDKernel", "scaled_sqdist", "se_ard_kernel"]
@@ -181,18 +182,20 @@ class SEARDKernel(StationaryKernel):
             torch.zeros(*self.batch_shape, input_dim, dtype=dtype, device=device)
         )
         self.raw_log_signal_std = nn.Parameter(torch.zeros(self.batch_shape, dtype=dtype, device=device))
+        register_constraint(self, "raw_log_lengthscale", Positive())
+        register_constraint(self, "raw_log_signal_std", Positive())
         self.set_hyperparameters(lengthscale=lengthscale, signal_std=signal_std)
 
     # ------------------------------------------------------------------ hyperparameters
     @property
     def lengthscale(self) -> Tensor:
         """Length scales ``l``, shape ``[*batch, d]``."""
-        return self.raw_log_lengthscale.exp()
+        return self.raw_log_lengthscale_constraint.transform(self.raw_log_lengthscale)
 
     @property
     def signal_std(self) -> Tensor:
         """Signal standard deviation ``sigma_f``, shape ``[*batch]``."""
-        return self.raw_log_signal_std.exp()
+        return self.raw_log_signal_std_constraint.transform(self.raw_log_signal_std)
 
     @lengthscale.setter
     def lengthscale(self, value: float | Sequence[float] | Tensor) -> None:
@@ -216,9 +219,9 @@ class SEARDKernel(StationaryKernel):
         new_sf = None if signal_std is None else _positive_broadcast(signal_std, "signal_std", self.raw_log_signal_std.shape)
         with torch.no_grad():
             if new_ls is not None:
-                self.raw_log_lengthscale.copy_(new_ls.log())
+                self.raw_log_lengthscale.copy_(self.raw_log_lengthscale_constraint.inverse_transform(new_ls))
             if new_sf is not None:
-                self.raw_log_signal_std.copy_(new_sf.log())
+                self.raw_log_signal_std.copy_(self.raw_log_signal_std_constraint.inverse_transform(new_sf))
 
     # ------------------------------------------------------------------ evaluation
     def forward(self, x1: Tensor, x2: Tensor) -> Tensor:

@@ -14,6 +14,7 @@ import math
 import torch
 from torch import Tensor, nn
 
+from rehyb_torch.gp.constraints import Interval, register_constraint
 from rehyb_torch.gp.kernels import se_ard_kernel
 from rehyb_torch.gp.numerics import check_matrix, psd_cholesky
 
@@ -100,9 +101,10 @@ class GPSSM(nn.Module):
         self.regulariser = float(regulariser)
         self.fit_noise_var = float(fit_noise_var)
         d = state_dim
-        u = (lengthscale - lo) / (hi - lo)
-        self._raw_init = math.log(u / (1 - u))  # start of every eq. (10) fit
+        bounded = Interval(lo, hi)
+        self._raw_init = bounded.inverse_transform(float(lengthscale))  # start of every eq. (10) fit
         self.raw_lengthscale = nn.Parameter(torch.full((d, d), self._raw_init, dtype=dtype))
+        register_constraint(self, "raw_lengthscale", bounded)
         self.cap_steps = 0  # Lemma 1 cap steps taken by the last fit (per fit, all outputs)
         self.log_signal_std = nn.Parameter(torch.full((d,), math.log(signal_std), dtype=dtype))
         # noise used only while fitting eq. (10) (absorbs near-duplicate conflicts); the final
@@ -116,9 +118,8 @@ class GPSSM(nn.Module):
     # -- hyperparameters -------------------------------------------------------------------
     @property
     def lengthscale(self) -> Tensor:
-        """``[d_out, d]`` SE-ARD length-scales ``l_i`` per output GP."""
-        lo, hi = self.lengthscale_bounds
-        return lo + (hi - lo) * torch.sigmoid(self.raw_lengthscale)
+        """``[d_out, d]`` SE-ARD length-scales ``l_i`` per output GP (inside ``lengthscale_bounds``)."""
+        return self.raw_lengthscale_constraint.transform(self.raw_lengthscale)
 
     @property
     def signal_var(self) -> Tensor:
@@ -236,7 +237,7 @@ class GPSSM(nn.Module):
     @torch.no_grad()
     def _cap_lengthscales(self, X: Tensor, Y: Tensor, max_steps: int = 60) -> None:
         """Lemma 1 cap: shrink the length-scales of the output GPs that do not reproduce the data."""
-        lo, hi = self.lengthscale_bounds
+        lo = self.lengthscale_bounds[0]
         tol = self.max_reproduction_error
         self.cap_steps = 0
         for _ in range(max_steps):
@@ -249,8 +250,7 @@ class GPSSM(nn.Module):
             ls = self.lengthscale * torch.where(bad, self.shrink, 1.0)[:, None]
             if bool((ls <= lo).any()):
                 break
-            u = ((ls - lo) / (hi - lo)).clamp(1e-12, 1 - 1e-12)
-            self.raw_lengthscale.copy_(torch.log(u / (1 - u)))
+            self.raw_lengthscale.copy_(self.raw_lengthscale_constraint.inverse_transform(ls))
             self._condition(X, Y)
             self.cap_steps += 1
         errs = self.reproduction_errors(X, Y)

@@ -17,6 +17,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from rehyb_torch.gp.constraints import Interval, register_constraint
 from rehyb_torch.gp.kernels import se_ard_kernel
 from rehyb_torch.gp.numerics import check_matrix, psd_cholesky
 from rehyb_torch.stable.gpssm import MAX_JITTER_TRIES
@@ -325,8 +326,9 @@ class NonparametricLyapunov(LyapunovFunction):
             raise ValueError(f"signal_std must be > 0, got {signal_std!r}")
         self.regulariser = float(regulariser)
         self.lengthscale_bounds = (lo, hi)
-        u = (lengthscale - lo) / (hi - lo)
-        self.raw_lengthscale = nn.Parameter(torch.full((state_dim,), math.log(u / (1 - u)), dtype=dtype))
+        bounded = Interval(lo, hi)
+        self.raw_lengthscale = nn.Parameter(torch.full((state_dim,), bounded.inverse_transform(float(lengthscale)), dtype=dtype))
+        register_constraint(self, "raw_lengthscale", bounded)
         self.log_signal_std = nn.Parameter(torch.full((), math.log(signal_std), dtype=dtype))
         self.P0 = PDMatrix(state_dim, floor, 1.0, dtype)
         self.register_buffer("Z", torch.zeros(0, state_dim, dtype=dtype))  # [U, d] unique rows of [X_k; X_{k+1}]
@@ -337,9 +339,8 @@ class NonparametricLyapunov(LyapunovFunction):
 
     @property
     def lengthscale(self) -> Tensor:
-        """``[d]`` SE-ARD length-scales."""
-        lo, hi = self.lengthscale_bounds
-        return lo + (hi - lo) * torch.sigmoid(self.raw_lengthscale)
+        """``[d]`` SE-ARD length-scales (inside ``lengthscale_bounds``)."""
+        return self.raw_lengthscale_constraint.transform(self.raw_lengthscale)
 
     @property
     def signal_var(self) -> Tensor:
@@ -486,7 +487,7 @@ class NonparametricLyapunov(LyapunovFunction):
     @torch.no_grad()
     def _cap_lengthscales(self, x_k: Tensor, x_k1: Tensor, max_steps: int = 60) -> None:
         """Lemma 2 cap: shrink the length-scales until the Bellman identity holds on the pairs."""
-        lo, hi = self.lengthscale_bounds
+        lo = self.lengthscale_bounds[0]
         self.cap_steps = 0
 
         def ok() -> bool:
@@ -501,8 +502,7 @@ class NonparametricLyapunov(LyapunovFunction):
             ls = self.lengthscale * self.shrink
             if bool((ls <= lo).any()):
                 break
-            u = ((ls - lo) / (hi - lo)).clamp(1e-12, 1 - 1e-12)
-            self.raw_lengthscale.copy_(torch.log(u / (1 - u)))
+            self.raw_lengthscale.copy_(self.raw_lengthscale_constraint.inverse_transform(ls))
             self._condition(x_k, x_k1)
             self.cap_steps += 1
         if not ok():
