@@ -300,8 +300,8 @@ def main(argv: list[str] | None = None) -> None:
             print(f"{label:16s} {o['update_ms_mean']:10.3f} {o['update_ms_p99']:8.3f} {o['predict_ms_mean']:11.3f} {o['rmse_f']:8.4f}")
 
     # ---------------- Part 3: paper 3 constants
+    from rehyb_torch.gp.bounds import beta as beta_eq11
     from rehyb_torch.networked import (
-        beta_eq11,
         certified_mean_lipschitz,
         reference_box_width,
     )
@@ -318,8 +318,8 @@ def main(argv: list[str] | None = None) -> None:
         n_leaves = len(m.tree.leaf_ids())
         beta = {"printed_over_Rd": "infinite (max over R^d of ||x - x'||_inf)", "omega": "bounding box of x_ref over one period",
                 "w": w, "d": 8, "n_leaves": n_leaves, "delta": 0.01, "rho": 1e-4,
-                "value": beta_eq11(8, n_leaves, w, 0.01, 1e-4),
-                "value_default_domain_w10": beta_eq11(8, n_leaves, 10.0, 0.01, 1e-4)}
+                "value": beta_eq11(8, w, 1e-4, 0.01, n_leaves),
+                "value_default_domain_w10": beta_eq11(8, 10.0, 1e-4, 0.01, n_leaves)}
         cert = certified_mean_lipschitz(m.tree, m.all_leaves(), m.hyp)
         bnd = m.bound
         lq = 1.0  # lambda_min(Q), Q = I

@@ -12,22 +12,16 @@ single leaf, ``omega_l = 1``, ``tilde sigma = sigma_l``), for every output separ
 
 with ``Omega = [lower, upper]`` (a box), ``r_inf = max_i (upper_i - lower_i)`` (edge of the
 enclosing cube, as in eq. (11)) and ``tau`` the grid constant of the covering of ``Omega``.
-The constants (each documented at :class:`UniformErrorBound`) are
+The constants are the package's one choice, one function each (the docstrings give the
+derivations); :class:`UniformErrorBound` (one GP), ``LoGGP.error_bound`` (per leaf, ``|L|``
+leaves in eq. (11)) and the networked scheme's ``eta`` all evaluate them:
 
-* ``L_k = sigma_f^2 exp(-1/2) / l_min`` - Lipschitz constant of the SE-ARD kernel
-  (:meth:`SEARDKernel.lipschitz_constant`);
-* ``L_mu = L_k sqrt(N) ||(K + sigma_on^2 I)^{-1} (y - m(X))||_2`` - posterior mean (Lederer Thm 3.1);
-* ``omega_sigma(tau) = sqrt(2 tau L_k (1 + N ||(K + sigma_on^2 I)^{-1}||_2 max_{x,x'} k(x, x')))``
-  - modulus of continuity of the posterior std (Lederer Thm 3.1); ``||.||_2`` is the spectral norm,
-  ``1 / lambda_min(K + sigma_on^2 I)`` (eq. (12) writes it as ``L_sigma tau``);
-* ``L_f`` - Lipschitz constant of the sample function ``f - m``: given by the user, or the
-  high-probability bound of Lederer Thm 3.2 for a GP sample (probability ``1 - delta_lipschitz``)::
-
-      L_f = || ( sqrt(2 log(2 d / delta_L)) s_i + 12 sqrt(6 d) max(s_i, sqrt(r L_i)) )_{i=1..d} ||_2
-
-  with ``s_i = max_x sqrt(k^{d_i}(x, x)) = sigma_f / l_i``, ``L_i`` the Lipschitz constant of the
-  derivative kernel ``k^{d_i} = d^2 k / dx_i dx'_i`` (:meth:`SEARDKernel.derivative_kernel_bounds`)
-  and ``r = ||upper - lower||_2`` the diameter of ``Omega``.
+* :func:`kernel_lipschitz` ``L_k = sigma_f^2 exp(-1/2) / l_min`` (SE-ARD kernel);
+* :func:`mean_lipschitz` ``L_mu = L_k ||(K + sigma_on^2 I)^{-1} (y - m(X))||_1`` (posterior mean);
+* :func:`std_modulus` ``omega_sigma(tau) = sqrt(2 tau L_k (1 + N ||(K + sigma_on^2 I)^{-1}||_2 sigma_f^2))``
+  (posterior std; eq. (12) writes it ``L_sigma tau``);
+* :func:`beta` (eq. (11), ``|L|`` local GPs) and :func:`sample_lipschitz_bound` (``L_f`` of a GP
+  sample, Lederer Thm 3.2, with probability ``1 - delta_lipschitz``) unless ``L_f`` is given.
 
 When ``L_f`` is derived from Thm 3.2 the failure probability is split, ``delta_beta + delta_L =
 delta`` (half each by default), so the returned bound holds with probability ``>= 1 - delta`` for
@@ -38,8 +32,9 @@ part only and needs no Lipschitz constant of ``m``.
 from __future__ import annotations
 
 import math
-from typing import Sequence
+from typing import Sequence, Union
 
+import numpy as np
 import torch
 from torch import Tensor, nn
 
@@ -47,23 +42,152 @@ from ._state import TransactionalLoad
 from .exact import ExactGP
 from .kernels import SEARDKernel
 
-__all__ = ["UniformErrorBound", "sample_lipschitz_bound"]
+__all__ = [
+    "UniformErrorBound",
+    "beta",
+    "derivative_kernel_bounds",
+    "kernel_lipschitz",
+    "mean_lipschitz",
+    "sample_lipschitz_bound",
+    "std_modulus",
+]
 
 
-def sample_lipschitz_bound(kernel: SEARDKernel, diameter: float, delta_lipschitz: float, input_dim: int) -> Tensor:
-    """Lederer et al. 2019 Thm 3.2: ``L_f`` of a GP sample with probability ``>= 1 - delta_lipschitz``.
+_Num = Union[Tensor, np.ndarray, float]
+
+
+def _sqrt(x: _Num) -> _Num:
+    if isinstance(x, Tensor):
+        return torch.sqrt(x)
+    if isinstance(x, np.ndarray):
+        return np.sqrt(x)
+    return math.sqrt(x)
+
+
+def kernel_lipschitz(signal_var: _Num, lengthscale: _Num | Sequence[float]) -> _Num:
+    """``L_k = sigma_f^2 exp(-1/2) / min_i l_i``: Lipschitz constant of ``x -> k(x, x')`` (SE-ARD).
+
+    ``||grad_x k|| = sigma_f^2 exp(-r^2/2) ||u / l^2||`` with ``r = ||u / l||``, ``u = x - x'``;
+    ``||u / l^2|| <= r / l_min`` and ``max_r r exp(-r^2/2) = exp(-1/2)``.
 
     Args:
-        kernel: SE-ARD kernel (its ``derivative_kernel_bounds`` are used).
-        diameter: ``r = max_{x, x' in Omega} ||x - x'||_2``.
-        delta_lipschitz: failure probability in ``(0, 1)``.
-        input_dim: ``d``.
+        signal_var: ``sigma_f^2``, ``[...]`` (tensor / array) or a float.
+        lengthscale: ``[..., d]`` (the minimum is taken over the last axis) or a sequence of floats.
 
     Returns:
-        ``[*batch]`` Lipschitz constants.
+        ``[...]`` (or a float).
     """
-    s, lip = kernel.derivative_kernel_bounds()
-    d = input_dim
+    if isinstance(lengthscale, Tensor):
+        lmin = lengthscale.min(-1).values
+    elif isinstance(lengthscale, np.ndarray):
+        lmin = lengthscale.min(-1)
+    else:
+        lmin = min(lengthscale) if isinstance(lengthscale, Sequence) else float(lengthscale)
+    return signal_var * math.exp(-0.5) / lmin
+
+
+def mean_lipschitz(alpha: Tensor | np.ndarray, L_k: _Num, dim: int = -1) -> _Num:
+    """``L_mu = L_k ||alpha||_1``: Lipschitz constant of the posterior mean ``mu(x) = k(x)^T alpha``.
+
+    ``|mu(x) - mu(x')| <= sum_i |alpha_i| |k(x, x_i) - k(x', x_i)| <= L_k ||alpha||_1 ||x - x'||``
+    with ``alpha = (K + sigma_on^2 I)^{-1} (y - m(X))``. This is the proof of Lederer et al. (2019)
+    Thm 3.1 with Hoelder's inequality, and never exceeds the theorem's printed
+    ``L_k sqrt(N) ||alpha||_2`` (Cauchy-Schwarz), so eq. (12) keeps its guarantee.
+
+    Args:
+        alpha: weights with the ``N`` samples along ``dim``; L_k: from :func:`kernel_lipschitz`.
+    """
+    return abs(alpha).sum(dim) * L_k
+
+
+def std_modulus(tau: _Num, L_k: _Num, n: int, inv_gram_norm: _Num, max_k: _Num) -> _Num:
+    """``omega_sigma(tau) = sqrt(2 tau L_k (1 + N ||(K + sigma_on^2 I)^{-1}||_2 max k))``.
+
+    Modulus of continuity of the posterior standard deviation (Lederer et al. 2019 Thm 3.1; paper 3
+    eq. (12) writes it ``L_sigma tau``). ``inv_gram_norm`` is ``1 / lambda_min(K + sigma_on^2 I)``
+    where that eigenvalue is computed (exact GP, ``N <= 2000``), else its upper bound
+    ``1 / sigma_on^2`` (LoG-GP leaves, networked leaves, large ``N``); ``max k = sigma_f^2``.
+    """
+    return _sqrt(2.0 * tau * L_k * (1.0 + n * inv_gram_norm * max_k))
+
+
+def beta(
+    d: int,
+    r_inf: float,
+    tau: _Num,
+    delta: float,
+    n_leaves: int = 1,
+    edges: Tensor | None = None,
+) -> _Num:
+    """``beta(delta, tau)`` of paper 3 eq. (11)::
+
+        beta = 2 log( d^{d/2} |L| r_inf^d ) - 2 log( delta 2^d tau^d ) = 2 log( |L| M(tau) / delta )
+
+    with the covering number ``M(tau) = (sqrt(d) r_inf / (2 tau))^d`` of the cube of edge ``r_inf``
+    (``max ||x - x'||_inf`` over ``Omega``), floored at 1, and ``|L|`` the number of local GPs
+    (1 for one GP). With ``edges [d]`` (the box's edge lengths) the covering number is instead the
+    number of cubes of edge ``2 tau / sqrt(d)`` tiling the box, ``prod_i ceil(sqrt(d) edges_i / (2 tau))``.
+
+    Args:
+        tau: grid constant, a float or a tensor ``[...]`` (then the result is ``[...]``).
+    """
+    if not (0.0 < float(delta) < 1.0):
+        raise ValueError(f"delta must lie in (0, 1), got {delta}")
+    if not (r_inf > 0.0 and math.isfinite(r_inf)):
+        raise ValueError(f"r_inf must be finite and > 0, got {r_inf}")
+    if not bool((torch.as_tensor(tau) > 0).all()):
+        raise ValueError(f"tau must be > 0, got {tau}")
+    if edges is not None:
+        t = torch.as_tensor(tau, dtype=torch.float64)
+        log_cover = torch.log(torch.ceil(math.sqrt(d) * edges / (2.0 * t.unsqueeze(-1)))).sum(-1)
+    elif isinstance(tau, Tensor):
+        log_cover = d * torch.log(math.sqrt(d) * r_inf / (2.0 * tau)).clamp_min(0.0)
+    else:
+        log_cover = d * max(math.log(math.sqrt(d) * r_inf / (2.0 * tau)), 0.0)
+    return 2.0 * (log_cover + math.log(max(n_leaves, 1))) - 2.0 * math.log(delta)
+
+
+def derivative_kernel_bounds(signal_std: Tensor, lengthscale: Tensor) -> tuple[Tensor, Tensor]:
+    """Bounds for the partial-derivative kernels ``k^{d_i}(x, x') = d^2 k / dx_i dx'_i`` (SE-ARD).
+
+    ``k^{d_i}(x, x') = k(x, x') (1 / l_i^2 - u_i^2 / l_i^4)``, so
+    ``max_x sqrt(k^{d_i}(x, x)) = sigma_f / l_i``. Its Lipschitz constant in ``x`` is bounded by
+    ``sigma_f^2 / l_i^2 (h* / l_min + 2 exp(-1/2) / l_i)`` with
+    ``h* = max_r (r + r^3) exp(-r^2/2)`` (at ``r^2 = 1 + sqrt(2)``).
+
+    Args:
+        signal_std: ``[...]``; lengthscale: ``[..., d]``.
+
+    Returns:
+        ``(sqrt_diag [..., d], lipschitz [..., d])``.
+    """
+    r2 = 1.0 + math.sqrt(2.0)
+    h_star = (math.sqrt(r2) + r2 ** 1.5) * math.exp(-0.5 * r2)
+    lmin = lengthscale.min(-1, keepdim=True).values
+    sqrt_diag = signal_std.unsqueeze(-1) / lengthscale
+    lip = (signal_std**2).unsqueeze(-1) / lengthscale**2 * (h_star / lmin + 2.0 * math.exp(-0.5) / lengthscale)
+    return sqrt_diag, lip
+
+
+def sample_lipschitz_bound(lengthscale: Tensor, signal_std: Tensor, diameter: float, delta_lipschitz: float) -> Tensor:
+    """Lederer et al. 2019 Thm 3.2: ``L_f`` of a sample of ``GP(0, k)`` with probability ``>= 1 - delta_lipschitz``::
+
+        L_f = || ( sqrt(2 log(2 d / delta_L)) s_i + 12 sqrt(6 d) max(s_i, sqrt(r L_i)) )_{i=1..d} ||_2
+
+    with ``(s, L)`` from :func:`derivative_kernel_bounds`.
+
+    Args:
+        lengthscale: ``[..., d]``; signal_std: ``[...]`` (SE-ARD hyperparameters of the prior).
+        diameter: ``r = max_{x, x' in Omega} ||x - x'||_2``.
+        delta_lipschitz: failure probability in ``(0, 1)``.
+
+    Returns:
+        ``[...]`` Lipschitz constants.
+    """
+    if not (0.0 < float(delta_lipschitz) < 1.0):
+        raise ValueError(f"delta_lipschitz must lie in (0, 1), got {delta_lipschitz}")
+    s, lip = derivative_kernel_bounds(signal_std, lengthscale)
+    d = lengthscale.shape[-1]
     a = math.sqrt(2.0 * math.log(2.0 * d / delta_lipschitz)) * s
     b = 12.0 * math.sqrt(6.0 * d) * torch.maximum(s, torch.sqrt(diameter * lip))
     return torch.linalg.vector_norm(a + b, dim=-1)
@@ -165,16 +289,9 @@ class UniformErrorBound(TransactionalLoad, nn.Module):
 
     # ------------------------------------------------------------------ constants
     def _beta(self, tau: Tensor, delta_beta: float) -> Tensor:
-        d = self.gp.input_dim
         edges = (self.upper - self.lower).to(dtype=torch.float64, device="cpu")
-        r_inf = float(edges.max())
         tau = tau.to(dtype=torch.float64, device="cpu")
-        if self.covering == "cube":
-            log_cover = d * torch.log(math.sqrt(d) * r_inf / (2.0 * tau)).clamp_min(0.0)  # M(tau) >= 1
-        else:
-            cells = torch.ceil(math.sqrt(d) * edges / (2.0 * tau.unsqueeze(-1)))  # [..., d]
-            log_cover = torch.log(cells).sum(-1)
-        return 2.0 * log_cover - 2.0 * math.log(delta_beta)
+        return beta(self.gp.input_dim, float(edges.max()), tau, delta_beta, edges=edges if self.covering == "box" else None)
 
     def _compute(self) -> None:
         gp = self.gp
@@ -186,7 +303,7 @@ class UniformErrorBound(TransactionalLoad, nn.Module):
             L_k = kern.lipschitz_constant().to(**cpu).expand(p)
             max_k = kern.max_variance().to(**cpu).expand(p)
             alpha = cache["alpha"].to(**cpu)  # [p, N]
-            L_mu = L_k * math.sqrt(n) * torch.linalg.vector_norm(alpha, dim=-1)
+            L_mu = mean_lipschitz(alpha, L_k)
             # lambda_min(K + sigma_on^2 I) >= sigma_on^2 since K is PSD; the eigenvalue itself is
             # tighter and affordable for moderate N.
             noise_var = (2.0 * gp.raw_log_noise_std.detach()).exp().to(**cpu)
@@ -198,15 +315,15 @@ class UniformErrorBound(TransactionalLoad, nn.Module):
             inv_norm = 1.0 / lam_min
             diameter = float(torch.linalg.vector_norm((self.upper - self.lower).to(**cpu)))
             if self._lf_arg is None:
-                L_f = sample_lipschitz_bound(kern, diameter, self.delta_lipschitz, gp.input_dim).to(**cpu).expand(p)
+                L_f = sample_lipschitz_bound(kern.lengthscale, kern.signal_std, diameter, self.delta_lipschitz).to(**cpu).expand(p)
             else:
                 L_f = torch.as_tensor(self._lf_arg, dtype=torch.float64).expand(p)
             delta_beta = self.delta - self.delta_lipschitz
 
             def gamma_of(tau: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-                beta = self._beta(tau, delta_beta)
-                omega = torch.sqrt(2.0 * tau * L_k * (1.0 + n * inv_norm * max_k))
-                return beta, (L_mu + L_f) * tau + beta.sqrt() * omega, omega
+                b = self._beta(tau, delta_beta)
+                omega = std_modulus(tau, L_k, n, inv_norm, max_k)
+                return b, (L_mu + L_f) * tau + b.sqrt() * omega, omega
 
             if self._tau_arg is None:
                 r_inf = float((self.upper - self.lower).max())
@@ -216,9 +333,9 @@ class UniformErrorBound(TransactionalLoad, nn.Module):
                 tau = cands[score.argmin(0)]
             else:
                 tau = torch.as_tensor(self._tau_arg, dtype=torch.float64).expand(p).clone()
-            beta, gamma, omega = gamma_of(tau)
+            b, gamma, omega = gamma_of(tau)
         self._consts = {
-            "beta": beta, "gamma": gamma, "tau": tau, "L_k": L_k, "L_mu": L_mu, "omega_sigma": omega,
+            "beta": b, "gamma": gamma, "tau": tau, "L_k": L_k, "L_mu": L_mu, "omega_sigma": omega,
             "L_f": L_f, "delta_beta": torch.full((p,), delta_beta, dtype=torch.float64),
             "inv_gram_norm": inv_norm,
         }

@@ -18,7 +18,6 @@ tests.
 
 from __future__ import annotations
 
-import math
 from typing import Sequence
 
 import torch
@@ -281,34 +280,18 @@ class SEARDKernel(StationaryKernel):
 
     # ------------------------------------------------------------------ Lipschitz constants
     def lipschitz_constant(self) -> Tensor:
-        """Lipschitz constant ``L_k`` of ``x -> k(x, x')`` (Euclidean norm), shape ``[*batch]``.
+        """Lipschitz constant ``L_k = sigma_f^2 exp(-1/2) / l_min`` of ``x -> k(x, x')``, ``[*batch]``
+        (:func:`rehyb_torch.gp.bounds.kernel_lipschitz`)."""
+        from .bounds import kernel_lipschitz
 
-        ``||grad_x k|| = sigma_f^2 exp(-r^2/2) ||u / l^2||`` with ``r = ||u / l||``, ``u = x - x'``;
-        ``||u / l^2|| <= r / l_min`` and ``max_r r exp(-r^2/2) = exp(-1/2)`` give
-        ``L_k = sigma_f^2 exp(-1/2) / l_min`` (attained along the shortest length scale).
-        """
-        return self.max_variance() * math.exp(-0.5) / self.lengthscale.min(-1).values
+        return kernel_lipschitz(self.max_variance(), self.lengthscale)
 
     def derivative_kernel_bounds(self) -> tuple[Tensor, Tensor]:
-        """Bounds for the partial-derivative kernels ``k^{d_i}(x, x') = d^2 k / dx_i dx'_i``.
+        """``(sqrt_diag [*batch, d], lipschitz [*batch, d])`` of the derivative kernels
+        (:func:`rehyb_torch.gp.bounds.derivative_kernel_bounds`)."""
+        from .bounds import derivative_kernel_bounds
 
-        ``k^{d_i}(x, x') = k(x, x') (1 / l_i^2 - u_i^2 / l_i^4)``, so
-        ``max_x sqrt(k^{d_i}(x, x)) = sigma_f / l_i``. Its Lipschitz constant in ``x`` is bounded by
-        ``sigma_f^2 / l_i^2 (h* / l_min + 2 exp(-1/2) / l_i)`` with
-        ``h* = max_r (r + r^3) exp(-r^2/2)`` (at ``r^2 = 1 + sqrt(2)``), from
-        ``|d/du_j [e^{-r^2/2}(1 - s_i^2)]| `` summed in norm with ``s = u / l``.
-
-        Returns:
-            ``(sqrt_diag [*batch, d], lipschitz [*batch, d])``.
-        """
-        ls = self.lengthscale
-        sf = self.signal_std
-        r2 = 1.0 + math.sqrt(2.0)
-        h_star = (math.sqrt(r2) + r2 ** 1.5) * math.exp(-0.5 * r2)
-        lmin = ls.min(-1, keepdim=True).values
-        sqrt_diag = sf.unsqueeze(-1) / ls
-        lip = (sf**2).unsqueeze(-1) / ls**2 * (h_star / lmin + 2.0 * math.exp(-0.5) / ls)
-        return sqrt_diag, lip
+        return derivative_kernel_bounds(self.signal_std, self.lengthscale)
 
     def extra_repr(self) -> str:
         return f"input_dim={self.input_dim}, batch_shape={tuple(self.batch_shape)}"

@@ -40,6 +40,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from ..gp import bounds as gp_bounds
 from ..gp.optim import RPROP_ETA_MINUS, RPROP_ETA_PLUS
 from ._backend import BlasThreadLimit, NumpyBackend, TorchBackend
 
@@ -1584,16 +1585,15 @@ class LoGGP(nn.Module):
         if not tau > 0:
             raise ValueError(f"tau must be > 0, got {tau}")
         r = float((hi - lo).max())  # max ||x - x'||_inf over the box
-        nl = self.num_leaves
-        return 2.0 * (0.5 * d * math.log(d) + math.log(nl) + d * math.log(r)) - 2.0 * (math.log(delta) + d * math.log(2.0 * tau))
+        return float(gp_bounds.beta(d, r, float(tau), delta, n_leaves=self.num_leaves))
 
     def _leaf_lipschitz(self, s: int, tau: float) -> tuple[np.ndarray, np.ndarray]:
         """Per-output Lipschitz constant of mu_l and modulus of continuity of sigma_l at tau.
 
-        For the SE kernel, L_k = sigma_f^2 exp(-1/2) / min_i l_i; L_mu = L_k sqrt(n) ||alpha||
-        and omega_sigma(tau) = sqrt(2 tau L_k (1 + n ||K~^{-1}|| max k)), with
-        ||K~^{-1}|| <= 1/sigma_n^2 and max k = sigma_f^2 (Lederer et al. 2019, the bound behind
-        paper 3 Lemma 1).
+        The constants of :mod:`rehyb_torch.gp.bounds`: L_k = sigma_f^2 exp(-1/2) / min_i l_i,
+        L_mu = L_k ||alpha||_1 and omega_sigma(tau) = sqrt(2 tau L_k (1 + n ||K~^{-1}|| max k)),
+        with ||K~^{-1}|| <= 1/sigma_n^2 and max k = sigma_f^2 (Lederer et al. 2019, the bound
+        behind paper 3 Lemma 1).
         """
         a, be = self._a, self._be
         n = int(a["count"][s])
@@ -1601,11 +1601,11 @@ class LoGGP(nn.Module):
         Lmu, ws = np.zeros(p), np.zeros(p)
         for i in range(p):
             sf2, sn2 = float(a["sf2"][s, i]), float(a["sn2"][s, i])
-            Lk = sf2 * math.exp(-0.5) * float(a["inv_ls"][s, i].max())
+            Lk = gp_bounds.kernel_lipschitz(sf2, 1.0 / float(a["inv_ls"][s, i].max()))
             if n:
                 alpha = be.solve_t(s, i, n, a["z"][s, i, :n])
-                Lmu[i] = Lk * math.sqrt(n) * float((alpha * alpha).sum()) ** 0.5
-            ws[i] = math.sqrt(2.0 * tau * Lk * (1.0 + n * sf2 / sn2))
+                Lmu[i] = float(gp_bounds.mean_lipschitz(alpha, Lk))
+            ws[i] = gp_bounds.std_modulus(tau, Lk, n, 1.0 / sn2, sf2)
         return Lmu, ws
 
     def error_bound(
@@ -1629,15 +1629,23 @@ class LoGGP(nn.Module):
             lower, upper: ``[d]`` corners of the compact domain Omega.
             delta: confidence, bound holds with probability >= 1 - delta.
             tau: grid constant rho = tau of the covering argument.
-            lipschitz_f: L_f of the unknown function; None uses the heuristic
-                max over active leaves of sigma_f ||1/l|| sqrt(2 log(2 d / delta)).
+            lipschitz_f: L_f of the unknown function; None uses the high-probability bound of
+                Lederer et al. 2019 Thm 3.2 for a GP sample (:func:`rehyb_torch.gp.bounds.sample_lipschitz_bound`
+                on the box, max over the active leaves' hyperparameters) with ``delta / 2``, and
+                ``delta / 2`` for beta, so that the total failure probability stays ``delta``.
             leaves: optional subset of leaves (eq. (13)).
 
         Returns:
             ``[p]`` or ``[M, p]``.
         """
-        beta = self.beta(lower, upper, delta, tau)
+        if lipschitz_f is not None and not (math.isfinite(lipschitz_f) and lipschitz_f >= 0):
+            raise ValueError(f"lipschitz_f must be finite and >= 0, got {lipschitz_f}")
+        delta_beta = delta if lipschitz_f is not None else delta / 2.0  # Thm 3.2 takes the other half
+        beta = self.beta(lower, upper, delta_beta, tau)
         sb = math.sqrt(max(beta, 0.0))
+        lo_, hi_ = (np.asarray(v.detach().cpu().numpy() if isinstance(v, Tensor) else self._to_array(v, nm), dtype=np.float64)
+                    for v, nm in ((lower, "lower"), (upper, "upper")))
+        diameter = float(np.linalg.norm(hi_ - lo_))  # r of Thm 3.2
         xa, single = self._check_x(x, "x")
         sub = self._leaf_set(leaves)
         M, p = xa.shape[0], self.output_dim
@@ -1654,7 +1662,7 @@ class LoGGP(nn.Module):
                 Lmu, wsig = self._leaf_lipschitz(s, tau)
                 inv = np.asarray(a["inv_ls"][s] if self._be.is_numpy else a["inv_ls"][s].cpu().numpy())
                 sf = np.sqrt(np.asarray(a["sf2"][s] if self._be.is_numpy else a["sf2"][s].cpu().numpy()))
-                lf = sf * np.sqrt((inv * inv).sum(-1)) * math.sqrt(2.0 * math.log(2.0 * self.input_dim / delta))
+                lf = gp_bounds.sample_lipschitz_bound(torch.as_tensor(1.0 / inv), torch.as_tensor(sf), diameter, delta / 2.0).numpy()
                 cache[leaf] = (Lmu, wsig, lf)
             Lmu_e[r], ws_e[r], lf_e[r] = cache[leaf]
         ve = np.maximum(var_e, 1e-14 * f_e)
@@ -1673,8 +1681,6 @@ class LoGGP(nn.Module):
             lf = np.zeros((M, p))
             np.maximum.at(lf, P, lf_e)
         else:
-            if not (math.isfinite(lipschitz_f) and lipschitz_f >= 0):
-                raise ValueError(f"lipschitz_f must be finite and >= 0, got {lipschitz_f}")
             lf = np.full((M, p), float(lipschitz_f))
         eta += lf * tau
         out = torch.as_tensor(eta, dtype=self.X.dtype, device=self.X.device)

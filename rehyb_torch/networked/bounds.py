@@ -1,4 +1,5 @@
-"""Error and tracking bounds of paper 3: eqs. (10)-(12) (LoG-GP error bound), Theorem 3
+"""Tracking bounds of paper 3 (the constants of the error bound eqs. (10)-(12) are those of
+:mod:`rehyb_torch.gp.bounds`, which ``NetworkedLoGGP.eta`` evaluates): Theorem 3
 (eqs. (20)-(22), feedback-linearising law (19)), eq. (14) (ball radius of Algorithm 1), Lemma 2
 (interval length) and Theorem 2 (stopping rule, eq. (16)).
 
@@ -28,7 +29,6 @@ if TYPE_CHECKING:
 __all__ = [
     "TrackingErrorBound",
     "ball_radius",
-    "beta_eq11",
     "certified_mean_lipschitz",
     "error_dynamics_matrices",
     "interval_for_period",
@@ -131,17 +131,6 @@ class TrackingErrorBound:
     def theta(self, eta_max: Tensor | float) -> Tensor | float:
         """eq. (22): theta(kappa_t) = factor * max_t' eta(x_ref(t'))."""
         return eta_max * self.factor
-
-
-def beta_eq11(d: int, n_leaves: int, domain_width: float, delta: float, rho: float) -> float:
-    """beta(delta, rho), eq. (11): 2 log(d^{d/2} |L| w^d) - 2 log(delta 2^d rho^d), ``w`` = max ||x - x'||_inf on Omega."""
-    if not (0 < delta < 1):
-        raise ValueError(f"delta must be in (0, 1), got {delta}")
-    if not (rho > 0 and domain_width > 0):
-        raise ValueError(f"rho and domain_width must be > 0, got {rho}, {domain_width}")
-    return 2.0 * (0.5 * d * math.log(d) + math.log(max(n_leaves, 1)) + d * math.log(domain_width)) - 2.0 * (
-        math.log(delta) + d * math.log(2.0) + d * math.log(rho)
-    )
 
 
 def lemma2_min_interval(m_bar: float, bandwidth: float, delay: float) -> float:

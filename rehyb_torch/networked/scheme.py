@@ -47,10 +47,10 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor, nn
 
+from rehyb_torch.gp import bounds as gp_bounds
 from rehyb_torch.networked.bounds import (
     TrackingErrorBound,
     ball_radius,
-    beta_eq11,
     interval_for_period,
     lemma2_min_interval,
     sample_ball,
@@ -362,9 +362,9 @@ class NetworkedLoGGP(nn.Module):
         ``gamma = sum_l omega_l s~^2 / s_l^2 (L_mu_l rho + sqrt(beta) w_sigma_l(rho)) + L_f rho``;
         ``L_mu_l = ||alpha_l||_1 L_k`` and the modulus of continuity of the posterior std
         ``w_sigma_l(rho) = sqrt(2 rho L_k (1 + n_l sigma_f^2 / sigma_y^2))`` (Lederer et al. 2019, the
-        paper's ref. [9]). Lemma 1 holds for every rho; over the grid ``cfg.rho_grid`` each bound is
-        taken with ``delta / len(grid)`` (union bound), so their pointwise minimum holds with
-        probability ``1 - delta``.
+        paper's ref. [9]); beta, L_k, L_mu_l and w_sigma_l are those of :mod:`rehyb_torch.gp.bounds`.
+        Lemma 1 holds for every rho; over the grid ``cfg.rho_grid`` each bound is taken with
+        ``delta / len(grid)`` (union bound), so their pointwise minimum holds with probability ``1 - delta``.
         """
         leaves = self.all_leaves() if leaves is None else leaves
         Xd = X.to(self.dtype)
@@ -373,7 +373,7 @@ class NetworkedLoGGP(nn.Module):
         G = rhos.shape[0]
         n_leaves = len(self.tree.leaf_ids())
         beta = torch.tensor(
-            [beta_eq11(self.d, n_leaves, self.cfg.domain_width, self.cfg.delta / G, float(r)) for r in rhos], dtype=self.dtype
+            [gp_bounds.beta(self.d, self.cfg.domain_width, float(r), self.cfg.delta / G, n_leaves) for r in rhos], dtype=self.dtype
         )  # [G]
         sb = beta.sqrt()
         ids, W = self.tree.weights_batch(Xd)
@@ -388,7 +388,8 @@ class NetworkedLoGGP(nn.Module):
             _, var_l = leaf.predict(Xd, self.hyp)
             frac = w * s2 / var_l
             lip_term += frac.unsqueeze(-1) * leaf.mean_lipschitz(self.hyp)
-            sig_term += frac * math.sqrt(2 * Lk * (1 + leaf.n * self.hyp.signal_std**2 / self.hyp.noise_std**2))
+            # w_sigma_l at rho = 1; the sqrt(rho) factor is applied per grid point below
+            sig_term += frac * gp_bounds.std_modulus(1.0, Lk, leaf.n, 1.0 / self.hyp.noise_std**2, self.hyp.signal_std**2)
         L_f_t = torch.as_tensor(L_f, dtype=self.dtype)
         # [G, m, p]
         eta = (

@@ -32,6 +32,7 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor
 
+from rehyb_torch.gp import bounds as gp_bounds
 from rehyb_torch.gp.kernels import se_ard_kernel
 
 __all__ = ["GPHyper", "LeafGP", "TreeStructure", "aggregate", "aggregate_batch"]
@@ -71,8 +72,9 @@ class GPHyper:
 
     @property
     def kernel_lipschitz(self) -> float:
-        """L_k: Lipschitz constant of k(., x') for the SE kernel, sigma_f^2 e^{-1/2} / min_i l_i."""
-        return self.signal_std**2 * math.exp(-0.5) / min(self.lengthscale)
+        """L_k: Lipschitz constant of k(., x') for the SE kernel, sigma_f^2 e^{-1/2} / min_i l_i
+        (:func:`rehyb_torch.gp.bounds.kernel_lipschitz`)."""
+        return gp_bounds.kernel_lipschitz(self.signal_std**2, self.lengthscale)
 
 
 @dataclass
@@ -202,7 +204,7 @@ class LeafGP:
         """Per-output Lipschitz bound of mu_l: ``||alpha||_1 L_k`` (``[p]``), used in eqs. (12), (21)."""
         if self.n == 0:
             return torch.zeros(self.Y.shape[1], dtype=self.Y.dtype, device=self.Y.device)
-        return self.alpha().abs().sum(0) * hyp.kernel_lipschitz
+        return gp_bounds.mean_lipschitz(self.alpha(), hyp.kernel_lipschitz, dim=0)
 
     def clone(self) -> LeafGP:
         return LeafGP(self.X.clone(), self.Y.clone(), self.ids.clone(), self.L.clone(), self.z.clone(), self.n, self.version)

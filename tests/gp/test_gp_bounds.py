@@ -73,7 +73,8 @@ def test_beta_matches_eq_11_closed_form():
     inv_norm = 1 / torch.linalg.eigvalsh(Kt)[0].item()
     L_k = 1.3**2 * math.exp(-0.5) / 0.3
     alpha = torch.linalg.solve(Kt, gp.train_Y[:, 0])
-    L_mu = L_k * math.sqrt(n) * alpha.norm().item()
+    L_mu = L_k * alpha.abs().sum().item()  # Hoelder form of Lederer Thm 3.1 ...
+    assert L_mu <= L_k * math.sqrt(n) * alpha.norm().item()  # ... never above the printed sqrt(N) ||alpha||_2
     omega = math.sqrt(2 * tau * L_k * (1 + n * inv_norm * 1.3**2))
     gamma = (L_mu + 2.0) * tau + math.sqrt(ref) * omega
     assert abs(b.gamma.item() - gamma) < 1e-10 * max(1.0, gamma)
@@ -186,3 +187,36 @@ def test_box_covering_number_for_elongated_domain():
     assert box.beta.item() < cube.beta.item()
     with pytest.raises(ValueError, match="covering must be"):
         UniformErrorBound(gp, lo, hi, covering="ball")
+
+
+def test_one_choice_of_constants_in_exact_gp_loggp_and_networked_eta():
+    """With one local GP, ``LoGGP.error_bound`` and ``NetworkedLoGGP.eta`` are eqs. (10)-(12) with the
+    exact GP's constants (``UniformErrorBound``); only ``||(K + sigma^2 I)^{-1}||`` is replaced by its
+    upper bound ``1 / sigma^2`` in the local models, which makes their bound the larger one."""
+    from rehyb_torch.gp.bounds import std_modulus
+    from rehyb_torch.loggp import LoGGP
+    from rehyb_torch.networked import GPHyper, NetworkConfig, NetworkedLoGGP
+
+    ls, sf, sn, n, tau, delta, Lf = (0.3, 0.5), 1.3, 0.1, 12, 1e-4, 0.01, 2.0
+    gp, b = _bound(n=n, ls=ls, sf=sf, sn=sn, delta=delta, tau=tau, lipschitz_f=Lf)
+    X, Y = gp.train_X, gp.train_Y
+    Xq = torch.rand(20, 2, generator=torch.Generator().manual_seed(3), dtype=D64)
+    sigma = gp.predict(Xq)[1].sqrt()[:, 0]
+    c = b.constants()
+    omega_loc = std_modulus(tau, c["L_k"], n, 1.0 / sn**2, sf**2)
+    assert bool((omega_loc >= c["omega_sigma"]).all())
+    sb = c["beta"].sqrt()
+    ref = sb * sigma + c["L_mu"] * tau + Lf * tau + sb * omega_loc  # eqs. (10)-(12), |L| = 1
+    m = LoGGP(2, 1, n_bar=50, lengthscale=torch.tensor(ls, dtype=D64), signal_std=sf, noise_std=sn)
+    m.update(X, Y)
+    assert m.num_leaves == 1
+    eta_loggp = m.error_bound(Xq, torch.zeros(2), torch.ones(2), delta=delta, tau=tau, lipschitz_f=Lf)[:, 0]
+    torch.testing.assert_close(eta_loggp, ref, rtol=1e-9, atol=0)
+    net = NetworkedLoGGP(GPHyper(ls, sf, sn), 1, NetworkConfig(m_bar=math.inf, n_bar=50, delta=delta, rho_grid=(tau,), domain_width=1.0))
+    for i in range(n):
+        net.observe(X[i], Y[i], 0.0)
+    assert len(net.tree.leaf_ids()) == 1
+    eta_net = net.eta(Xq, L_f=Lf)[:, 0]
+    # the networked leaf bounds the posterior mean by ||alpha||_1 L_k as well
+    torch.testing.assert_close(eta_net, ref, rtol=1e-9, atol=0)
+    assert bool((eta_loggp >= b(Xq)[:, 0] * (1 - 1e-12)).all())

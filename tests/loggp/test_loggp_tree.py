@@ -222,7 +222,7 @@ def test_error_bound_formula_and_coverage() -> None:
             alpha = torch.cholesky_solve(e["Y"], e["L"][0])
             n = e["X"].shape[0]
             Lk = sf**2 * math.exp(-0.5) / ls
-            Lmu = Lk * math.sqrt(n) * alpha.norm().item()
+            Lmu = Lk * alpha.abs().sum().item()  # Hoelder form of Lederer Thm 3.1 (<= sqrt(n) ||alpha||_2 L_k)
             om = math.sqrt(2 * 1e-4 * Lk * (1 + n * sf**2 / sn**2))
             terms.append((wl, v_l[0], Lmu, om))
         if agg == "gpoe":
@@ -230,7 +230,11 @@ def test_error_bound_formula_and_coverage() -> None:
             c = [wl * s2 / v for wl, v, _, _ in terms]
         else:
             c = [wl / sum(t[0] for t in terms) for t in terms for wl in [t[0]]]
-        lf = sf / ls * math.sqrt(2 * math.log(2 / 0.01))
+        # L_f: Lederer Thm 3.2 with delta / 2 (d = 1, r = 4), beta with the other delta / 2
+        s_, r2 = sf / ls, 1 + math.sqrt(2)
+        lip_ = sf**2 / ls**2 * (((r2**0.5 + r2**1.5) * math.exp(-0.5 * r2)) / ls + 2 * math.exp(-0.5) / ls)
+        lf = math.sqrt(2 * math.log(2 / 0.005)) * s_ + 12 * math.sqrt(6) * max(s_, math.sqrt(4.0 * lip_))
+        beta = beta - 2 * math.log(0.5)
         ref = sum(ci * (math.sqrt(beta) * math.sqrt(v) + Lmu * 1e-4 + math.sqrt(beta) * om) for ci, (_, v, Lmu, om) in zip(c, terms)) + lf * 1e-4
         assert abs(eta[0].item() - ref) < 1e-9 * max(1.0, ref)
     with pytest.raises(ValueError, match="upper"):
