@@ -27,6 +27,7 @@ import torch
 from torch import Tensor, nn
 from torch.func import hessian, jacfwd, jacrev, vmap
 
+from rehyb_torch.gp.numerics import psd_cholesky
 from rehyb_torch.lagrangian.operators import (
     elastic_kernel,
     gravity_kernel,
@@ -471,15 +472,12 @@ class LagrangianGP(nn.Module):
         return dy
 
     def _cholesky(self, K: Tensor) -> Tensor:
+        """Factor of ``K + jitter * mean|diag K| I`` (:func:`rehyb_torch.gp.numerics.psd_cholesky`,
+        escalating by 100x up to 7 times if needed; ``ValueError`` when it stays indefinite)."""
         scale = float(torch.diagonal(K).detach().abs().mean().clamp_min(1e-300))
-        jit = self.jitter
-        eye = torch.eye(K.shape[0], dtype=K.dtype, device=K.device)
-        for _ in range(8):
-            L, info = torch.linalg.cholesky_ex(K + jit * scale * eye)
-            if int(info) == 0 and torch.isfinite(L).all():
-                return L
-            jit = max(jit * 100.0, 1e-12)
-        raise ValueError("Gram matrix of the L-GP is not positive definite (even with jitter); check hyperparameters/data")
+        L, _ = psd_cholesky(K, regulariser=self.jitter * scale, jitter=max(self.jitter * 100.0, 1e-12), growth=100.0,
+                            max_tries=7, name="Gram matrix of the L-GP")
+        return L
 
     def _joint(self, use_cache: bool = True) -> tuple[Tensor, Tensor]:
         Z, Wd = self._stacked()
