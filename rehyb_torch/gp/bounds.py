@@ -32,7 +32,7 @@ part only and needs no Lipschitz constant of ``m``.
 from __future__ import annotations
 
 import math
-from typing import Sequence, Union
+from collections.abc import Sequence
 
 import numpy as np
 import torch
@@ -53,7 +53,7 @@ __all__ = [
 ]
 
 
-_Num = Union[Tensor, np.ndarray, float]
+_Num = Tensor | np.ndarray | float
 
 
 def _sqrt(x: _Num) -> _Num:

@@ -19,7 +19,7 @@ import math
 import torch
 from torch import Tensor, nn
 
-__all__ = ["Positive", "Interval", "register_constraint"]
+__all__ = ["Interval", "Positive", "register_constraint"]
 
 
 class Positive:
@@ -75,5 +75,5 @@ def register_constraint(module: nn.Module, param_name: str, constraint: Positive
     if param_name not in module._parameters:
         raise ValueError(f"param_name: {type(module).__name__} has no parameter {param_name!r}")
     if not isinstance(constraint, (Positive, Interval)):
-        raise ValueError(f"constraint must be a Positive or Interval, got {type(constraint).__name__}")
+        raise ValueError(f"constraint must be a Positive or Interval, got {type(constraint).__name__}")  # noqa: TRY004
     object.__setattr__(module, f"{param_name}_constraint", constraint)

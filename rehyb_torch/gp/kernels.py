@@ -27,7 +27,7 @@ from ._state import TransactionalLoad
 from .constraints import Positive, register_constraint
 from .numerics import check_positive
 
-__all__ = ["StationaryKernel", "SEARDKernel", "scaled_sqdist", "se_ard_kernel"]
+__all__ = ["SEARDKernel", "StationaryKernel", "scaled_sqdist", "se_ard_kernel"]
 
 _DIFF_LIMIT = 1 << 20
 

@@ -216,7 +216,7 @@ def test_hyper_step_is_the_floor_rprop_step() -> None:
     m = LoGGP(D, P, n_bar=60, lengthscale=torch.tensor(LS), signal_std=torch.tensor(SF), noise_std=torch.tensor(SN),
               hyper_update="rprop", backend="numpy")
     m.update(torch.tensor(X), torch.tensor(Y))  # one leaf, 30 RPROP steps already taken
-    a, s, d = m._a, 0, D
+    a, s = m._a, 0
     theta = np.concatenate([a["log_ls"][s], a["log_sf"][s][:, None], a["log_sn"][s][:, None]], 1).copy()
     prev, step = a["rp_prev"][s].copy(), a["rp_step"][s].copy()
     G = np.stack([m._lml_grad(s, i) for i in range(P)])
