@@ -10,88 +10,19 @@ regulariser, 1e-14 in the paper).
 from __future__ import annotations
 
 import math
-from typing import Any
 
 import torch
 from torch import Tensor, nn
 
 from rehyb_torch.gp._state import TransactionalLoad
-from rehyb_torch.gp.numerics import psd_cholesky as _gp_psd_cholesky
+from rehyb_torch.gp.constraints import Interval, register_constraint
+from rehyb_torch.gp.kernels import se_ard_kernel
+from rehyb_torch.gp.numerics import check_matrix, psd_cholesky
 
-__all__ = ["se_ard_kernel", "psd_cholesky", "GPSSM", "check_points"]
+__all__ = ["GPSSM"]
 
-
-_DIFF_LIMIT = 1 << 20
-
-
-def check_points(name: str, x: Any, dim: int | None = None, min_rows: int = 1) -> Tensor:
-    """Validate a ``[N, d]`` point matrix: a finite real tensor with ``d == dim`` and ``N >= min_rows``.
-
-    Raises:
-        ValueError: naming ``name`` and the expected shape, for a wrong type, shape, NaN or inf.
-    """
-    if not isinstance(x, Tensor):
-        raise ValueError(f"{name} must be a torch.Tensor of shape [N, d], got {type(x).__name__}")
-    if x.dim() != 2:
-        raise ValueError(f"{name} must have shape [N, d], got {tuple(x.shape)}")
-    if dim is not None and x.shape[1] != dim:
-        raise ValueError(f"{name} must have shape [N, {dim}], got {tuple(x.shape)}")
-    if x.shape[0] < min_rows:
-        raise ValueError(f"{name} must have at least {min_rows} rows, got {x.shape[0]}")
-    if not (x.is_floating_point()):
-        raise ValueError(f"{name} must be a floating point tensor, got {x.dtype}")
-    if not bool(torch.isfinite(x).all()):
-        raise ValueError(f"{name} must be finite (no NaN or inf)")
-    return x
-
-
-def se_ard_kernel(x1: Tensor, x2: Tensor, lengthscale: Tensor, signal_var: Tensor) -> Tensor:
-    """Squared-exponential ARD kernel, eq. (6): ``sf^2 exp(-1/2 sum_i ((x_i - x'_i) / l_i)^2)``.
-
-    Args:
-        x1: ``[..., n, d]``.
-        x2: ``[..., m, d]``.
-        lengthscale: ``[..., d]`` (positive).
-        signal_var: ``[...]`` the signal variance ``sigma_f^2``.
-
-    Returns:
-        ``[..., n, m]``. For blocks up to ``2^20`` entries (all training matrices here) squared
-        distances come from explicit differences (no ``|a|^2 + |b|^2 - 2ab`` cancellation), so
-        ``k(x, x) = sigma_f^2`` exactly; larger prediction blocks use the matmul expansion.
-    """
-    ls = lengthscale.unsqueeze(-2)
-    a = x1 / ls
-    b = x2 / ls
-    if a.shape[-2] * b.shape[-2] <= _DIFF_LIMIT:
-        diff = a.unsqueeze(-2) - b.unsqueeze(-3)
-        sq = (diff * diff).sum(-1)
-    else:  # large blocks: |a|^2 + |b|^2 - 2 a.b (memory O(n m), ~1e-14 relative error)
-        sq = (a * a).sum(-1, keepdim=True) + (b * b).sum(-1).unsqueeze(-2) - 2.0 * (a @ b.transpose(-1, -2))
-        sq = sq.clamp_min(0.0)
-    return signal_var[..., None, None] * torch.exp(-0.5 * sq)
-
-
-def psd_cholesky(
-    K: Tensor, regulariser: float, max_tries: int = 12, growth: float = 10.0
-) -> tuple[Tensor, Tensor]:
-    """Cholesky factor of ``K + jitter I``: the paper's diagonal regulariser (1e-14) first, then the
-    bounded jitter escalation of :func:`rehyb_torch.gp.psd_cholesky` if the factorisation fails.
-
-    Args:
-        K: ``[..., n, n]`` symmetric positive semi-definite.
-        regulariser: diagonal regulariser always added (> 0).
-        max_tries, growth: jitter escalation (relative to the mean diagonal, see the GP core).
-
-    Returns:
-        ``(L [..., n, n], jitter [...])`` with ``L L^T = K + jitter I``.
-
-    Raises:
-        ValueError: if ``K`` is not finite, or no jitter within the bound gives a factorisation
-            (the message names the matrix size and its smallest eigenvalue estimate).
-    """
-    eye = torch.eye(K.shape[-1], dtype=K.dtype, device=K.device)
-    L, added = _gp_psd_cholesky(K + regulariser * eye, max_tries=max_tries, growth=growth, name="GP-SSM kernel matrix")
-    return L, added + regulariser
+#: jitter escalations of :func:`~rehyb_torch.gp.numerics.psd_cholesky` after the 1e-14 regulariser
+MAX_JITTER_TRIES = 12
 
 
 class GPSSM(TransactionalLoad, nn.Module):
@@ -105,7 +36,8 @@ class GPSSM(TransactionalLoad, nn.Module):
     Args:
         state_dim: ``d``.
         regulariser: diagonal added to ``K_i`` for the final model (paper 1e-14); escalated by
-            :func:`psd_cholesky` only if the factorisation fails (the used value is in ``jitter``).
+            :func:`~rehyb_torch.gp.numerics.psd_cholesky` only if the factorisation fails (the used
+            value is in ``jitter``).
         fit_noise_var: noise variance (relative to ``sigma_f^2``) used while maximising eq. (10);
             the noise-free likelihood is numerically singular for smooth data, so hyperparameter
             fitting uses this floor and the final model the regulariser.
@@ -170,9 +102,10 @@ class GPSSM(TransactionalLoad, nn.Module):
         self.regulariser = float(regulariser)
         self.fit_noise_var = float(fit_noise_var)
         d = state_dim
-        u = (lengthscale - lo) / (hi - lo)
-        self._raw_init = math.log(u / (1 - u))  # start of every eq. (10) fit
+        bounded = Interval(lo, hi)
+        self._raw_init = bounded.inverse_transform(float(lengthscale))  # start of every eq. (10) fit
         self.raw_lengthscale = nn.Parameter(torch.full((d, d), self._raw_init, dtype=dtype))
+        register_constraint(self, "raw_lengthscale", bounded)
         self.cap_steps = 0  # Lemma 1 cap steps taken by the last fit (per fit, all outputs)
         self.log_signal_std = nn.Parameter(torch.full((d,), math.log(signal_std), dtype=dtype))
         # noise used only while fitting eq. (10) (absorbs near-duplicate conflicts); the final
@@ -186,9 +119,8 @@ class GPSSM(TransactionalLoad, nn.Module):
     # -- hyperparameters -------------------------------------------------------------------
     @property
     def lengthscale(self) -> Tensor:
-        """``[d_out, d]`` SE-ARD length-scales ``l_i`` per output GP."""
-        lo, hi = self.lengthscale_bounds
-        return lo + (hi - lo) * torch.sigmoid(self.raw_lengthscale)
+        """``[d_out, d]`` SE-ARD length-scales ``l_i`` per output GP (inside ``lengthscale_bounds``)."""
+        return self.raw_lengthscale_constraint.transform(self.raw_lengthscale)
 
     @property
     def signal_var(self) -> Tensor:
@@ -206,7 +138,7 @@ class GPSSM(TransactionalLoad, nn.Module):
 
     def _kernel(self, x1: Tensor, x2: Tensor) -> Tensor:
         """``[d_out, n, m]`` kernel matrices of all output GPs."""
-        return se_ard_kernel(x1.unsqueeze(0), x2.unsqueeze(0), self.lengthscale, self.signal_var)
+        return se_ard_kernel(x1.unsqueeze(0), x2.unsqueeze(0), self.lengthscale, self.signal_var, exact_diagonal=True)
 
     def log_marginal_likelihood(self, X: Tensor, Y: Tensor, noise_var: float | None = None) -> Tensor:
         """Eq. (10) for each output GP: ``-1/2 y^T K^-1 y - 1/2 log|K| - N/2 log 2 pi``.
@@ -251,8 +183,8 @@ class GPSSM(TransactionalLoad, nn.Module):
             ValueError: bad shapes / non-finite data; the model is left unchanged.
         """
         d = self.state_dim
-        check_points("x_k", x_k, d)
-        check_points("x_k1", x_k1, d)
+        check_matrix(x_k, "x_k", d, min_rows=1)
+        check_matrix(x_k1, "x_k1", d, min_rows=1)
         if x_k.shape != x_k1.shape:
             raise ValueError(f"x_k and x_k1 must have the same shape [M, {d}], got {tuple(x_k.shape)} and {tuple(x_k1.shape)}")
         dtype, dev = self.log_signal_std.dtype, self.log_signal_std.device
@@ -306,7 +238,7 @@ class GPSSM(TransactionalLoad, nn.Module):
     @torch.no_grad()
     def _cap_lengthscales(self, X: Tensor, Y: Tensor, max_steps: int = 60) -> None:
         """Lemma 1 cap: shrink the length-scales of the output GPs that do not reproduce the data."""
-        lo, hi = self.lengthscale_bounds
+        lo = self.lengthscale_bounds[0]
         tol = self.max_reproduction_error
         self.cap_steps = 0
         for _ in range(max_steps):
@@ -319,8 +251,7 @@ class GPSSM(TransactionalLoad, nn.Module):
             ls = self.lengthscale * torch.where(bad, self.shrink, 1.0)[:, None]
             if bool((ls <= lo).any()):
                 break
-            u = ((ls - lo) / (hi - lo)).clamp(1e-12, 1 - 1e-12)
-            self.raw_lengthscale.copy_(torch.log(u / (1 - u)))
+            self.raw_lengthscale.copy_(self.raw_lengthscale_constraint.inverse_transform(ls))
             self._condition(X, Y)
             self.cap_steps += 1
         errs = self.reproduction_errors(X, Y)
@@ -362,7 +293,7 @@ class GPSSM(TransactionalLoad, nn.Module):
     @torch.no_grad()
     def _condition(self, X: Tensor, Y: Tensor) -> None:
         K = self._kernel(X, X)
-        L, jitter = psd_cholesky(K, self.regulariser)
+        L, jitter = psd_cholesky(K, regulariser=self.regulariser, max_tries=MAX_JITTER_TRIES, name="GP-SSM kernel matrix")
         alpha = torch.cholesky_solve((Y - self._mean(X)).T.unsqueeze(-1), L).squeeze(-1)  # [d, N]
         if not bool(torch.isfinite(alpha).all()):
             raise ValueError("conditioning produced non-finite weights; data may contain repeated inputs")

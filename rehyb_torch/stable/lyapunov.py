@@ -18,7 +18,10 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from rehyb_torch.gp._state import TransactionalLoad
-from rehyb_torch.stable.gpssm import check_points, psd_cholesky, se_ard_kernel
+from rehyb_torch.gp.constraints import Interval, register_constraint
+from rehyb_torch.gp.kernels import se_ard_kernel
+from rehyb_torch.gp.numerics import check_matrix, psd_cholesky
+from rehyb_torch.stable.gpssm import MAX_JITTER_TRIES
 
 __all__ = ["PDMatrix", "LyapunovFunction", "ParametricLyapunov", "NonparametricLyapunov", "WSAQFLyapunov", "SOSLyapunov"]
 
@@ -80,8 +83,8 @@ class LyapunovFunction(TransactionalLoad, nn.Module):
         self.train_seconds = float("nan")
 
     def _check_pairs(self, x_k: Tensor, x_k1: Tensor) -> tuple[Tensor, Tensor]:
-        check_points("x_k", x_k, self.state_dim)
-        check_points("x_k1", x_k1, self.state_dim)
+        check_matrix(x_k, "x_k", self.state_dim, min_rows=1)
+        check_matrix(x_k1, "x_k1", self.state_dim, min_rows=1)
         if x_k.shape != x_k1.shape:
             raise ValueError(
                 f"x_k and x_k1 must have the same shape [M, {self.state_dim}], got {tuple(x_k.shape)} and {tuple(x_k1.shape)}"
@@ -328,8 +331,9 @@ class NonparametricLyapunov(LyapunovFunction):
             raise ValueError(f"signal_std must be > 0, got {signal_std!r}")
         self.regulariser = float(regulariser)
         self.lengthscale_bounds = (lo, hi)
-        u = (lengthscale - lo) / (hi - lo)
-        self.raw_lengthscale = nn.Parameter(torch.full((state_dim,), math.log(u / (1 - u)), dtype=dtype))
+        bounded = Interval(lo, hi)
+        self.raw_lengthscale = nn.Parameter(torch.full((state_dim,), bounded.inverse_transform(float(lengthscale)), dtype=dtype))
+        register_constraint(self, "raw_lengthscale", bounded)
         self.log_signal_std = nn.Parameter(torch.full((), math.log(signal_std), dtype=dtype))
         self.P0 = PDMatrix(state_dim, floor, 1.0, dtype)
         self.register_buffer("Z", torch.zeros(0, state_dim, dtype=dtype))  # [U, d] unique rows of [X_k; X_{k+1}]
@@ -340,9 +344,8 @@ class NonparametricLyapunov(LyapunovFunction):
 
     @property
     def lengthscale(self) -> Tensor:
-        """``[d]`` SE-ARD length-scales."""
-        lo, hi = self.lengthscale_bounds
-        return lo + (hi - lo) * torch.sigmoid(self.raw_lengthscale)
+        """``[d]`` SE-ARD length-scales (inside ``lengthscale_bounds``)."""
+        return self.raw_lengthscale_constraint.transform(self.raw_lengthscale)
 
     @property
     def signal_var(self) -> Tensor:
@@ -361,7 +364,7 @@ class NonparametricLyapunov(LyapunovFunction):
         of its proof). ``[M, d]`` x2 -> ``[M, M]``."""
         M = x_k.shape[0]
         Zs = torch.cat([x_k, x_k1])
-        K = se_ard_kernel(Zs, Zs, self.lengthscale, self.signal_var)
+        K = se_ard_kernel(Zs, Zs, self.lengthscale, self.signal_var, exact_diagonal=True)
         k11, k12, k21, k22 = K[:M, :M], K[:M, M:], K[M:, :M], K[M:, M:]
         kap = k11 - k21 - k12 + k22
         return 0.5 * (kap + kap.T)
@@ -369,7 +372,7 @@ class NonparametricLyapunov(LyapunovFunction):
     def negative_log_likelihood(self, x_k: Tensor, x_k1: Tensor) -> Tensor:
         """Negative of eq. (18): ``1/2 l^T kappa^-1 l + 1/2 log|kappa| + M/2 log 2 pi`` (scalar)."""
         kap = self.kappa(x_k, x_k1)
-        _, jit_t = psd_cholesky(kap.detach(), self.regulariser)
+        _, jit_t = psd_cholesky(kap.detach(), regulariser=self.regulariser, max_tries=MAX_JITTER_TRIES, name="kappa (eq. (15))")
         jit = float(jit_t)
         L = torch.linalg.cholesky(kap + jit * torch.eye(kap.shape[0], dtype=kap.dtype, device=kap.device))
         y = self.stage_cost(x_k1).unsqueeze(-1)
@@ -385,7 +388,7 @@ class NonparametricLyapunov(LyapunovFunction):
             ls, sf2, _, Zs = self._frozen
             k = self._kernel_scaled(xf / ls, Zs, sf2)
         else:
-            k = se_ard_kernel(xf, self.Z, self.lengthscale, self.signal_var)
+            k = se_ard_kernel(xf, self.Z, self.lengthscale, self.signal_var, exact_diagonal=True)
         return (k @ self.w).reshape(batch)
 
     def value_and_grad(self, x: Tensor) -> tuple[Tensor, Tensor]:
@@ -417,7 +420,7 @@ class NonparametricLyapunov(LyapunovFunction):
     @staticmethod
     def _kernel_scaled(a: Tensor, b: Tensor, sf2: Tensor) -> Tensor:
         """SE kernel eq. (6) on pre-scaled inputs ``a [n, d]``, ``b [U, d]`` -> ``[n, U]``."""
-        return se_ard_kernel(a, b, torch.ones(a.shape[-1], dtype=a.dtype, device=a.device), sf2)
+        return se_ard_kernel(a, b, torch.ones(a.shape[-1], dtype=a.dtype, device=a.device), sf2, exact_diagonal=True)
 
     def freeze(self) -> None:
         """Cache length-scales, sigma_f^2, P0 and the scaled data (used by the control solver)."""
@@ -489,7 +492,7 @@ class NonparametricLyapunov(LyapunovFunction):
     @torch.no_grad()
     def _cap_lengthscales(self, x_k: Tensor, x_k1: Tensor, max_steps: int = 60) -> None:
         """Lemma 2 cap: shrink the length-scales until the Bellman identity holds on the pairs."""
-        lo, hi = self.lengthscale_bounds
+        lo = self.lengthscale_bounds[0]
         self.cap_steps = 0
 
         def ok() -> bool:
@@ -504,8 +507,7 @@ class NonparametricLyapunov(LyapunovFunction):
             ls = self.lengthscale * self.shrink
             if bool((ls <= lo).any()):
                 break
-            u = ((ls - lo) / (hi - lo)).clamp(1e-12, 1 - 1e-12)
-            self.raw_lengthscale.copy_(torch.log(u / (1 - u)))
+            self.raw_lengthscale.copy_(self.raw_lengthscale_constraint.inverse_transform(ls))
             self._condition(x_k, x_k1)
             self.cap_steps += 1
         if not ok():
@@ -517,7 +519,7 @@ class NonparametricLyapunov(LyapunovFunction):
     @torch.no_grad()
     def _condition(self, x_k: Tensor, x_k1: Tensor) -> None:
         kap = self.kappa(x_k, x_k1)
-        L, jit = psd_cholesky(kap, self.regulariser)
+        L, jit = psd_cholesky(kap, regulariser=self.regulariser, max_tries=MAX_JITTER_TRIES, name="kappa (eq. (15))")
         lam = torch.cholesky_solve(self.stage_cost(x_k1).unsqueeze(-1), L).squeeze(-1)
         if not bool(torch.isfinite(lam).all()):
             raise ValueError("eq. (14) produced non-finite weights; check for repeated pairs")

@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from rehyb_torch.stable.data import lasa_names, load_lasa_shape, make_pairs, single_pattern_names, thin_trajectories
-from rehyb_torch.stable.gpssm import GPSSM, psd_cholesky, se_ard_kernel
+from rehyb_torch.stable.gpssm import GPSSM
 
 
 def _np_kernel(a, b, ls, sf2):
@@ -94,24 +94,6 @@ def test_log_marginal_likelihood_matches_numpy():
         assert lml[i] == pytest.approx(ref, rel=1e-10)
 
 
-def test_kernel_paths_agree():
-    g = torch.Generator().manual_seed(2)
-    a = torch.randn(1100, 2, generator=g, dtype=torch.float64)
-    b = torch.randn(1000, 2, generator=g, dtype=torch.float64)
-    ls = torch.tensor([0.7, 1.9], dtype=torch.float64)
-    big = se_ard_kernel(a, b, ls, torch.tensor(2.0, dtype=torch.float64))  # matmul path (> 2^20)
-    small = torch.cat([se_ard_kernel(a[i : i + 100], b, ls, torch.tensor(2.0, dtype=torch.float64)) for i in range(0, 1100, 100)])
-    assert (big - small).abs().max() < 1e-12
-
-
-def test_psd_cholesky_escalates_and_bounds():
-    A = torch.ones(4, 4, dtype=torch.float64)  # rank one
-    L, jit = psd_cholesky(A, 1e-14)
-    assert torch.allclose(L @ L.T, A + jit * torch.eye(4, dtype=torch.float64))
-    with pytest.raises(ValueError, match="positive definite"):
-        psd_cholesky(-torch.eye(3, dtype=torch.float64), 1e-14, max_tries=2)
-
-
 def test_bad_input_rejected_and_model_unchanged(fitted):
     nominal, _ = fitted
     before = {k: v.clone() for k, v in nominal.state_dict().items()}
@@ -120,7 +102,7 @@ def test_bad_input_rejected_and_model_unchanged(fitted):
     bad[2, 1] = float("nan")
     with pytest.raises(ValueError, match="x_k1"):
         nominal.fit(x, bad)
-    with pytest.raises(ValueError, match=r"x_k must have shape \[N, 2\]"):
+    with pytest.raises(ValueError, match=r"x_k must have shape \[n, 2\]"):
         nominal.fit(torch.zeros(5, 3, dtype=torch.float64), x)
     with pytest.raises(ValueError, match="same shape"):
         nominal.fit(x, x[:4])
