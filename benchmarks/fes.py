@@ -47,6 +47,7 @@ from rehyb_torch.fes import (
     OnlineStimulationMap,
     PIDStimController,
     RecruitmentCurveMap,
+    elbow_inverse_dynamics,
     feedback_delay,
     measurement_noise,
     run_session,
@@ -80,7 +81,7 @@ def time_update_predict(log: dict, n: int = 2000) -> dict[str, float]:
     samples = []
     for k in sel:
         q, qd, s, tk = (torch.tensor(float(v), dtype=T64) for v in (log["q"][k], log["qd"][k], log["stim_filt"][k], t[k]))
-        tau = dyn.inverse_dynamics(q, qd, torch.tensor(float(log["qdd"][k]), dtype=T64))
+        tau = elbow_inverse_dynamics(dyn, q, qd, float(log["qdd"][k]))
         samples.append((q, qd, s, tk + 1e-3, tau))  # just after the recorded sample
     wall, cpu = [], []
     for q, qd, s, tk, tau in samples:
@@ -105,7 +106,7 @@ def sample_stream(log: dict) -> list[tuple[torch.Tensor, ...]]:
             continue
         q, qd, s, tk, a = (torch.tensor(float(v), dtype=T64) for v in
                            (log["q"][k], log["qd"][k], log["stim_filt"][k + 1], log["t"][k], log["qdd"][k]))
-        out.append((q, qd, s, tk, dyn.inverse_dynamics(q, qd, a)))
+        out.append((q, qd, s, tk, elbow_inverse_dynamics(dyn, q, qd, a)))
     return out
 
 

@@ -45,7 +45,9 @@ with the new, not the previous, observation), ``u`` (applied action array), ``st
 
 Evaluation-only oracles (never use them in a controller): :meth:`FESElbowEnv.true_map` (the hidden
 steady-state stimulation-to-torque map at the current fitness) and :meth:`FESElbowEnv.muscle_state`.
-``env.unwrapped.dynamics`` is the known rigid-body model (:class:`rehyb_torch.fes.ElbowDynamics`).
+``env.unwrapped.dynamics`` is the known rigid-body model: this MJCF through
+``rehyb_torch.dynamics.load_dynamics(..., backend="pinocchio")`` (``inverse_dynamics_np`` for one
+state, torch ``[..., 1]`` methods; equal to the closed form :class:`rehyb_torch.fes.ElbowDynamics`).
 """
 
 from __future__ import annotations
@@ -184,15 +186,12 @@ class FESElbowEnv(_NormalisedSpec, gym.Env):
 
     @property
     def dynamics(self) -> Any:
-        """Known rigid-body model of the elbow (torch), built from the MJCF's body inertia."""
+        """Known rigid-body model of the elbow: the env's MJCF through the Pinocchio fast path of
+        ``rehyb_torch.dynamics.load_dynamics`` (``H``, ``C``, ``g``, inverse dynamics; ``dof == 1``)."""
         if self._dynamics is None:
-            from rehyb_torch.fes.elbow import ElbowDynamics
+            from rehyb_torch.dynamics import load_dynamics
 
-            b = self.model.body("forearm")
-            g = float(-self.model.opt.gravity[2])
-            self._dynamics = ElbowDynamics(
-                mass=float(b.mass[0]), lc=float(-b.ipos[2]), inertia_com=float(b.inertia[1]), gravity=g
-            )
+            self._dynamics = load_dynamics(_ASSET, backend="pinocchio")
         return self._dynamics
 
     def true_map(

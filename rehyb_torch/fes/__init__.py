@@ -1,6 +1,8 @@
 """rehyb_torch.fes: learning the patient's FES stimulation map online under fatigue.
 
-* :class:`ElbowDynamics` -- known 1-DoF elbow inverse dynamics (paper eq. (11));
+* :func:`elbow_inverse_dynamics` -- known 1-DoF elbow inverse dynamics (paper eq. (11)) of the env's
+  MJCF model (``rehyb_torch.dynamics.load_dynamics``); :class:`ElbowDynamics` -- the same in closed
+  form (the tests' oracle);
 * :class:`RecruitmentCurveMap` -- session-start recruitment-curve calibration (fixed baseline);
 * :class:`OnlineStimulationMap` -- LoG-GP residual on the calibration prior, learned every tick,
   with inverse and uniform error bound (paper 1 Sec. III-B, paper 3 eqs. (9)-(12));
@@ -13,7 +15,7 @@ See ``docs/fes.md``.
 
 from rehyb_torch.fes.calibration import RecruitmentCurveMap, staircase_levels
 from rehyb_torch.fes.controller import MapController, PIDStimController, StimulationSafety, parse_observation
-from rehyb_torch.fes.elbow import ElbowDynamics
+from rehyb_torch.fes.elbow import ElbowDynamics, elbow_inverse_dynamics
 from rehyb_torch.fes.session import (
     feedback_delay,
     measurement_noise,
@@ -26,6 +28,7 @@ from rehyb_torch.fes.stim_map import OnlineStimulationMap
 
 __all__ = [
     "ElbowDynamics",
+    "elbow_inverse_dynamics",
     "RecruitmentCurveMap",
     "staircase_levels",
     "OnlineStimulationMap",

@@ -38,7 +38,7 @@ import torch
 from torch import Tensor, nn
 
 from rehyb_torch.fes.calibration import RecruitmentCurveMap
-from rehyb_torch.fes.elbow import ElbowDynamics
+from rehyb_torch.fes.elbow import check_elbow_dynamics, elbow_inverse_dynamics
 
 __all__ = ["StimulationSafety", "MapController", "PIDStimController", "parse_observation"]
 
@@ -94,7 +94,9 @@ class MapController(nn.Module):
     """CTC + PD -> desired torque -> stimulation map inverse -> activation compensation -> safety.
 
     Args:
-        dynamics: known elbow model (paper eq. (11)).
+        dynamics: known 1-DoF elbow model (paper eq. (11)): the env's MJCF through
+            :func:`rehyb_torch.dynamics.load_dynamics` (``FESElbowEnv.dynamics``, Pinocchio fast path),
+            or any 1-DoF model of that interface (evaluated by :func:`elbow_inverse_dynamics`).
         stim_map: fixed :class:`RecruitmentCurveMap` or an ``OnlineStimulationMap``.
         calibration: the session-start calibration map used as the conservative fallback.
         kp, kd: PD gains [N m/rad], [N m s/rad] (paper eq. (15)).
@@ -115,7 +117,7 @@ class MapController(nn.Module):
 
     def __init__(
         self,
-        dynamics: ElbowDynamics,
+        dynamics: Any,
         stim_map: nn.Module,
         calibration: RecruitmentCurveMap,
         kp: float = 6.0,
@@ -147,6 +149,7 @@ class MapController(nn.Module):
         for name, v in (("T_a", T_a), ("T_c", T_c)):
             if not (math.isfinite(v) and v > 0.0):
                 raise ValueError(f"{name} must be a positive finite number [s], got {v}")
+        check_elbow_dynamics(dynamics)
         self.dynamics = dynamics
         self.stim_map = stim_map
         self.calibration = calibration
@@ -207,14 +210,14 @@ class MapController(nn.Module):
                 info["outlier_rejected"] = True  # implausible acceleration: not learned
                 self.n_outliers += 1
             else:
-                tau_hat = self.dynamics.inverse_dynamics(q, qd, a)  # paper eqs. (10)-(12)
+                tau_hat = elbow_inverse_dynamics(self.dynamics, q, qd, a)  # paper eqs. (10)-(12)
                 learned = self.stim_map.update(q, qd, self.stim_filt.clone(), t, tau_hat)
                 info["learned"] = learned is not False
                 if learned is False:
                     info["outlier_rejected"] = True
                     self.n_outliers += 1
         # paper eqs. (14)-(15)
-        tau_d = self.dynamics.inverse_dynamics(q, qd_ref, qdd_ref) - self.kp * (q - q_ref) - self.kd * (qd - qd_ref)
+        tau_d = elbow_inverse_dynamics(self.dynamics, q, qd_ref, qdd_ref) - self.kp * (q - q_ref) - self.kd * (qd - qd_ref)
         info["tau_des"] = float(tau_d)
         cap: float | None = None
         if self.online:

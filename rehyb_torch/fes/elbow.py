@@ -1,4 +1,10 @@
-"""Known rigid-body dynamics of the 1-DoF elbow (forearm + hand), as a batched torch module.
+"""Known rigid-body dynamics of the 1-DoF elbow (forearm + hand).
+
+The model the FES env, controllers and experiments use is the env's MJCF
+(``envs/assets/fes_elbow.xml``) through :func:`rehyb_torch.dynamics.load_dynamics` (Pinocchio fast
+path: ``FESElbowEnv.dynamics``); :func:`elbow_inverse_dynamics` evaluates any such model at one
+state. :class:`ElbowDynamics` is the same model in closed form, kept as the independent oracle the
+tests compare the MJCF model against (MuJoCo, Pinocchio and the closed form agree to 1e-10):
 
 ``H qdd + g(q) = tau``  with ``H = I_com + m lc^2`` (parallel-axis theorem) and
 ``g(q) = m g0 lc sin q`` (q = 0: forearm hanging down, q > 0: flexion). This is paper eq. (11),
@@ -14,11 +20,41 @@ I_com = 0.0220 kg m^2 (the same numbers as ``envs/assets/fes_elbow.xml``).
 from __future__ import annotations
 
 import math
+from typing import Any
 
+import numpy as np
 import torch
 from torch import Tensor, nn
 
-__all__ = ["ElbowDynamics"]
+__all__ = ["ElbowDynamics", "check_elbow_dynamics", "elbow_inverse_dynamics"]
+
+
+def check_elbow_dynamics(dynamics: Any, name: str = "dynamics") -> None:
+    """``ValueError`` (naming ``name``) unless ``dynamics`` is a 1-DoF model with ``inverse_dynamics``."""
+    if not callable(getattr(dynamics, "inverse_dynamics_np", None)) and not callable(getattr(dynamics, "inverse_dynamics", None)):
+        raise ValueError(f"{name} must provide inverse_dynamics (a rehyb_torch.dynamics model), got {type(dynamics).__name__}")
+    dof = getattr(dynamics, "dof", None)
+    if dof != 1:
+        raise ValueError(f"{name} must be a 1-DoF (elbow) model, got dof={dof!r}")
+
+
+def elbow_inverse_dynamics(dynamics: Any, q: Any, qd: Any, qdd: Any) -> Tensor:
+    """``u_hat = H(q) qdd + C(q, qd) qd + g(q)`` (paper eq. (11)) of a 1-DoF model at one state [N m].
+
+    Args:
+        dynamics: a 1-DoF model of :mod:`rehyb_torch.dynamics`; its compiled single-state kernel
+            ``inverse_dynamics_np`` (``load_dynamics(xml, "pinocchio" | "mujoco")``, what
+            ``FESElbowEnv.dynamics`` is) is used when present, else its torch ``inverse_dynamics`` on
+            ``[1]`` tensors (``load_dynamics(xml, "torch")``, :class:`ElbowDynamics`).
+        q, qd, qdd: angle [rad], velocity [rad/s], acceleration [rad/s^2]: floats or 0-d tensors.
+    Returns: a 0-d float64 tensor.
+    """
+    fast = getattr(dynamics, "inverse_dynamics_np", None)
+    if fast is not None:
+        u = fast(np.array([float(q)]), np.array([float(qd)]), np.array([float(qdd)]))
+        return torch.tensor(float(u[0]), dtype=torch.float64)
+    args = [torch.as_tensor(x, dtype=torch.float64).reshape(1) for x in (q, qd, qdd)]
+    return dynamics.inverse_dynamics(*args).reshape(()).to(torch.float64)
 
 
 class ElbowDynamics(nn.Module):
@@ -26,6 +62,8 @@ class ElbowDynamics(nn.Module):
 
     Buffers: ``mass`` [kg], ``lc`` [m], ``inertia_com`` [kg m^2], ``gravity`` [m/s^2] (scalars).
     """
+
+    dof = 1
 
     def __init__(
         self,

@@ -27,6 +27,7 @@ import numpy as np
 import torch
 
 from rehyb_torch.fes.calibration import RecruitmentCurveMap, staircase_levels
+from rehyb_torch.fes.elbow import elbow_inverse_dynamics
 
 __all__ = [
     "DEFAULT_PULSE_WIDTH_US",
@@ -72,9 +73,7 @@ def run_calibration(
         for k in range(n_hold):
             obs, _, _, truncated, info = env.step(np.array([level]))
             if k >= n_hold - n_avg:
-                q = torch.tensor(obs[0], dtype=torch.float64)
-                tau = dyn.inverse_dynamics(q, torch.tensor(obs[1], dtype=torch.float64),
-                                           torch.tensor(info["qdd"], dtype=torch.float64))
+                tau = elbow_inverse_dynamics(dyn, obs[0], obs[1], info["qdd"])
                 taus.append(float(tau))
                 qs.append(float(obs[0]))
                 qds.append(abs(float(obs[1])))

@@ -66,6 +66,35 @@ def test_ctc_pd_desired_torque_and_fixed_map_command() -> None:
     assert not info["fallback"]
 
 
+def test_controller_with_the_mjcf_fast_path_matches_the_closed_form() -> None:
+    """The env's model (MJCF through load_dynamics, Pinocchio) and the closed-form ElbowDynamics give
+    the same desired torque, learned samples and stimulation, tick by tick, to 1e-10."""
+    from rehyb_torch.dynamics import load_dynamics
+
+    cal = _cal()
+    fast = FESElbowEnv().dynamics
+    ctrls = [MapController(d, OnlineStimulationMap(cal), cal, dt=0.02) for d in (fast, ElbowDynamics())]
+    for c in ctrls:
+        c.reset_filter(30.0, 30.0)
+    for k in range(80):
+        t = 0.02 * k
+        obs = [0.6 + 0.3 * math.sin(t), 0.3 * math.cos(t), 0.7, 0.1, -0.2, t, 30.0 + 0.1 * k]
+        (s0, i0), (s1, i1) = (c.step(obs, -0.3 * math.sin(t)) for c in ctrls)
+        assert i0["tau_des"] == pytest.approx(i1["tau_des"], rel=1e-10, abs=1e-12)
+        assert s0 == pytest.approx(s1, rel=1e-10, abs=1e-10)
+    y0, y1 = (c.stim_map.state_dict() for c in ctrls)
+    for key in y0:
+        if y0[key].is_floating_point():
+            assert torch.allclose(y0[key], y1[key], rtol=1e-10, atol=1e-12), key
+    # a model that is not 1-DoF is refused
+    from rehyb_envs.base import ASSETS
+
+    with pytest.raises(ValueError, match="dynamics must be a 1-DoF"):
+        MapController(load_dynamics(f"{ASSETS}/two_link_arm.xml"), cal, cal)
+    with pytest.raises(ValueError, match="dynamics must provide inverse_dynamics"):
+        MapController(object(), cal, cal)
+
+
 def test_fallback_when_map_is_uncertain_and_sensor_faults() -> None:
     dyn = ElbowDynamics()
     cal = _cal()

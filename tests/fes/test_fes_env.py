@@ -100,9 +100,25 @@ def test_observation_layout_and_no_hidden_state() -> None:
     assert frame is not None and frame.dtype == np.uint8 and frame.ndim == 3 and frame.shape[2] == 3
 
 
-def test_torch_elbow_dynamics_matches_mujoco() -> None:
+def test_elbow_dynamics_mjcf_model_matches_mujoco_pinocchio_and_closed_form() -> None:
+    """env.dynamics (the MJCF through load_dynamics' Pinocchio fast path), the MuJoCo and torch
+    backends, MuJoCo's own mj_inverse / mj_fullM, Pinocchio's own MJCF parser and the closed form
+    H = I_com + m lc^2, g = m g0 lc sin q agree to 1e-10."""
+    import pinocchio as pin
+
+    from rehyb_torch.dynamics import load_dynamics
+    from rehyb_torch.dynamics.fast import PinocchioDynamics
+    from rehyb_torch.fes import elbow_inverse_dynamics
+
     env = FESElbowEnv()
     dyn = env.dynamics
+    assert isinstance(dyn, PinocchioDynamics) and dyn.dof == 1
+    from rehyb_envs.fes_elbow import _ASSET
+
+    mjb, trb = load_dynamics(_ASSET, "mujoco"), load_dynamics(_ASSET, "torch")
+    pm = pin.buildModelFromMJCF(_ASSET)
+    pd = pm.createData()
+    closed = ElbowDynamics()  # Winter's numbers, written independently of the MJCF
     m, d = env.model, mujoco.MjData(env.model)
     rng = np.random.default_rng(0)
     for _ in range(20):
@@ -111,16 +127,28 @@ def test_torch_elbow_dynamics_matches_mujoco() -> None:
         mujoco.mj_inverse(m, d)
         M = np.zeros((1, 1))
         mujoco.mj_fullM(m, M, d.qM)
-        tq = torch.tensor(q, dtype=torch.float64)
-        assert float(dyn.inertia(tq)) == pytest.approx(M[0, 0], rel=1e-9)
-        tau = dyn.inverse_dynamics(tq, torch.tensor(qd, dtype=torch.float64), torch.tensor(qdd, dtype=torch.float64))
-        # the joint limit is not active inside the range
-        assert float(tau) == pytest.approx(float(d.qfrc_inverse[0]), rel=1e-9, abs=1e-9)
+        tq, tqd, tqdd = (torch.tensor(v, dtype=torch.float64) for v in (q, qd, qdd))
+        ref_tau = float(d.qfrc_inverse[0])  # the joint limit is not active inside the range
+        pin_tau = float(pin.rnea(pm, pd, np.array([q]), np.array([qd]), np.array([qdd]))[0])
+        closed_tau = float(closed.inverse_dynamics(tq, tqd, tqdd))
+        H_closed = float(closed.inertia(tq))
+        for tau in (float(dyn.inverse_dynamics_np([q], [qd], [qdd])[0]), float(mjb.inverse_dynamics_np([q], [qd], [qdd])[0]),
+                    float(trb.inverse_dynamics(tq.reshape(1), tqd.reshape(1), tqdd.reshape(1))[0]),
+                    float(elbow_inverse_dynamics(dyn, q, qd, qdd)), float(elbow_inverse_dynamics(closed, tq, tqd, tqdd)),
+                    pin_tau, closed_tau):
+            assert tau == pytest.approx(ref_tau, rel=1e-10, abs=1e-12)
+        for H in (float(dyn.inertia_np([q])[0, 0]), float(dyn.inertia(tq.reshape(1))[0, 0]), H_closed):
+            assert H == pytest.approx(M[0, 0], rel=1e-10)
+        assert float(dyn.gravity_np([q])[0]) == pytest.approx(float(closed.gravity_torque(tq)), rel=1e-10, abs=1e-12)
+        assert float(dyn.coriolis_np([q], [qd])[0, 0]) == 0.0  # a single hinge has no velocity product
     # the anthropometric numbers (Winter): I about the elbow = 0.022 + 1.54 * 0.174^2
-    assert float(dyn.inertia(torch.tensor(0.0, dtype=torch.float64))) == pytest.approx(0.022 + 1.54 * 0.174**2)
-    # dtype agnostic
+    assert float(dyn.inertia_np([0.0])[0, 0]) == pytest.approx(0.022 + 1.54 * 0.174**2, rel=1e-12)
+    # the closed form is dtype agnostic
     d32 = ElbowDynamics(dtype=torch.float32)
     assert d32.gravity_torque(torch.tensor([0.5], dtype=torch.float32)).dtype == torch.float32
+    # the 1-DoF evaluator names the bad argument
+    with pytest.raises(ValueError, match="qd"):
+        elbow_inverse_dynamics(dyn, 0.1, float("nan"), 0.0)
 
 
 def test_measured_acceleration_is_muscle_forward_dynamics() -> None:
@@ -131,6 +159,5 @@ def test_measured_acceleration_is_muscle_forward_dynamics() -> None:
     q, qd = float(env.data.qpos[0]), float(env.data.qvel[0])
     tau_muscle = env.muscle.torque(q, qd)
     dyn = env.dynamics
-    expected = dyn.forward_dynamics(torch.tensor(q, dtype=torch.float64), torch.tensor(qd, dtype=torch.float64),
-                                    torch.tensor(tau_muscle, dtype=torch.float64))
-    assert info["qdd"] == pytest.approx(float(expected), rel=1e-9, abs=1e-9)
+    expected = dyn.forward_dynamics(*(torch.tensor([v], dtype=torch.float64) for v in (q, qd, tau_muscle)))
+    assert info["qdd"] == pytest.approx(float(expected[0]), rel=1e-9, abs=1e-9)
