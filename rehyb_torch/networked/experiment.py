@@ -7,6 +7,11 @@ The plant is simulated directly with MuJoCo at 1 kHz (``mj_step`` with the contr
     u = M (qdd_ref - mu(x) + nu),   nu = -k_c (lambda e_q + e_qd)             (eq. (19))
     qdd = f(x) + M^{-1} u,          f(x) = M^{-1} (qfrc_passive - qfrc_bias)  (unknown part)
 
+The controller's ``M(q)`` ``[n, n]`` is the rigid-body model of the same MJCF through the Pinocchio
+fast path of :func:`rehyb_torch.dynamics.load_dynamics` (``inertia_np``, CRBA incl. armature), not
+the simulator's internal ``mj_fullM``; both agree to 1e-10 (tested). The plant keeps MuJoCo's
+own quantities as the ground truth (``mass``, ``mass_and_f``, ``f_at``: ``f`` is what is learned).
+
 Every ``tau = 10 ms`` a training pair ``(x_n, y_n = qdd - M^{-1} u + eps)``, ``eps ~ N(0, sigma_y^2)``
 (Assumption 2), is offered to the learner; with state noise the learner and the feedback law see
 ``x + N(0, sigma_x^2)``. The mean ``mu`` is the local prediction of eq. (13).
@@ -73,6 +78,7 @@ class MujocoPlant:
         import mujoco
 
         self._mj = mujoco
+        self.xml_path = xml_path
         self.model = mujoco.MjModel.from_xml_path(xml_path)
         self.data = mujoco.MjData(self.model)
         self.n = self.model.nv
@@ -194,9 +200,13 @@ def run_closed_loop(name: str, plant: MujocoPlant, reference: Any, model: Networ
                     k_c: float = 400.0, lam: float = 1.0, tau: float = 0.01, noise_y: float = 0.05,
                     state_noise: float = 0.0, seed: int = 0, record_every: int = 10,
                     check_invariants: bool = False, check_agreement_every: int = 0,
-                    progress: Callable[[int], None] | None = None) -> RunResult:
+                    progress: Callable[[int], None] | None = None, dynamics: Any = None) -> RunResult:
     """Simulate ``horizon`` seconds at the plant's timestep (1 kHz) with control law (19).
 
+    ``dynamics``: the controller's known model, anything with ``dof`` and ``inertia_np(q [n]) ->
+    M [n, n]`` (default ``load_dynamics(plant.xml_path, "pinocchio")``, the plant's MJCF); ``M`` is
+    evaluated at the plant's angle ``q`` (the input gain of Assumption 3 is known exactly; state
+    noise enters the feedback law and the learner only).
     ``model=None`` is the no-learning baseline (mu = 0). ``check_invariants`` verifies at every
     step that the local memory is within M_bar and that every accepted sample id is in exactly one
     place (raises AssertionError otherwise; the id check runs after every step in which data moved,
@@ -208,6 +218,13 @@ def run_closed_loop(name: str, plant: MujocoPlant, reference: Any, model: Networ
     n_steps = round(horizon / dt)
     every = max(1, round(tau / dt))
     n = plant.n
+    if dynamics is None:
+        from rehyb_torch.dynamics import load_dynamics
+
+        dynamics = load_dynamics(plant.xml_path, backend="pinocchio")
+    if not callable(getattr(dynamics, "inertia_np", None)) or getattr(dynamics, "dof", None) != n:
+        raise ValueError(f"dynamics must provide inertia_np(q) for the plant's {n} dofs "
+                         f"(rehyb_torch.dynamics.load_dynamics), got {type(dynamics).__name__}")
     ts, errs, mems = [], [], []
     max_mem = 0
     agree_num = agree_den = 0
@@ -223,7 +240,7 @@ def run_closed_loop(name: str, plant: MujocoPlant, reference: Any, model: Networ
         else:
             qm, qdm = q, qd
         x = torch.from_numpy(np.concatenate([qm, qdm]))
-        M = plant.mass()
+        M = dynamics.inertia_np(q)  # known input gain M(q) (Assumption 3), CRBA of the plant's MJCF
         if model is not None:
             model.tick(t)
             t0 = time.perf_counter()
