@@ -15,13 +15,14 @@ All functions are batched over leading dimensions: ``q``, ``qd``, ``qdd`` have s
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Literal
 
 import torch
 from torch import Tensor
 
-__all__ = ["PlanarTwoLinkParams", "PlanarTwoLink"]
+__all__ = ["MJCF_MIN_INERTIA", "PlanarTwoLinkParams", "PlanarTwoLink", "planar_two_link_mjcf"]
 
 
 @dataclass(frozen=True)
@@ -142,3 +143,55 @@ class PlanarTwoLink:
         x = p.l1 * torch.cos(q[..., 0]) + p.l2 * torch.cos(q[..., 0] + q[..., 1])
         y = p.l1 * torch.sin(q[..., 0]) + p.l2 * torch.sin(q[..., 0] + q[..., 1])
         return torch.stack([x, y], -1)
+
+
+#: Smallest rotational inertia written to the MJCF [kg m^2]: MuJoCo refuses a moving body whose
+#: inertia is below ``mjMINVAL = 1e-15``, so point masses (``I = 0``) carry this instead. It adds at
+#: most ``2e-14`` to any entry of ``H`` (a relative change of about 1e-14 for unit masses and lengths).
+MJCF_MIN_INERTIA = 1e-14
+
+
+def planar_two_link_mjcf(params: PlanarTwoLinkParams, min_inertia: float = MJCF_MIN_INERTIA) -> str:
+    """MJCF text of the planar two-link arm of ``params``, for :func:`rehyb_torch.dynamics.load_dynamics`.
+
+    Two hinges about ``z`` at the origin and at ``(l1, 0, 0)`` of link 1 (q = 0: the arm along +x),
+    link CoMs at ``(lc_i, 0, 0)`` of their link frames, mass ``m_i`` and the inertia
+    ``diag(I_i, I_i, I_i)`` about the CoM (only ``I_zz`` acts in the plane; an isotropic tensor keeps
+    it physical), ``I_i`` raised to ``min_inertia`` (MuJoCo's lower bound, :data:`MJCF_MIN_INERTIA`);
+    gravity ``g`` along +x, -y or none as ``params.gravity``; no damping, armature, limits or contacts.
+    Its ``H, C, g`` are those of :class:`PlanarTwoLink` (Spong et al. Sec. 7.3) up to ``min_inertia``.
+    """
+    p = params
+    for name in ("m1", "m2"):
+        v = getattr(p, name)
+        if not (math.isfinite(v) and v > 0.0):
+            raise ValueError(f"params.{name} must be a positive finite mass [kg], got {v}")
+    for name in ("l1", "l2", "lc1", "lc2", "I1", "I2", "g"):
+        v = getattr(p, name)
+        if not math.isfinite(v) or (name in ("I1", "I2", "g") and v < 0.0):
+            raise ValueError(f"params.{name} must be finite{' and >= 0' if name in ('I1', 'I2', 'g') else ''}, got {v}")
+    if not (math.isfinite(min_inertia) and min_inertia > 1e-15):
+        raise ValueError(f"min_inertia must be a finite number > 1e-15 (MuJoCo's mjMINVAL), got {min_inertia}")
+    grav = {"x": (p.g, 0.0, 0.0), "-y": (0.0, -p.g, 0.0), "none": (0.0, 0.0, 0.0)}.get(p.gravity)
+    if grav is None:
+        raise ValueError(f"params.gravity must be 'x', '-y' or 'none', got {p.gravity!r}")
+    f = repr
+    i1, i2 = max(float(p.I1), min_inertia), max(float(p.I2), min_inertia)
+    return f"""<mujoco model="planar_two_link">
+  <compiler angle="radian" inertiafromgeom="false"/>
+  <option timestep="0.001" gravity="{f(float(grav[0]))} {f(float(grav[1]))} 0">
+    <flag contact="disable" constraint="disable"/>
+  </option>
+  <worldbody>
+    <body name="link1" pos="0 0 0">
+      <joint name="shoulder" type="hinge" axis="0 0 1" damping="0" armature="0"/>
+      <inertial pos="{f(float(p.lc1))} 0 0" mass="{f(float(p.m1))}" diaginertia="{f(i1)} {f(i1)} {f(i1)}"/>
+      <body name="link2" pos="{f(float(p.l1))} 0 0">
+        <joint name="elbow" type="hinge" axis="0 0 1" damping="0" armature="0"/>
+        <inertial pos="{f(float(p.lc2))} 0 0" mass="{f(float(p.m2))}" diaginertia="{f(i2)} {f(i2)} {f(i2)}"/>
+        <site name="tip" pos="{f(float(p.l2))} 0 0"/>
+      </body>
+    </body>
+  </worldbody>
+</mujoco>
+"""

@@ -6,6 +6,7 @@ See ``docs/lagrangian.md``. Main entry point: :class:`LagrangianGP`.
 from rehyb_torch.lagrangian.baselines import DeLaNBaseline, IndependentJointGP, NominalModel
 from rehyb_torch.lagrangian.experiment import (
     LINK_READINGS,
+    TwoLinkArm,
     make_paper_dataset,
     paper_true_arm,
     rk4,
@@ -39,6 +40,7 @@ __all__ = [
     "two_link_params",
     "LINK_READINGS",
     "paper_true_arm",
+    "TwoLinkArm",
     "rk4",
     "simulate",
     "sinusoid_reference",
