@@ -2,12 +2,15 @@
 
 Ground truth: a planar two-link arm with unit masses and unit lengths, g = 10 m/s^2 along +x
 (q = 0 is the stable equilibrium), as an MJCF model (:func:`rehyb_torch.dynamics.planar_two_link_mjcf`)
-through the batched torch RNEA/CRBA of :func:`rehyb_torch.dynamics.load_dynamics`
-(:class:`TwoLinkArm`); the closed form :class:`rehyb_torch.dynamics.PlanarTwoLink` (Spong et al.) is
-its test oracle (agreement 1e-10). The nominal model scales masses and lengths by ``1 + (-1)^n / 2``;
-it stays in closed form (:class:`~rehyb_torch.lagrangian.priors.TwoLinkPrior`): the L-GP
-differentiates it inside ``torch.func`` transforms (``vmap``/``jacrev``/``jacfwd``), which the
-RNEA path's data-dependent input checks do not support. Sec. VI-A only states "unit masses and unit lengths"; three readings of the
+through :func:`rehyb_torch.dynamics.load_dynamics` (:class:`TwoLinkArm`: the Pinocchio fast path
+by default, the batched torch RNEA/CRBA with ``backend="torch"``); the closed form
+:class:`rehyb_torch.dynamics.PlanarTwoLink` (Spong et al.) is its test oracle (agreement 1e-10).
+The nominal model scales masses and lengths by ``1 + (-1)^n / 2``; it stays in closed form
+(:class:`~rehyb_torch.lagrangian.priors.TwoLinkPrior`): the L-GP differentiates it inside
+``torch.func`` transforms (``vmap``/``jacrev``/``jacfwd``), which the RNEA path's data-dependent
+input checks do not support.
+
+Sec. VI-A only states "unit masses and unit lengths"; three readings of the
 link geometry are available (:func:`two_link_params`):
 
 * ``"point"`` (default): point masses at the link tips;
@@ -25,8 +28,7 @@ from typing import Callable
 import torch
 from torch import Tensor
 
-from rehyb_torch.dynamics import PlanarTwoLinkParams, planar_two_link_mjcf
-from rehyb_torch.dynamics.rnea import RigidBodyDynamics
+from rehyb_torch.dynamics import PlanarTwoLinkParams, load_dynamics, planar_two_link_mjcf
 
 __all__ = [
     "LINK_READINGS",
@@ -58,54 +60,82 @@ def two_link_params(m1: float, m2: float, l1: float, l2: float, links: str = "po
     raise ValueError(f"links must be one of {LINK_READINGS}, got {links!r}")
 
 
-class TwoLinkArm(RigidBodyDynamics):
-    """A planar two-link arm as an MJCF model (:func:`~rehyb_torch.dynamics.planar_two_link_mjcf`),
-    dynamics by the batched, differentiable RNEA/CRBA of ``load_dynamics(xml, "torch")``.
+class TwoLinkArm:
+    """A planar two-link arm as an MJCF model (:func:`~rehyb_torch.dynamics.planar_two_link_mjcf`)
+    through :func:`~rehyb_torch.dynamics.load_dynamics`.
 
-    Same interface as :class:`~rehyb_torch.dynamics.rnea.RigidBodyDynamics` (``inertia``,
-    ``coriolis``, ``gravity``, ``inverse_dynamics`` = ``H qdd + C qd + g`` (paper 4 eq. (1)),
-    ``forward_dynamics``; ``[..., 2]`` in, ``H``, ``C`` ``[..., 2, 2]``), plus
-    ``potential(q)`` shifted to ``V(0) = 0`` (the L-GP's gauge, Assumption 4), ``kinetic_energy(q, qd)
-    = 1/2 qd^T H qd`` ``[...]`` and ``forward_kinematics(q)`` (tip position in the plane, ``[..., 2]``).
-    Point masses carry ``I = 1e-14`` kg m^2 (MuJoCo's lower bound; module doc of ``planar_two_link``).
+    Methods (torch ``[..., 2]`` in; ``H``, ``C`` ``[..., 2, 2]``): ``inertia``, ``coriolis``,
+    ``gravity``, ``inverse_dynamics`` = ``H qdd + C qd + g`` (paper 4 eq. (1)), ``forward_dynamics``
+    (``qdd = H^{-1} (u - C qd - g)``), ``potential(q)`` shifted to ``V(0) = 0`` (the L-GP's gauge,
+    Assumption 4) ``[...]``, ``kinetic_energy(q, qd) = 1/2 qd^T H qd`` ``[...]`` and
+    ``forward_kinematics(q)`` (tip position in the plane, ``[..., 2]``). Point masses carry
+    ``I = 1e-14`` kg m^2 (MuJoCo's lower bound, :data:`~rehyb_torch.dynamics.planar_two_link.MJCF_MIN_INERTIA`).
 
     Args:
         params: the arm (:class:`~rehyb_torch.dynamics.PlanarTwoLinkParams`).
-        dtype, device: of the buffers.
+        backend: ``"pinocchio"`` (default: the compiled fast path; the experiment never
+            differentiates the true arm, and a tensor that requires grad is refused) or ``"torch"``
+            (batched differentiable RNEA/CRBA).
+        dtype: of the torch backend's buffers.
     """
 
-    def __init__(self, params: PlanarTwoLinkParams, dtype: torch.dtype = torch.float64,
-                 device: torch.device | str | None = None) -> None:
+    dof = 2
+
+    def __init__(self, params: PlanarTwoLinkParams, backend: str = "pinocchio", dtype: torch.dtype = torch.float64) -> None:
         if not isinstance(params, PlanarTwoLinkParams):
             raise ValueError(f"params must be a PlanarTwoLinkParams, got {type(params).__name__}")
-        super().__init__(planar_two_link_mjcf(params), dtype=dtype, device=device)
-        self.params = params
+        if backend not in ("pinocchio", "torch"):
+            raise ValueError(f"backend must be 'pinocchio' or 'torch', got {backend!r}")
+        self.params, self.backend = params, backend
+        self.xml = planar_two_link_mjcf(params)
+        self.dynamics = load_dynamics(self.xml, backend, dtype=dtype)
         with torch.no_grad():
-            v0 = super().potential(torch.zeros(2, dtype=dtype, device=device))
-        self.register_buffer("potential_offset", v0)
+            self.potential_offset = float(self.dynamics.potential(torch.zeros(2, dtype=torch.float64)))
+
+    def inertia(self, q: Tensor) -> Tensor:
+        """``H(q)``: ``[..., 2] -> [..., 2, 2]``."""
+        return self.dynamics.inertia(q)
+
+    def coriolis(self, q: Tensor, qd: Tensor) -> Tensor:
+        """Christoffel ``C(q, qd)``: ``[..., 2] x 2 -> [..., 2, 2]``."""
+        return self.dynamics.coriolis(q, qd)
+
+    def gravity(self, q: Tensor) -> Tensor:
+        """``g(q) = dV/dq``: ``[..., 2] -> [..., 2]``."""
+        return self.dynamics.gravity(q)
+
+    def inverse_dynamics(self, q: Tensor, qd: Tensor, qdd: Tensor) -> Tensor:
+        """``u = H qdd + C qd + g``: ``[..., 2] x 3 -> [..., 2]``."""
+        return self.dynamics.inverse_dynamics(q, qd, qdd)
+
+    def forward_dynamics(self, q: Tensor, qd: Tensor, u: Tensor) -> Tensor:
+        """``qdd = H^{-1} (u - C qd - g)``: ``[..., 2] x 3 -> [..., 2]``."""
+        return self.dynamics.forward_dynamics(q, qd, u)
 
     def potential(self, q: Tensor) -> Tensor:
         """``V(q) - V(0)`` with ``V = -sum_i m_i gravity . c_i(q)``: ``[..., 2] -> [...]``."""
-        return super().potential(q) - self.potential_offset
+        return self.dynamics.potential(q) - self.potential_offset
 
     def kinetic_energy(self, q: Tensor, qd: Tensor) -> Tensor:
         """``T = 1/2 qd^T H(q) qd``: ``[..., 2] x 2 -> [...]``."""
-        qd = self._check("qd", qd)
-        return 0.5 * torch.einsum("...i,...ij,...j->...", qd, self.inertia(q), qd)
+        if not isinstance(qd, Tensor) or qd.shape[-1:] != (2,):
+            raise ValueError(f"qd must be a torch.Tensor of shape [..., 2], got {getattr(qd, 'shape', type(qd).__name__)}")
+        return 0.5 * torch.einsum("...i,...ij,...j->...", qd, self.inertia(q).to(qd), qd)
 
     def forward_kinematics(self, q: Tensor) -> Tensor:
         """Tip position ``(l1 c1 + l2 c12, l1 s1 + l2 s12)`` in the arm plane: ``[..., 2] -> [..., 2]``."""
-        q = self._check("q", q)
+        if not isinstance(q, Tensor) or q.shape[-1:] != (2,):
+            raise ValueError(f"q must be a torch.Tensor of shape [..., 2], got {getattr(q, 'shape', type(q).__name__)}")
         p = self.params
         x = p.l1 * torch.cos(q[..., 0]) + p.l2 * torch.cos(q[..., 0] + q[..., 1])
         y = p.l1 * torch.sin(q[..., 0]) + p.l2 * torch.sin(q[..., 0] + q[..., 1])
         return torch.stack([x, y], -1)
 
 
-def paper_true_arm(links: str = "point") -> TwoLinkArm:
+def paper_true_arm(links: str = "point", backend: str = "pinocchio") -> TwoLinkArm:
     """True system of Sec. VI-A (m = l = 1, g = 10 along +x) under the reading ``links``, as an MJCF
-    model through the torch RNEA/CRBA (:class:`TwoLinkArm`)."""
-    return TwoLinkArm(two_link_params(1.0, 1.0, 1.0, 1.0, links))
+    model through ``load_dynamics(..., backend)`` (:class:`TwoLinkArm`)."""
+    return TwoLinkArm(two_link_params(1.0, 1.0, 1.0, 1.0, links), backend)
 
 
 def make_paper_dataset(

@@ -1,4 +1,4 @@
-"""The L-GP experiment's ground truth: the two-link arm as MJCF through the torch RNEA/CRBA.
+"""The L-GP experiment's ground truth: the two-link arm as MJCF through load_dynamics (Pinocchio / torch).
 
 Oracles: the closed form :class:`PlanarTwoLink` (Spong et al. Sec. 7.3) for every link reading,
 MuJoCo's ``mj_rne``/``mj_fullM`` and Pinocchio on the same MJCF, finite differences of the potential.
@@ -20,9 +20,11 @@ def _states(n: int = 64, seed: int = 0):
     return tuple(2.0 * torch.randn(n, 2, generator=g, dtype=DT) for _ in range(3))
 
 
+@pytest.mark.parametrize("backend", ["pinocchio", "torch"])
 @pytest.mark.parametrize("links", LINK_READINGS)
-def test_true_arm_matches_closed_form_mujoco_and_pinocchio(links: str) -> None:
-    arm = paper_true_arm(links)
+def test_true_arm_matches_closed_form_mujoco_and_pinocchio(links: str, backend: str) -> None:
+    arm = paper_true_arm(links, backend)
+    assert arm.backend == backend
     p = two_link_params(1.0, 1.0, 1.0, 1.0, links)
     cf = PlanarTwoLink(p)
     q, qd, qdd = _states()
@@ -36,10 +38,11 @@ def test_true_arm_matches_closed_form_mujoco_and_pinocchio(links: str) -> None:
     torch.testing.assert_close(arm.potential(q), cf.potential(q), **tol)
     torch.testing.assert_close(arm.kinetic_energy(q, qd), cf.kinetic_energy(q, qd), **tol)
     torch.testing.assert_close(arm.forward_kinematics(q), cf.forward_kinematics(q), **tol)
-    # the compiled backends on the same MJCF (MuJoCo's own RNE and mass matrix, Pinocchio)
+    # the other backends on the same MJCF (MuJoCo's own RNE and mass matrix, Pinocchio, torch RNEA)
     xml = planar_two_link_mjcf(p)
-    for backend in ("mujoco", "pinocchio"):
-        fast = load_dynamics(xml, backend)
+    assert arm.xml == xml
+    for other in ("mujoco", "pinocchio"):
+        fast = load_dynamics(xml, other)
         for i in range(8):
             u = torch.as_tensor(fast.inverse_dynamics_np(q[i].numpy(), qd[i].numpy(), qdd[i].numpy()))
             torch.testing.assert_close(u, tau[i], **tol)
@@ -57,12 +60,15 @@ def test_true_arm_dataset_and_gradients() -> None:
     d = make_paper_dataset(torch.Generator().manual_seed(0))
     torch.testing.assert_close(d["tau_true"], PlanarTwoLink(two_link_params(1, 1, 1, 1)).inverse_dynamics(
         d["q"], d["qd"], d["qdd_true"]), rtol=1e-10, atol=1e-10)
-    # differentiable: dtau/dqd by autograd against the closed form's
-    arm = paper_true_arm()
+    # the torch backend is differentiable: dtau/dqd by autograd against the closed form's
+    arm = paper_true_arm(backend="torch")
     q, qd, qdd = (x[:3] for x in _states(seed=1))
     J = torch.autograd.functional.jacobian(lambda v: arm.inverse_dynamics(q, v, qdd), qd)
     Jc = torch.autograd.functional.jacobian(lambda v: PlanarTwoLink(arm.params).inverse_dynamics(q, v, qdd), qd)
     torch.testing.assert_close(J, Jc, rtol=1e-10, atol=1e-10)
+    # the default (Pinocchio) refuses a tensor that requires grad instead of silently cutting the graph
+    with pytest.raises(ValueError, match="requires grad"):
+        paper_true_arm().inverse_dynamics(q, qd.clone().requires_grad_(True), qdd)
 
 
 def test_true_arm_rejects_bad_parameters() -> None:
@@ -76,6 +82,10 @@ def test_true_arm_rejects_bad_parameters() -> None:
         planar_two_link_mjcf(PlanarTwoLinkParams(), min_inertia=0.0)
     with pytest.raises(ValueError, match="links"):
         paper_true_arm("bars")
+    with pytest.raises(ValueError, match="backend"):
+        paper_true_arm(backend="chain")
+    with pytest.raises(ValueError, match="qd must be"):
+        paper_true_arm().kinetic_energy(torch.zeros(2, dtype=DT), torch.zeros(3, dtype=DT))
 
 
 @pytest.mark.parametrize("gravity", ["-y", "none"])
