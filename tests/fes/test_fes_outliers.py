@@ -90,7 +90,8 @@ def test_controller_survives_acceleration_outliers(outs: list) -> None:
         s_d, info = dirty.step(obs, spikes.get(k, a))
         clean.learn = k not in spikes
         s_c, _ = clean.step(obs, a)
-        assert math.isfinite(s_d) and 0.0 <= s_d <= 60.0 and s_d == s_c
+        # equal up to rounding: rehyb_torch.threads may pick another thread count under load
+        assert math.isfinite(s_d) and 0.0 <= s_d <= 60.0 and math.isclose(s_d, s_c, rel_tol=1e-9, abs_tol=1e-12)
         assert info["outlier_rejected"] == (k in spikes) and not info["measurement_rejected"]
     assert int(dirty.n_outliers) == len(spikes)
     qs = torch.linspace(0.4, 1.5, 7, dtype=T64)
