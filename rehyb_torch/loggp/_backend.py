@@ -45,6 +45,7 @@ class NumpyBackend:
         self.out_stride = self.nb * self.nb * self.itemsize
         self.dtype = L.dtype
         self.fast = _blas.AVAILABLE and L.flags["C_CONTIGUOUS"]
+        self.tril_ones = np.tril(np.ones((self.nb, self.nb), dtype=L.dtype))
 
     # ---- construction helpers -------------------------------------------------------------
     def asarray(self, x: Any) -> np.ndarray:
@@ -117,6 +118,25 @@ class NumpyBackend:
     def maximum(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
         return np.maximum(a, b)
 
+    def solve_leaves_(self, slots: list[int], counts: list[int], R: np.ndarray) -> None:
+        """In place on the C-contiguous ``R [m, p, n_max]``: row ``R[j, i, :n_j]`` becomes
+        ``L_{s_j, i}[:n_j, :n_j]^{-1} R[j, i, :n_j]`` (entries from ``n_j`` on are untouched)."""
+        m, p, nmax = R.shape
+        if not (self.fast and R.flags["C_CONTIGUOUS"] and R.dtype == self.dtype):
+            for j, (s, n) in enumerate(zip(slots, counts)):
+                for i in range(p):
+                    if n:
+                        R[j, i, :n] = scipy.linalg.solve_triangular(self.a["L"][s, i, :n, :n], R[j, i, :n], lower=True, check_finite=False)
+            return
+        rp = R.ctypes.data
+        row = nmax * self.itemsize
+        base, ss, os_, nb, dbl = self.l_base, self.slot_stride, self.out_stride, self.nb, self.double
+        trsv = _blas.trsv_lower_ptr
+        for j, (s, n) in enumerate(zip(slots, counts)):
+            if n:
+                for i in range(p):
+                    trsv(base + s * ss + i * os_, nb, n, rp + (j * p + i) * row, dbl)
+
     def solve_rows_(self, s: int, i: int, n: int, B: np.ndarray) -> None:
         """In-place :meth:`solve_rows` on a C-contiguous ``B`` ``[m, n]``."""
         if self.fast and B.flags["C_CONTIGUOUS"] and B.dtype == self.dtype:
@@ -147,15 +167,63 @@ class NumpyBackend:
 
     def chol_inverse_slot(self, s: int, i: int, n: int) -> np.ndarray:
         """``(L L^T)^{-1}`` ``[n, n]`` from the factor stored in slot ``(s, i)`` (LAPACK ``potri``)."""
-        potri = scipy.linalg.lapack.dpotri if self.double else scipy.linalg.lapack.spotri
         # the model keeps the strict upper triangle of every slot zero, so potri's output (lower
         # triangle = inverse, upper untouched = 0) symmetrises without a tril
-        inv, info = potri(self.a["L"][s, i, :n, :n], lower=1)
+        T = np.array(self.a["L"][s, i, :n, :n], dtype=self.dtype, order="C")
+        if self.fast:
+            info = _blas.potri_lower(T.ctypes.data, n, n, self.double)
+            inv = T
+        else:
+            potri = scipy.linalg.lapack.dpotri if self.double else scipy.linalg.lapack.spotri
+            inv, info = potri(T, lower=1)
         if info != 0:  # pragma: no cover - factor came from a successful potrf
             raise np.linalg.LinAlgError(f"potri failed with info={info}")
         out = inv + inv.T
         out.flat[:: n + 1] *= 0.5
         return out
+
+    def trial_factor(self, K: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        """Factor the scratch matrix ``K~`` ``[n, n]`` (C-contiguous, overwritten) and solve
+        ``z = L^{-1} y``, without touching any slot.
+
+        Returns ``(Lfac, z)`` -- ``Lfac`` holds ``L`` in its lower triangle (the strict upper one
+        is scratch; :meth:`commit_factor` writes only the lower one) -- or None if ``K~`` is not
+        positive definite or a result is not finite.
+        """
+        n = K.shape[0]
+        if not (K.flags["C_CONTIGUOUS"] and K.dtype == self.dtype):
+            K = np.ascontiguousarray(K, dtype=self.dtype)
+        if self.fast:
+            if _blas.potrf_lower(K.ctypes.data, n, n, self.double) != 0:
+                return None
+        else:
+            potrf = scipy.linalg.lapack.dpotrf if self.double else scipy.linalg.lapack.spotrf
+            # K.T is Fortran-contiguous: the upper factor of K.T is written in place, i.e. L in
+            # the row-major lower triangle of K
+            _u, info = potrf(K.T, lower=0, clean=0, overwrite_a=1)
+            if info != 0:
+                return None
+        if not math.isfinite(float(K.diagonal().sum())):
+            return None
+        z = np.array(y, dtype=self.dtype, copy=True, order="C")
+        if self.fast:
+            _blas.trsv_lower(K.ctypes.data, n, n, z, self.double)
+        else:
+            z = scipy.linalg.solve_triangular(np.tril(K), z, lower=True, check_finite=False)
+        if not math.isfinite(float(z.sum())):
+            return None
+        return K, z
+
+    def commit_factor(self, s: int, i: int, n: int, Lfac: np.ndarray) -> None:
+        """Write the lower factor of :meth:`trial_factor` into slot ``(s, i)``; the slot's strict
+        upper triangle (``[:n, :n]`` block and columns ``n:``) is set to 0."""
+        L = self.a["L"][s, i]
+        np.multiply(Lfac, self.tril_ones[:n, :n], out=L[:n, :n])
+        L[:n, n:] = 0.0
+
+    def half_logdet(self, Lfac: np.ndarray) -> float:
+        """``sum_a log L_aa`` (= log det(K~) / 2) of a factor."""
+        return float(np.log(Lfac.diagonal()).sum())
 
     # ---- dense helpers (refactorisation / hyperparameter step) ------------------------------
     def cholesky(self, K: np.ndarray) -> np.ndarray | None:
@@ -258,6 +326,23 @@ class TorchBackend:
 
     def chol_inverse_slot(self, s: int, i: int, n: int) -> torch.Tensor:
         return torch.cholesky_inverse(torch.tril(self.a["L"][s, i, :n, :n]))
+
+    def trial_factor(self, K: torch.Tensor, y: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor] | None:
+        Lc = self.cholesky(K)
+        if Lc is None:
+            return None
+        z = torch.linalg.solve_triangular(Lc, y.reshape(-1, 1).to(Lc.dtype), upper=False).reshape(-1)
+        if not bool(torch.isfinite(z).all()):
+            return None
+        return Lc, z
+
+    def commit_factor(self, s: int, i: int, n: int, Lfac: torch.Tensor) -> None:
+        L = self.a["L"][s, i]
+        L[:n, :n] = torch.tril(Lfac)
+        L[:n, n:] = 0.0
+
+    def half_logdet(self, Lfac: torch.Tensor) -> float:
+        return float(torch.log(torch.diagonal(Lfac)).sum())
 
     def solve_lower_dense(self, Lc: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
         return torch.linalg.solve_triangular(Lc, b.reshape(-1, 1), upper=False).reshape(-1)

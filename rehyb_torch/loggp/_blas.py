@@ -20,7 +20,7 @@ import ctypes
 
 import numpy as np
 
-__all__ = ["AVAILABLE", "trsm_lower", "trsv_lower", "trsv_lower_ptr", "trsv_lower_t"]
+__all__ = ["AVAILABLE", "potrf_lower", "potri_lower", "trsm_lower", "trsv_lower", "trsv_lower_ptr", "trsv_lower_t"]
 
 AVAILABLE = False
 _FN: dict[str, object] = {}
@@ -44,6 +44,15 @@ try:  # pragma: no branch
         _FN[_name] = _bind(_name, 8)
     for _name in ("dtrsm", "strsm"):
         _FN[_name] = _bind(_name, 11)
+    from scipy.linalg import cython_lapack as _cl
+
+    def _bind_lapack(name: str, nargs: int) -> object:
+        cap = _cl.__pyx_capi__[name]  # type: ignore[attr-defined]
+        ptr = _get_ptr(cap, _get_name(cap))
+        return ctypes.CFUNCTYPE(None, *([ctypes.c_void_p] * nargs))(ptr)
+
+    for _name in ("dpotrf", "spotrf", "dpotri", "spotri"):
+        _FN[_name] = _bind_lapack(_name, 5)
     AVAILABLE = True
 except Exception:  # pragma: no cover - exotic scipy builds
     AVAILABLE = False
@@ -64,6 +73,8 @@ _pm = ctypes.byref(_m)
 _plda = ctypes.byref(_lda)
 _pldb = ctypes.byref(_ldb)
 _pone = ctypes.byref(_one)
+_info = ctypes.c_int(0)
+_pinfo = ctypes.byref(_info)
 
 
 def trsv_lower(l_ptr: int, lda: int, n: int, b: np.ndarray, double: bool = True) -> None:
@@ -106,3 +117,28 @@ def trsm_lower(l_ptr: int, lda: int, n: int, b: np.ndarray, double: bool = True)
     (_FN["dtrsm"] if double else _FN["strsm"])(  # type: ignore[operator]
         _L, _U, _T, _N, _pn, _pm, alpha, l_ptr, _plda, b.ctypes.data, _pldb
     )
+
+
+def potrf_lower(a_ptr: int, lda: int, n: int, double: bool = True) -> int:
+    """Cholesky ``A[:n, :n] = L L^T`` in place on a row-major block with row stride ``lda``.
+
+    Read column-major the row-major lower triangle is the upper one, so LAPACK ``?potrf`` with
+    ``uplo='U'`` writes ``L`` (row-major lower) over the lower triangle; the strict upper
+    triangle (row-major) is left as it was.  Returns LAPACK's ``info`` (0: success).
+    """
+    _n.value = n
+    _lda.value = lda
+    _info.value = 0
+    (_FN["dpotrf"] if double else _FN["spotrf"])(_U, _pn, a_ptr, _plda, _pinfo)  # type: ignore[operator]
+    return int(_info.value)
+
+
+def potri_lower(a_ptr: int, lda: int, n: int, double: bool = True) -> int:
+    """``(L L^T)^{-1}`` in place from a row-major lower factor (``?potri``, ``uplo='U'`` on the
+    column-major reading): the lower triangle (row-major) is overwritten by that of the
+    inverse, the strict upper triangle is untouched.  Returns ``info``."""
+    _n.value = n
+    _lda.value = lda
+    _info.value = 0
+    (_FN["dpotri"] if double else _FN["spotri"])(_U, _pn, a_ptr, _plda, _pinfo)  # type: ignore[operator]
+    return int(_info.value)

@@ -29,8 +29,11 @@ Design (see ``docs/loggp.md``):
 
 from __future__ import annotations
 
+import ctypes
 import heapq
 import math
+import mmap
+import sys
 import warnings
 import zlib
 from collections.abc import Iterable, Sequence
@@ -61,6 +64,43 @@ def _as_float_tuple(v: Any, n: int, name: str) -> list[float]:
     if not bool(torch.isfinite(t).all()) or bool((t <= 0).any()):
         raise ValueError(f"{name} must be finite and > 0, got {t.tolist()}")
     return t.tolist()
+
+
+def _libc_madvise() -> Any:
+    if not sys.platform.startswith("linux"):
+        return None
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        f = libc.madvise
+    except (OSError, AttributeError):  # pragma: no cover
+        return None
+    f.argtypes = [ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int]
+    f.restype = ctypes.c_int
+    return f
+
+
+_MADVISE = _libc_madvise()
+_MADV_DONTNEED = 4  # Linux
+_PAGE = mmap.PAGESIZE
+
+
+def _page_span(t: Tensor) -> tuple[int, int] | None:
+    """Page-aligned inner address range of a large CPU tensor's memory (its first and last page
+    excluded: they may hold the allocator's bookkeeping), or None (small, not CPU, no madvise)."""
+    if _MADVISE is None or t.device.type != "cpu":
+        return None
+    nbytes = t.numel() * t.element_size()
+    if nbytes < (4 << 20):
+        return None
+    p = t.data_ptr()
+    lo = (p // _PAGE + 2) * _PAGE
+    hi = ((p + nbytes) // _PAGE - 1) * _PAGE
+    return (lo, hi) if hi > lo else None
+
+
+def _madvise_dontneed(lo: int, hi: int) -> None:
+    """Return the pages of ``[lo, hi)`` (memory that is about to be freed) to the OS."""
+    _MADVISE(lo, hi - lo, _MADV_DONTNEED)
 
 
 class _SplitFailed(Exception):
@@ -118,6 +158,10 @@ class LoGGP(nn.Module):
             Gaussian prior N(theta~_0, tau^2) on every log-hyperparameter around its initial
             value (gradient (7) minus (theta~ - theta~_0) / tau^2): a leaf of ~N_bar correlated
             trajectory samples then adapts without drifting away from well-fitted values.
+        hyper_accept: ``"always"`` takes every step of eq. (8); ``"improve"`` keeps a step only if
+            it raises the leaf's objective (LML (3), plus the prior's log density with
+            ``hyper_prior_std``) on the leaf's data -- computed from the new factor at no extra
+            O(n^3) cost -- and otherwise keeps the old values and halves the RPROP steps.
     """
 
     def __init__(
@@ -150,6 +194,7 @@ class LoGGP(nn.Module):
         hyper_outputs: Literal["all", "cycle"] = "all",
         hyper_min_samples: int = 2,
         hyper_prior_std: float | None = None,
+        hyper_accept: Literal["always", "improve"] = "always",
     ) -> None:
         super().__init__()
         if not isinstance(input_dim, int) or input_dim < 1:
@@ -207,6 +252,9 @@ class LoGGP(nn.Module):
         if hyper_prior_std is not None and not (math.isfinite(hyper_prior_std) and hyper_prior_std > 0):
             raise ValueError(f"hyper_prior_std must be None or finite and > 0, got {hyper_prior_std!r}")
         self.hyper_prior_std = None if hyper_prior_std is None else float(hyper_prior_std)
+        if hyper_accept not in ("always", "improve"):
+            raise ValueError(f"hyper_accept must be 'always' or 'improve', got {hyper_accept!r}")
+        self.hyper_accept = hyper_accept
 
         ls = torch.as_tensor(lengthscale, dtype=torch.float64)
         if ls.numel() == 1:
@@ -233,7 +281,8 @@ class LoGGP(nn.Module):
         S = max(1, int(initial_slots) if max_leaves is None else min(int(initial_slots), max_leaves))
         dev = torch.device(device) if device is not None else torch.device("cpu")
         self._alloc(S, dtype, dev)
-        self.register_buffer("meta", torch.zeros(5, dtype=torch.int64, device=dev))  # n_nodes, n_slots, N, discarded, refused
+        # n_nodes, n_slots, N, discarded, refused, growth target capacity (0: none), growth progress
+        self.register_buffer("meta", torch.zeros(7, dtype=torch.int64, device=dev))
         gen = torch.Generator(device="cpu")
         gen.manual_seed(self.seed)
         self._gen = gen
@@ -338,6 +387,21 @@ class LoGGP(nn.Module):
         self._kf_cache = self._be.zeros(self.output_dim, self.n_bar, self.n_bar)
         self._kf = [-1, 0]  # [slot, n] of the cache (a plain list: no nn.Module __setattr__)
         self._kf_ok = [False] * self.output_dim  # per output: cache row valid for [slot, n]
+        # predict-then-update cache (see _leaves_at_np); _version counts changes of the model
+        # (a plain dict: nn.Module.__setattr__ costs ~10 us per attribute write)
+        st = self.__dict__.get("_st")
+        self.__dict__["_st"] = {"ver": (st["ver"] + 1) if st else 0, "pc": None, "touched": []}
+        # buffers replaced by the last capacity growth, released a slice per update
+        if "_release" not in self.__dict__:
+            self.__dict__["_release"] = []
+        self.__dict__["_mig"] = None
+        if "meta" in self._buffers and int(self._a["meta"][5]):
+            self._grow_alloc()  # mid-growth after loading, copying or moving: rebuild its buffers
+        # Python-float copies of theta~_0 and of the box per output (the step rule runs on floats)
+        th0 = torch.cat([self.init_log_ls, self.init_log_sf[:, None], self.init_log_sn[:, None]], 1)
+        self._th0 = th0.double().cpu().tolist()
+        self._th_lo = self.theta_lo.double().cpu().tolist()
+        self._th_hi = self.theta_hi.double().cpu().tolist()
 
     def _apply(self, fn: Any, recurse: bool = True) -> LoGGP:  # type: ignore[override]
         super()._apply(fn, recurse)
@@ -351,6 +415,7 @@ class LoGGP(nn.Module):
 
     def _sync_derived_impl(self, s: int | slice) -> None:
         a, xp = self._a, self._xp
+        self._st["ver"] += 1
         a["inv_ls"][s] = xp.exp(-a["log_ls"][s])
         a["sf2"][s] = xp.exp(2.0 * a["log_sf"][s])
         a["sn2"][s] = xp.exp(2.0 * a["log_sn"][s])
@@ -420,8 +485,8 @@ class LoGGP(nn.Module):
             if not isinstance(v, Tensor):
                 raise ValueError(f"state_dict[{key!r}] must be a tensor, got {type(v).__name__}")  # noqa: TRY004 - the project's bad-input contract is ValueError
             got[k] = v.detach()
-        if "meta" in got and got["meta"].numel() == 4:  # older checkpoints: no refused counter
-            got["meta"] = torch.cat([got["meta"].reshape(-1), got["meta"].new_zeros(1)])
+        if "meta" in got and got["meta"].numel() in (4, 5):  # older checkpoints: no refused counter / growth state
+            got["meta"] = torch.cat([got["meta"].reshape(-1), got["meta"].new_zeros(7 - got["meta"].numel())])
         if "checksum" in got:
             ref = got["checksum"].reshape(-1).tolist()
             cks = [k for k in names if k != "checksum"]
@@ -441,7 +506,7 @@ class LoGGP(nn.Module):
         if S < 1:
             raise ValueError("corrupted LoGGP checkpoint: zero slot capacity")
         shapes = {**self._slot_shapes(S), **self._node_shapes(S)}
-        fixed = {"meta": (5,), "rng_idx": (1,), "rng_pool": (_POOL,), "init_log_ls": (p, d), "init_log_sf": (p,), "init_log_sn": (p,), "theta_lo": (p, d + 2), "theta_hi": (p, d + 2), "checksum": (len(names) - 1,), "rng_state": tuple(self.rng_state.shape)}
+        fixed = {"meta": (7,), "rng_idx": (1,), "rng_pool": (_POOL,), "init_log_ls": (p, d), "init_log_sf": (p,), "init_log_sn": (p,), "theta_lo": (p, d + 2), "theta_hi": (p, d + 2), "checksum": (len(names) - 1,), "rng_state": tuple(self.rng_state.shape)}
         dev = self.X.device
         out: dict[str, Tensor] = {}
         for k, v in got.items():
@@ -471,7 +536,9 @@ class LoGGP(nn.Module):
         """Counters, pointers (acyclic, consistent), counts, caches and factors of a checkpoint."""
         nb, d = self.n_bar, self.input_dim
         meta = b["meta"].cpu().tolist()
-        nn_, ns, N, disc, refu = meta
+        nn_, ns, N, disc, refu, g_target, g_next = meta
+        if g_target != 0 and not (S < g_target and 0 <= g_next < g_target and (self.max_leaves is None or g_target <= self.max_leaves)):
+            raise ValueError(f"corrupted LoGGP checkpoint: inconsistent growth state meta={meta} for capacity {S}")
         if not (1 <= nn_ <= 2 * S and nn_ % 2 == 1 and ns == (nn_ + 1) // 2 and ns <= S and N >= 0 and disc >= 0 and refu >= 0):
             raise ValueError(f"corrupted LoGGP checkpoint: inconsistent counters meta={meta} for capacity {S}")
         ri = int(b["rng_idx"][0])
@@ -546,7 +613,7 @@ class LoGGP(nn.Module):
     # ------------------------------------------------------------------------------------------
     # copy / pickle: the numpy views, the generator and ctypes handles are rebuilt
     # ------------------------------------------------------------------------------------------
-    _TRANSIENT = ("_a", "_be", "_t", "_xp", "_gen", "_kf_cache", "_kf", "_kf_ok", "_cl", "_cr", "_sd", "_sv", "_ov", "_ns", "_cnt", "_par", "_nl", "_blas")
+    _TRANSIENT = ("_a", "_be", "_t", "_xp", "_gen", "_kf_cache", "_kf", "_kf_ok", "_th0", "_th_lo", "_th_hi", "_st", "_mig", "_release", "_cl", "_cr", "_sd", "_sv", "_ov", "_ns", "_cnt", "_par", "_nl", "_blas")
 
     def __getstate__(self) -> dict[str, Any]:
         self.rng_state.copy_(self._gen.get_state())
@@ -581,6 +648,23 @@ class LoGGP(nn.Module):
             i = 0
         a["rng_idx"][0] = i + 1
         return float(a["rng_pool"][i])
+
+    def _uniforms(self, k: int) -> np.ndarray:
+        """``k`` draws of :meth:`_uniform` at once (same values, same pool state afterwards)."""
+        a = self._a
+        out = np.empty(k)
+        got = 0
+        while got < k:
+            i = int(a["rng_idx"][0])
+            if i >= _POOL:
+                self.rng_pool.copy_(torch.rand(_POOL, generator=self._gen, dtype=torch.float64))
+                i = 0
+            take = min(k - got, _POOL - i)
+            pool = a["rng_pool"] if self._be.is_numpy else a["rng_pool"].cpu().numpy()
+            out[got : got + take] = pool[i : i + take]
+            a["rng_idx"][0] = i + take
+            got += take
+        return out
 
     # ------------------------------------------------------------------------------------------
     # counters
@@ -880,26 +964,21 @@ class LoGGP(nn.Module):
         return mu, vv
 
     def _refactor(self, s: int) -> bool:
-        """Cholesky of slot ``s`` from scratch for every output (O(n^3)); False if not PD."""
+        """Cholesky of slot ``s`` from scratch for every output (O(n^3)); False if not PD
+        (then nothing was written)."""
         a, be = self._a, self._be
+        self._st["ver"] += 1
         if self._kf[0] == s:
             self._kf[0] = -1
         n = self._cnt[s]
         if n == 0:
             return True
-        Xs = a["X"][s, :n]
-        facs = []
-        for i in range(self.output_dim):
-            K = self._kmat(Xs, a["inv_ls"][s, i], float(a["sf2"][s, i]))
-            be.add_diag_(K, float(a["sn2"][s, i]))
-            Lc = be.cholesky(K)
-            if Lc is None:
-                return False
-            facs.append(Lc)
-        for i, Lc in enumerate(facs):
-            a["L"][s, i, :n, :n] = Lc
-            a["L"][s, i, :n, n:] = 0.0
-            a["z"][s, i, :n] = be.solve(s, i, n, a["Y"][s, :n, i])
+        f = self._factor_rows(s, a["X"][s, :n], a["Y"][s, :n])
+        if f is None:
+            return False
+        for i, (Lc, zi) in enumerate(f):
+            be.commit_factor(s, i, n, Lc)
+            a["z"][s, i, :n] = zi
         return True
 
     def _add_to_slot(self, s: int, x: Any, y: Any) -> None:
@@ -919,7 +998,13 @@ class LoGGP(nn.Module):
             L[s, :, 0, 0] = dd
             z[s, :, 0] = y / dd
         else:
-            k = self._kvec(s, n, x)  # [p, n]
+            pc = self._st["pc"]
+            if pc is not None and pc[1] == self._st["ver"] and s in pc[2] and np.array_equal(pc[0], x):
+                # the prediction just made at this x already solved v = L^{-1} k for this leaf
+                j = pc[2][s]
+                k, V = pc[3][j, :, :n], pc[4][j, :, :n]
+            else:
+                k, V = self._kvec(s, n, x), None  # [p, n]
             kf = self._kf
             if kf[0] == s and kf[1] == n:
                 kc = self._kf_cache
@@ -927,7 +1012,8 @@ class LoGGP(nn.Module):
                 kc[:, :n, n] = k
                 kc[:, n, n] = a["sf2"][s]
                 kf[1] = n + 1
-            V = be.solve_all(s, n, k)  # [p, n] (in place on k)
+            if V is None:
+                V = be.solve_all(s, n, k)  # [p, n] (in place on k)
             d2 = c - (V * V).sum(1)
             dd = xp.sqrt(be.maximum(d2, 1e-12 * c))
             L[s, :, n, :n] = V
@@ -938,6 +1024,7 @@ class LoGGP(nn.Module):
         a["Y"][s, n] = y
         a["count"][s] = n + 1
         self._cnt[s] = n + 1
+        self._st["ver"] += 1
 
     # ------------------------------------------------------------------------------------------
     # splitting, steps 3)-4)
@@ -945,46 +1032,195 @@ class LoGGP(nn.Module):
     def _new_slot(self) -> int:
         a = self._a
         S = int(a["meta"][1])
-        if S >= self.capacity:
-            # grow by 25% (at least 16 slots): memory stays within ~1.25x of the used slots; the
-            # copy is a one-off pause proportional to the model size (set initial_slots to avoid)
-            new_S = self.capacity + max(16, self.capacity // 4)
-            if self.max_leaves is not None:
-                new_S = min(new_S, self.max_leaves)
-            self._grow(new_S)
+        if S >= self.capacity:  # only if the incremental growth could not keep up
+            if int(a["meta"][5]):
+                self._grow_finish()
+            else:
+                new_S = self.capacity + max(16, self.capacity // 4)
+                if self.max_leaves is not None:
+                    new_S = min(new_S, self.max_leaves)
+                self._grow(new_S)
             a = self._a
         a["meta"][1] = S + 1
+        if not int(a["meta"][5]) and self.capacity - (S + 1) < self._grow_reserve() and (self.max_leaves is None or self.capacity < self.max_leaves):
+            self._grow_begin()
         return S
+
+    # ------------------------------------------------------------------------------------------
+    # incremental capacity growth (bounded work per update)
+    # ------------------------------------------------------------------------------------------
+    def _grow_reserve(self) -> int:
+        """Free slots left when a growth starts: one eighth of the capacity (at least 2)."""
+        return max(2, self.capacity // 8)
+
+    def _slot_bytes(self) -> int:
+        return sum(math.prod(shape[1:]) * (8 if dt is None else 8) for shape, dt in self._slot_shapes(1).values())
+
+    def _grow_rate(self) -> int:
+        """Slots copied (or initialised) per update during a growth: ~256 KiB of buffers, and
+        enough to finish while the reserve lasts (a split needs ~N_bar/2 samples; factor 2 margin)."""
+        target = int(self._a["meta"][5])
+        need = math.ceil(target / (self._grow_reserve() * max(1, self.n_bar // 4)))
+        return max(1, (1 << 18) // max(1, self._slot_bytes()), need)
+
+    def _grow_begin(self) -> None:
+        """Start growing the capacity by 25% (at least 16 slots): the new buffers are filled
+        slot by slot over the following updates (:meth:`_grow_step`) while the old ones stay
+        the model's state; the switch copies only the small node arrays."""
+        new_S = self.capacity + max(16, self.capacity // 4)
+        if self.max_leaves is not None:
+            new_S = min(new_S, self.max_leaves)
+        if new_S <= self.capacity:
+            return
+        self._a["meta"][5] = new_S
+        self._a["meta"][6] = 0
+        self._grow_alloc()
+
+    def _grow_alloc(self) -> None:
+        """(Re)create the shadow buffers of a growth in progress and bring them to its progress
+        ``meta[6]`` (used after loading, copying or moving a model mid-growth)."""
+        new_S = int(self._a["meta"][5])
+        bufs = {}
+        for name, (shape, _dt) in self._slot_shapes(new_S).items():
+            old = self._buffers[name]
+            bufs[name] = torch.empty(shape, dtype=old.dtype, device=old.device)
+        views = {k: (v.numpy() if self._be.is_numpy else v) for k, v in bufs.items()}
+        self.__dict__["_mig"] = {"bufs": bufs, "views": views}
+        self._grow_units(0, int(self._a["meta"][6]))
+
+    def _grow_units(self, lo: int, hi: int) -> None:
+        """Growth units ``[lo, hi)``: unit ``u < S`` copies slot ``u`` into the new buffers,
+        ``u >= S`` initialises the new slot ``u``."""
+        S = self.capacity
+        new, a = self._mig["views"], self._a
+        c_hi = min(hi, S)
+        if c_hi > lo:
+            for name in new:
+                new[name][lo:c_hi] = a[name][lo:c_hi]
+        f_lo = max(lo, S)
+        if hi > f_lo:
+            for name in new:
+                new[name][f_lo:hi] = -1 if name == "slot_node" else 0
+
+    def _grow_step(self, touched: Iterable[int], progress: bool = True) -> None:
+        """Keep the copied slots of a growth in progress up to date (``touched``: slots changed
+        since the last call) and, with ``progress``, copy the next :meth:`_grow_rate` slots;
+        switch to the new buffers when all are done.  Also releases the memory of the buffers
+        replaced by the last growth, a slice per update."""
+        a = self._a
+        target = int(a["meta"][5])
+        if target:
+            nxt = int(a["meta"][6])
+            lim = min(nxt, self.capacity)
+            for s in set(touched):
+                if s < lim:
+                    self._grow_units(s, s + 1)
+            if progress:
+                hi = min(nxt + self._grow_rate(), target)
+                self._grow_units(nxt, hi)
+                a["meta"][6] = hi
+                if hi >= target:
+                    self._grow_switch()
+        if progress and self._release:
+            self._release_step()
+
+    def _grow_finish(self) -> None:
+        """Complete a growth in progress at once (also before ``import_leaf``)."""
+        a = self._a
+        target, nxt = int(a["meta"][5]), int(a["meta"][6])
+        if not target:
+            return
+        self._grow_units(nxt, target)
+        self._grow_switch()
+
+    def _grow_switch(self) -> None:
+        old_S = self.capacity
+        new_S = int(self._a["meta"][5])
+        bufs = self._mig["bufs"]
+        for name, (shape, _dt) in self._node_shapes(new_S).items():
+            old = self._buffers[name]
+            t = torch.full(shape, -1 if name in ("child", "parent", "node_slot") else 0, dtype=old.dtype, device=old.device)
+            t[: old.shape[0]].copy_(old)
+            bufs[name] = t
+        released = []
+        for name, t in bufs.items():
+            old = self._buffers[name]
+            span = _page_span(old)
+            if span is not None:  # large CPU buffer: released a slice per update
+                released.append([old, span[0], span[1]])
+            self._buffers[name] = t
+        self._a["meta"][5] = 0
+        self._a["meta"][6] = 0
+        self.__dict__["_mig"] = None
+        kf = (self._kf_cache, list(self._kf), list(self._kf_ok))
+        self._refresh()
+        self._kf_cache, self._kf[:], self._kf_ok[:] = kf[0], kf[1], kf[2]  # the K_f cache stays valid
+        self._cnt.extend([0] * (new_S - old_S))
+        self._release.extend(released)
+
+    def _release_step(self) -> None:
+        """Give the pages of a replaced buffer back to the OS a slice (1 MiB) at a time, so that
+        freeing hundreds of MiB at once (~10 ms) never falls into one update."""
+        ent = self._release[0]
+        t, lo, hi = ent
+        if lo >= hi:
+            self._release.pop(0)  # the rest (first and last page) is freed with the tensor
+            return
+        b = min(lo + (1 << 20), hi)
+        _madvise_dontneed(lo, b)
+        ent[1] = b
 
     def _factor_rows(self, s: int, Xs: Any, Ys: Any) -> list[tuple[Any, Any]] | None:
         """Cholesky factors and ``z = L^{-1} y`` per output of data ``Xs [m, d]``, ``Ys [m, p]``
-        under the hyperparameters of slot ``s`` -- computed into temporaries, nothing is written.
-        None if a kernel matrix is not positive definite or a result is not finite."""
+        under the hyperparameters of slot ``s`` -- computed into temporaries, nothing is written
+        (commit with ``backend.commit_factor``).  The kernel matrices of all outputs are built
+        in one batched pass (:meth:`_kmat_batch`).  None if a kernel matrix is not positive
+        definite or a result is not finite."""
         a, be = self._a, self._be
-        m = Xs.shape[0]
+        m, p = Xs.shape[0], self.output_dim
+        if m == 0:
+            return [(None, None)] * p
+        Kb = self._kmat_batch(Xs - Xs.mean(0), a["inv_ls"][s], a["sf2"][s])
         out = []
-        for i in range(self.output_dim):
-            if m == 0:
-                out.append((None, None))
-                continue
-            K = self._kmat(Xs, a["inv_ls"][s, i], float(a["sf2"][s, i]))
+        for i in range(p):
+            K = Kb[i]
             be.add_diag_(K, float(a["sn2"][s, i]))
-            Lc = be.cholesky(K)
-            if Lc is None:
+            f = be.trial_factor(K, Ys[:, i])
+            if f is None:
                 return None
-            zi = be.solve_lower_dense(Lc, be.copy(Ys[:, i]))
-            if not (be.all_finite(Lc) and be.all_finite(zi)):
-                return None
-            out.append((Lc, zi))
+            out.append(f)
         return out
 
-    def _rng_snapshot(self) -> tuple[int, Any, Tensor]:
-        return int(self._a["rng_idx"][0]), self._be.copy(self._a["rng_pool"]), self._gen.get_state()
+    def _kmat_batch(self, Xc: Any, inv_ls: Any, sf2: Any) -> Any:
+        """Noise-free kernel matrices ``[p, m, m]`` of eq. (2) for all outputs at once
+        (``Xc [m, d]`` centred inputs, ``inv_ls [p, d]``, ``sf2 [p]``); same formula as
+        :meth:`_kmat`, one batched GEMM."""
+        xp = self._xp
+        U = Xc[None, :, :] * inv_ls[:, None, :]  # [p, m, d]
+        hsq = 0.5 * (U * U).sum(-1)  # [p, m]
+        G = U @ U.swapaxes(-1, -2)
+        G -= hsq[:, :, None]
+        G -= hsq[:, None, :]
+        G = self._be.clamp_max_(G, 0.0)
+        if xp.isnan(G).any():  # overflow of the expanded square: exact elementwise form
+            G = self._sqdist_safe(Xc, Xc, inv_ls)
+        G = xp.exp(G, out=G) if self._be.is_numpy else xp.exp(G)
+        G *= sf2[:, None, None]
+        return G
 
-    def _rng_restore(self, snap: tuple[int, Any, Tensor]) -> None:
+    def _rng_snapshot(self, k: int = _POOL + 1) -> tuple[int, Any, Tensor | None]:
+        """State needed to undo ``k`` draws: the pool index, plus the pool and the generator
+        state only if the draws will refill the pool."""
+        i = int(self._a["rng_idx"][0])
+        if i + k <= _POOL:
+            return i, None, None
+        return i, self._be.copy(self._a["rng_pool"]), self._gen.get_state()
+
+    def _rng_restore(self, snap: tuple[int, Any, Tensor | None]) -> None:
         self._a["rng_idx"][0] = snap[0]
-        self._a["rng_pool"][:] = snap[1]
-        self._gen.set_state(snap[2])
+        if snap[2] is not None:
+            self._a["rng_pool"][:] = snap[1]
+            self._gen.set_state(snap[2])
 
     def _split(self, leaf: int) -> bool:
         """Split a full leaf along the dimension of largest spread at the data mean (step 3)).
@@ -1028,18 +1264,22 @@ class LoGGP(nn.Module):
             o = self.overlap_ratio / float(inv_l[j])
         if not math.isfinite(o):
             o = float(np.finfo(np.float64).max)
-        snap = self._rng_snapshot()
-        u = self._uniform
-        right = []
-        if o > 0.0:  # eq. (6); a uniform is drawn only inside the ramp, in sample order
-            for xv in col.tolist():
-                pr = 0.5 + (xv - sv) / o
-                right.append(pr >= 1.0 or (pr > 0.0 and u() < pr))
+        # eq. (6), vectorised: a uniform is drawn only inside the ramp, in sample order
+        cv = np.asarray(col if be.is_numpy else col.cpu().numpy(), dtype=np.float64)
+        if o > 0.0:
+            with np.errstate(over="ignore", invalid="ignore"):
+                pr = 0.5 + (cv - sv) / o
+            right = pr >= 1.0
+            inside = (pr > 0.0) & ~right
         else:
-            for xv in col.tolist():
-                right.append(xv > sv or (xv == sv and u() < 0.5))
-        ri = [r for r in range(n) if right[r]]
-        li = [r for r in range(n) if not right[r]]
+            right = cv > sv
+            inside = cv == sv
+            pr = np.full(n, 0.5)
+        k = int(inside.sum())
+        snap = self._rng_snapshot(k)
+        if k:
+            right[inside] = self._uniforms(k) < pr[inside]
+        li, ri = np.flatnonzero(~right).tolist(), np.flatnonzero(right).tolist()
         parts = []
         for idx in (li, ri):
             ii = np.asarray(idx, dtype=np.int64) if be.is_numpy else torch.as_tensor(idx, dtype=torch.int64, device=Xs.device)
@@ -1050,8 +1290,10 @@ class LoGGP(nn.Module):
                 raise _SplitFailed("the kernel matrix of a child leaf is not positive definite")
             parts.append((Xc, Yc, f))
         # ---- commit (nothing below can fail) --------------------------------------------------
+        self._st["ver"] += 1
         s2 = self._new_slot()
-        a = self._a
+        a, be = self._a, self._be
+        self._st["touched"] += [s, s2]
         nn_ = int(a["meta"][0])
         lnode, rnode = nn_, nn_ + 1
         a["meta"][0] = nn_ + 2
@@ -1080,8 +1322,7 @@ class LoGGP(nn.Module):
                 a["X"][slot, :m] = Xc
                 a["Y"][slot, :m] = Yc
                 for i, (Lc, zi) in enumerate(f):
-                    a["L"][slot, i, :m, :m] = Lc
-                    a["L"][slot, i, :m, m:] = 0.0
+                    be.commit_factor(slot, i, m, Lc)
                     a["z"][slot, i, :m] = zi
             a["count"][slot] = m
             self._cnt[slot] = m
@@ -1194,89 +1435,126 @@ class LoGGP(nn.Module):
     def _hyper_step(self, s: int, outputs: list[int] | None = None) -> bool:
         """One RPROP (iRprop-) or steepest-ascent step of the leaf's LML per output, eq. (8).
 
-        The gradients of the stepped outputs (all, or ``outputs``) are stacked and the step rule,
-        bounds and bookkeeping run once on ``[q, d + 2]`` arrays; then every stepped output is
-        refactorised with its new hyperparameters.  An output whose gradient is not finite or
-        whose new kernel matrix is not positive definite keeps its old hyperparameters and
-        factor (and halves its RPROP steps).  Returns True if a step was accepted for all of them.
+        Every stepped output (all, or ``outputs``) is handled on its own: gradient (7) (plus the
+        prior's, see ``hyper_prior_std``), the step rule and box, then the leaf is refactorised
+        with the new values.  An output whose gradient is not finite, whose new kernel matrix is
+        not positive definite or -- with ``hyper_accept="improve"`` -- whose step does not raise
+        the leaf's log posterior keeps its old hyperparameters and factor (and halves its RPROP
+        steps).  A step that changes no hyperparameter (sign changes of every component, or the
+        box) refactorises nothing.  Returns True if a step was accepted for all of them.
         """
-        a, be, xp = self._a, self._be, self._xp
         n = self._cnt[s]
         if n < 2:
             return False
-        d, p = self.input_dim, self.output_dim
-        sel = list(range(p)) if outputs is None else list(outputs)
-        q = len(sel)
+        self._st["ver"] += 1
+        a = self._a
         Xs = a["X"][s, :n]
         Xc = Xs - Xs.mean(0)
-        smin, smax = self.rprop_step_bounds
         kf, kok = self._kf, self._kf_ok
         hit = kf[0] == s and kf[1] == n
-        G = be.zeros(q, d + 2)
-        for r, i in enumerate(sel):
-            G[r] = self._lml_grad(s, i, self._kf_cache[i, :n, :n] if (hit and kok[i]) else None, Xc)
-        theta = be.zeros(q, d + 2)
-        theta[:, :d] = a["log_ls"][s, sel]
-        theta[:, d] = a["log_sf"][s, sel]
-        theta[:, d + 1] = a["log_sn"][s, sel]
-        if self.hyper_prior_std is not None:  # MAP: Gaussian prior around the initial values
-            th0 = be.zeros(q, d + 2)
-            th0[:, :d] = a["init_log_ls"][sel]
-            th0[:, d] = a["init_log_sf"][sel]
-            th0[:, d + 1] = a["init_log_sn"][sel]
-            G = G - (theta - th0) / (self.hyper_prior_std**2)
-        rprop = self.hyper_update == "rprop"
-        if rprop:
-            prod = G * a["rp_prev"][s, sel]
-            pos, neg = prod > 0, prod < 0
-            step = a["rp_step"][s, sel]
-            step = be.clip(xp.where(pos, step * _ETA_PLUS, xp.where(neg, step * _ETA_MINUS, step)), smin, smax)
-            g_eff = G * (~neg)  # iRprop-: no step (and no memory) after a sign change
-            new = theta + xp.sign(g_eff) * step
-        else:
-            g_eff = G
-            step = None
-            new = theta + self.lr * G
-        new = xp.minimum(xp.maximum(new, a["theta_lo"][sel]), a["theta_hi"][sel])
-        inv_ls = xp.exp(-new[:, :d])
-        sf2 = xp.exp(2.0 * new[:, d])
-        sn2 = xp.exp(2.0 * new[:, d + 1])
         if not hit:
             kf[0], kf[1] = s, n
-            for i in range(p):
+            for i in range(self.output_dim):
                 kok[i] = False
-        all_ok = True
-        for r, i in enumerate(sel):
-            Lc = None
-            if be.all_finite(G[r]):
-                Kf = self._kmat(Xc, inv_ls[r], float(sf2[r]), centred=True)
-                K = be.copy(Kf)
-                be.add_diag_(K, float(sn2[r]))
-                Lc = be.cholesky(K)
-            if Lc is None:
-                all_ok = False
-                if rprop:
+        ok = True
+        for i in range(self.output_dim) if outputs is None else outputs:
+            Kf = self._kf_cache[i, :n, :n] if (hit and kok[i]) else None
+            ok = self._hyper_step_one(s, i, n, Xc, Kf) and ok
+        return ok
+
+    def _log_posterior(self, i: int, n: int, theta: list[float], z: Any, half_logdet: float) -> float:
+        """Objective of the step for output ``i``: LML (3) ``-z^T z / 2 - sum log L_aa - n/2 log 2 pi``
+        plus, with ``hyper_prior_std = tau``, ``-|theta~ - theta~_0|^2 / (2 tau^2)``."""
+        v = -0.5 * float((z * z).sum()) - half_logdet - 0.5 * n * math.log(2.0 * math.pi)
+        tau = self.hyper_prior_std
+        if tau is not None:
+            v -= 0.5 * sum((t - t0) ** 2 for t, t0 in zip(theta, self._th0[i])) / tau**2
+        return v
+
+    def _hyper_step_one(self, s: int, i: int, n: int, Xc: Any, Kf: Any) -> bool:
+        """The step of :meth:`_hyper_step` for output ``i`` of slot ``s`` (``n`` samples, centred
+        inputs ``Xc [n, d]``, cached noise-free kernel matrix ``Kf [n, n]`` or None).
+
+        The step rule runs on the ``d + 2`` log-hyperparameters as Python floats (no small-array
+        overhead); the O(n^3) work is one ``potri`` (in eq. (7)), one kernel matrix and one
+        ``potrf``.
+        """
+        a, be, xp = self._a, self._be, self._xp
+        d = self.input_dim
+        smin, smax = self.rprop_step_bounds
+        G = self._lml_grad(s, i, Kf, Xc).tolist()
+        th = [*a["log_ls"][s, i].tolist(), float(a["log_sf"][s, i]), float(a["log_sn"][s, i])]
+        tau = self.hyper_prior_std
+        if tau is not None:  # MAP: Gaussian prior around the initial values
+            it2 = 1.0 / tau**2
+            G = [g - (t - t0) * it2 for g, t, t0 in zip(G, th, self._th0[i])]
+        rprop = self.hyper_update == "rprop"
+        if not all(math.isfinite(g) for g in G):
+            if rprop:
+                a["rp_step"][s, i] = be.clamp_min(a["rp_step"][s, i] * _ETA_MINUS, smin)
+                a["rp_prev"][s, i] = 0.0
+            return False
+        lo, hi = self._th_lo[i], self._th_hi[i]
+        new: list[float] = []
+        if rprop:
+            prev = a["rp_prev"][s, i].tolist()
+            st = a["rp_step"][s, i].tolist()
+            g_eff: list[float] = []
+            for k in range(d + 2):
+                pk = G[k] * prev[k]
+                sk = st[k] * (_ETA_PLUS if pk > 0 else (_ETA_MINUS if pk < 0 else 1.0))
+                sk = smin if sk < smin else (smax if sk > smax else sk)
+                gk = 0.0 if pk < 0 else G[k]  # iRprop-: no step (and no memory) after a sign change
+                t = th[k] + (sk if gk > 0 else (-sk if gk < 0 else 0.0))
+                new.append(lo[k] if t < lo[k] else (hi[k] if t > hi[k] else t))
+                st[k] = sk
+                g_eff.append(gk)
+        else:
+            lr = self.lr
+            for k in range(d + 2):
+                t = th[k] + lr * G[k]
+                new.append(lo[k] if t < lo[k] else (hi[k] if t > hi[k] else t))
+
+        def keep(accepted: bool) -> bool:
+            if rprop:
+                if accepted:
+                    a["rp_step"][s, i] = be.asarray(st)
+                    a["rp_prev"][s, i] = be.asarray(g_eff)
+                else:
                     a["rp_step"][s, i] = be.clamp_min(a["rp_step"][s, i] * _ETA_MINUS, smin)
                     a["rp_prev"][s, i] = 0.0
-                continue
-            # noise-free K of this leaf at its new hyperparameters: the next rank-one add extends
-            # it by the kernel row it computes anyway, so the next step needs no kernel matrix
-            self._kf_cache[i, :n, :n] = Kf
-            kok[i] = True
-            a["L"][s, i, :n, :n] = Lc
-            a["L"][s, i, :n, n:] = 0.0
-            a["log_ls"][s, i] = new[r, :d]
-            a["log_sf"][s, i] = new[r, d]
-            a["log_sn"][s, i] = new[r, d + 1]
-            a["inv_ls"][s, i] = inv_ls[r]
-            a["nhil2"][s, i] = -0.5 * inv_ls[r] * inv_ls[r]
-            a["sf2"][s, i] = sf2[r]
-            a["sn2"][s, i] = sn2[r]
-            a["z"][s, i, :n] = be.solve(s, i, n, a["Y"][s, :n, i])
-            if rprop:
-                a["rp_step"][s, i] = step[r]
-                a["rp_prev"][s, i] = g_eff[r]
-        return all_ok
+            return accepted
+
+        if new == th:  # nothing moves (sign changes, box): the factor stays valid
+            return keep(True)
+        inv_ls = xp.exp(-be.asarray(new[:d]))
+        sf2 = math.exp(2.0 * new[d])
+        sn2 = math.exp(2.0 * new[d + 1])
+        Kf_new = self._kmat(Xc, inv_ls, sf2, centred=True)
+        K = be.copy(Kf_new)
+        be.add_diag_(K, sn2)
+        f = be.trial_factor(K, a["Y"][s, :n, i])
+        if f is None:
+            return keep(False)
+        Lc, z = f
+        if self.hyper_accept == "improve":
+            old = self._log_posterior(i, n, th, a["z"][s, i, :n], be.half_logdet(a["L"][s, i, :n, :n]))
+            if not self._log_posterior(i, n, new, z, be.half_logdet(Lc)) > old:
+                return keep(False)
+        # noise-free K of this leaf at its new hyperparameters: the next rank-one add extends
+        # it by the kernel row it computes anyway, so the next step needs no kernel matrix
+        self._kf_cache[i, :n, :n] = Kf_new
+        self._kf_ok[i] = True
+        be.commit_factor(s, i, n, Lc)
+        a["z"][s, i, :n] = z
+        a["log_ls"][s, i] = be.asarray(new[:d])
+        a["log_sf"][s, i] = new[d]
+        a["log_sn"][s, i] = new[d + 1]
+        a["inv_ls"][s, i] = inv_ls
+        a["nhil2"][s, i] = -0.5 * inv_ls * inv_ls
+        a["sf2"][s, i] = sf2
+        a["sn2"][s, i] = sn2
+        return keep(True)
 
     # ------------------------------------------------------------------------------------------
     # public: update
@@ -1324,6 +1602,11 @@ class LoGGP(nn.Module):
                 p = self.output_dim
                 self._hyper_step(s, None if self.hyper_outputs == "all" or p == 1 else [(n // self.hyper_every) % p])
         self._a["meta"][2] += 1
+        st = self._st
+        if st["touched"] or self._a["meta"][5] or self._release:
+            st["touched"].append(s)
+            self._grow_step(st["touched"])
+            st["touched"] = []
 
     # ------------------------------------------------------------------------------------------
     # public: prediction
@@ -1343,16 +1626,64 @@ class LoGGP(nn.Module):
         var = be.clamp_min(sf2 - (V * V).sum(1), 0.0)
         return mu, var, sf2
 
+    def _leaves_at_np(self, slots: list[int], x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """Numpy path of :meth:`_leaf_predict_one` for all ``m`` leaf slots at once: one batched
+        kernel evaluation ``[m, p, n_max]``, one ``dtrsv`` per (leaf, output), vectorised
+        eqs. (4)-(5).  Returns mean, latent variance and sigma_f^2, each ``[m, p]`` (None if a
+        kernel value overflows: the caller takes the per-leaf path).
+
+        The kernel rows and ``v = L^{-1} k`` are kept until the next change of the model: an
+        ``update`` at the same ``x`` (predict-then-update) reuses them for its rank-one step.
+        """
+        a, be = self._a, self._be
+        cnt = self._cnt
+        counts = [cnt[s] for s in slots]
+        nmax = max(counts)
+        idx = np.asarray(slots, dtype=np.int64)
+        sf2 = a["sf2"][idx]  # [m, p]
+        if nmax == 0:
+            return np.zeros_like(sf2), sf2.copy(), sf2
+        D = a["X"][idx, :nmax] - x  # [m, n_max, d]
+        D *= D
+        R = np.matmul(a["nhil2"][idx], D.transpose(0, 2, 1))  # [m, p, n_max]
+        if math.isnan(float(R.sum())):
+            return None
+        np.exp(R, out=R)
+        R *= sf2[:, :, None]
+        Kraw = R.copy()
+        be.solve_leaves_(slots, counts, R)
+        for j, n in enumerate(counts):
+            if n < nmax:
+                R[j, :, n:] = 0.0
+        mu = (R * a["z"][idx, :, :nmax]).sum(-1)
+        var = np.maximum(sf2 - (R * R).sum(-1), 0.0)
+        self._st["pc"] = (np.array(x, copy=True), self._st["ver"], {s: j for j, s in enumerate(slots)}, Kraw, R)
+        return mu, var, sf2
+
     def _predict_vec(self, x: Any, sub: set[int] | None, agg: str) -> tuple[Any, Any]:
         """Single-point prediction ``[p], [p]`` (MoE eq. (9) / gPoE paper 3 eq. (8))."""
         lw = self._pred_weights(x, sub)
         ns = self._ns
-        if len(lw) == 1:
-            mu, var, _ = self._leaf_predict_one(ns[lw[0][0]], x)
-            return mu, var
         if not lw:
             f = self._be.asarray(np.exp(2.0 * self.init_log_sf.cpu().numpy()))
             return f * 0.0, f
+        if self._be.is_numpy:
+            res = self._leaves_at_np([ns[leaf] for leaf, _ in lw], x)
+            if res is not None:
+                mu, v, f = res
+                if len(lw) == 1:
+                    return mu[0], v[0]
+                W = np.asarray([w for _, w in lw])[:, None]
+                if agg == "moe":
+                    tw = W.sum()
+                    mean = (W * mu).sum(0) / tw
+                    return mean, (W * (v + (mu - mean) ** 2)).sum(0) / tw
+                iv = W / np.maximum(v, 1e-14 * f)
+                prec = iv.sum(0)
+                return (iv * mu).sum(0) / prec, 1.0 / prec
+        if len(lw) == 1:
+            mu, var, _ = self._leaf_predict_one(ns[lw[0][0]], x)
+            return mu, var
         parts = [(w, *self._leaf_predict_one(ns[leaf], x)) for leaf, w in lw]
         if agg == "moe":
             tw = sum(w for w, _, _, _ in parts)
@@ -1754,3 +2085,4 @@ class LoGGP(nn.Module):
             raise ValueError("imported leaf data give a kernel matrix that is not positive definite")
         old_n = int(backup["count"])
         self._a["meta"][2] += n - old_n
+        self._grow_step([s], progress=False)  # a growth in progress copies the new leaf too

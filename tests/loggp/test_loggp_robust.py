@@ -97,7 +97,7 @@ def test_failed_split_leaves_model_bit_identical_and_refuses_sample(monkeypatch:
     m = LoGGP(2, 1, n_bar=10, overlap_ratio=0.1)
     m.update(X, Y)  # leaf full: the next sample triggers a split
     before = _sd(m)
-    monkeypatch.setattr(m._be, "cholesky", lambda K: None)  # every factorisation fails
+    monkeypatch.setattr(m._be, "trial_factor", lambda K, y: None)  # every factorisation fails
     with pytest.warns(RuntimeWarning, match="refused"):
         m.update(X[0] + 0.1, Y[0])
     after = _sd(m)
