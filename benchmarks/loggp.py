@@ -21,8 +21,11 @@ predict-then-update loop, one sample per tick, in a single Python process, and m
   :class:`rehyb_torch.loggp.data.MujocoResidualStream`), LoG-GP against a sliding-window exact
   GP of N_bar samples with the same hyperparameters; ``heldout_nmse_window_gp`` /
   ``heldout_nmse_prequential_stream``: both on held-out points of the whole stream;
-* ``update_us_max_hyp``: the longest single update with RPROP on (splits included; slots
-  preallocated with ``initial_slots``);
+* ``update_us_max_hyp`` / ``update_us_max``: the longest single update with / without RPROP
+  (splits and capacity growth included; nothing is preallocated);
+* ``rprop_streams``: held-out nMSE with RPROP vs fixed hyperparameters on every MuJoCo stream
+  (pusher, exo_arm, two_link_arm, seed 10), ``rprop_no_worse_all_streams``: RPROP <= fixed on
+  all of them and on the benchmark's own stream;
 * ``tree_depth_monotone_40k`` / ``update_us_median_monotone_40k``: a time input growing
   monotonically (40k samples), ``max_predict_ms_dense_point``: one prediction at a point holding
   ``--dense-n`` samples (at most ``max_active_leaves = 16`` leaves aggregated);
@@ -264,22 +267,46 @@ def prequential_section(args: argparse.Namespace, progress: bool) -> dict[str, o
     return out
 
 
+def hyper_kwargs(args: argparse.Namespace) -> dict[str, object]:
+    """LoGGP keyword arguments of the benchmark's RPROP schedule."""
+    return {
+        "hyper_update": "rprop",
+        "hyper_outputs": args.hyper_outputs,
+        "hyper_every": args.hyper_every,
+        "hyper_min_samples": args.hyper_min_samples,
+        "hyper_prior_std": args.hyper_prior_std if args.hyper_prior_std > 0 else None,
+        "hyper_accept": args.hyper_accept,
+    }
+
+
 def rprop_section(args: argparse.Namespace) -> dict[str, object]:
-    """Held-out nMSE with fixed hyperparameters vs the RPROP schedule of the benchmark on the
-    prequential stream (same fitted initial values, same settings otherwise)."""
-    gen = MujocoResidualStream(args.preq_system, seed=args.preq_seed)
-    X, Y = gen.stream(args.preq_n, rate=args.rate)
-    ls, sf, sn = fit_hyp(X, Y, args.seed)
-    Xt, Yt = gen.random(args.n_test, t_max=args.preq_n / args.rate, seed=args.preq_seed + 1)
-    out: dict[str, object] = {"system": args.preq_system, "seed": args.preq_seed, "n": args.preq_n}
-    base = {"n_bar": args.n_bar, "overlap_ratio": args.overlap, "aggregation": args.aggregation, "lengthscale": ls, "signal_std": sf, "noise_std": sn, "seed": args.seed, "max_active_leaves": args.max_active_leaves}
-    hyp = {"hyper_update": "rprop", "hyper_outputs": args.hyper_outputs, "hyper_every": args.hyper_every, "hyper_min_samples": args.hyper_min_samples, "hyper_prior_std": args.hyper_prior_std if args.hyper_prior_std > 0 else None}
-    with BlasThreadLimit(1):
-        for tag, kw in (("fixed", {}), ("rprop", hyp)):
-            m = LoGGP(gen.input_dim, gen.output_dim, **base, **kw)  # type: ignore[arg-type]
-            m.update(X, Y)
-            out["heldout_nmse_" + tag] = nmse_np(m.predict(Xt)[0].numpy(), Yt)
-    return out
+    """Held-out nMSE with fixed hyperparameters vs the benchmark's RPROP schedule, one row per
+    MuJoCo stream (``--rprop-systems``, seed ``--rprop-seed``, ``--rprop-n`` samples): same
+    fitted initial values, same settings otherwise.  Also the longest single update of each run
+    (capacity growth included: no slots are preallocated)."""
+    rows: dict[str, dict[str, object]] = {}
+    for system in args.rprop_systems.split(","):
+        gen = MujocoResidualStream(system, seed=args.rprop_seed)
+        n = args.rprop_n
+        X, Y = gen.stream(n, rate=args.rate)
+        ls, sf, sn = fit_hyp(X, Y, args.seed)
+        Xt, Yt = gen.random(args.n_test, t_max=n / args.rate, seed=args.rprop_seed + 1)
+        base = {"n_bar": args.n_bar, "overlap_ratio": args.overlap, "aggregation": args.aggregation, "lengthscale": ls, "signal_std": sf, "noise_std": sn, "seed": args.seed, "max_active_leaves": args.max_active_leaves}
+        row: dict[str, object] = {"seed": args.rprop_seed, "n": n, "input_dim": gen.input_dim}
+        with BlasThreadLimit(1):
+            for tag, kw in (("fixed", {}), ("rprop", hyper_kwargs(args))):
+                m = LoGGP(gen.input_dim, gen.output_dim, **base, **kw)  # type: ignore[arg-type]
+                rows_x, rows_y = list(X.unbind(0)), list(Y.unbind(0))
+                tmax = 0.0
+                for k in range(n):
+                    t0 = time.perf_counter_ns()
+                    m.update(rows_x[k], rows_y[k])
+                    tmax = max(tmax, (time.perf_counter_ns() - t0) * 1e-3)
+                row["heldout_nmse_" + tag] = nmse_np(m.predict(Xt)[0].numpy(), Yt)
+                row["update_us_max_" + tag] = tmax
+        row["rprop_over_fixed"] = float(row["heldout_nmse_rprop"]) / float(row["heldout_nmse_fixed"])  # type: ignore[arg-type]
+        rows[system] = row
+    return {"streams": rows}
 
 
 def cliff_section(args: argparse.Namespace) -> dict[str, object]:
@@ -346,6 +373,10 @@ def main(argv: list[str] | None = None) -> dict[str, object]:
     ap.add_argument("--hyper-outputs", default="cycle", choices=("all", "cycle"), help="RPROP: step all outputs or one per update")
     ap.add_argument("--hyper-every", type=int, default=1, help="RPROP: step on every k-th sample added to a leaf")
     ap.add_argument("--hyper-min-samples", type=int, default=2, help="RPROP: no step on leaves with fewer samples")
+    ap.add_argument("--hyper-accept", default="improve", choices=("always", "improve"), help="RPROP: keep a step only if it raises the leaf's log posterior (improve)")
+    ap.add_argument("--rprop-systems", default="pusher,exo_arm,two_link_arm", help="MujocoResidualStream systems of the RPROP-vs-fixed rows")
+    ap.add_argument("--rprop-seed", type=int, default=10, help="seed of those streams (settings were chosen on seeds 0-1)")
+    ap.add_argument("--rprop-n", type=int, default=10_000, help="samples per RPROP-vs-fixed stream")
     ap.add_argument("--hyper-prior-std", type=float, default=0.3, help="RPROP: std of the Gaussian prior on the log-hyperparameters around the fitted values (<= 0: none)")
     ap.add_argument("--preq-system", default="pusher", help="MujocoResidualStream system of the prequential section")
     ap.add_argument("--preq-seed", type=int, default=10, help="seed of that stream (development used seeds 0-1 of other systems)")
@@ -392,9 +423,8 @@ def main(argv: list[str] | None = None) -> dict[str, object]:
     sn = hp_gp.noise_std.detach().clone()
 
     kw = {"n_bar": args.n_bar, "overlap_ratio": args.overlap, "lengthscale": ls, "signal_std": sf, "noise_std": sn, "seed": args.seed, "aggregation": args.aggregation, "max_active_leaves": args.max_active_leaves}
-    # the RPROP loops preallocate their slots (initial_slots): a capacity growth copies every
-    # buffer (a one-off pause proportional to the model size), which no control loop should take
-    hkw = {"hyper_update": "rprop", "hyper_outputs": args.hyper_outputs, "hyper_every": args.hyper_every, "hyper_min_samples": args.hyper_min_samples, "hyper_prior_std": args.hyper_prior_std if args.hyper_prior_std > 0 else None, "initial_slots": max(16, args.n_hyp // 25)}
+    # no preallocation: the capacity grows incrementally (a few slots copied per update)
+    hkw = hyper_kwargs(args)
     ref_us_start = reference_op_us()
     blas1 = BlasThreadLimit(1)  # small-matrix BLAS on one thread for the LoG-GP loops
     with blas1:
@@ -476,6 +506,7 @@ def main(argv: list[str] | None = None) -> dict[str, object]:
         "update_us_mean_hyp": float(tuh.mean()),
         "update_us_p99_hyp": float(np.percentile(tuh, 99)),
         "update_us_max_hyp": float(tuh.max()),
+        "cpu_us_update_max": float(CPU["loggp"][1].max()),
         "cpu_us_update_max_hyp": float(CPU["loggp+rprop"][1].max()),
         "cpu_us_update_p99_hyp": float(np.percentile(CPU["loggp+rprop"][1], 99)),
         "tick_us_p99_hyp": float(np.percentile(tick_h, 99)),
@@ -520,6 +551,12 @@ def main(argv: list[str] | None = None) -> dict[str, object]:
         "hyperparameter_fit_s": t_hp,
     }
 
+    rp = rprop_section(args)
+    res["rprop_streams"] = rp["streams"]
+    res["rprop_over_fixed_max"] = max([nmse_hyp / nmse_fix_h] + [float(r["rprop_over_fixed"]) for r in rp["streams"].values()])  # type: ignore[union-attr]
+    res["rprop_no_worse_all_streams"] = bool(res["rprop_over_fixed_max"] <= 1.0)  # type: ignore[operator]
+    res["update_us_max_all_streams"] = max([float(tu.max()), float(tuh.max())] + [float(r[k]) for r in rp["streams"].values() for k in ("update_us_max_fixed", "update_us_max_rprop")])  # type: ignore[union-attr]
+    res["capacity_final"] = {"fixed": m.capacity, "rprop": mh.capacity}
     pq = prequential_section(args, prog)
     for k in ("prequential_nmse", "prequential_nmse_window_gp", "heldout_nmse_window_gp"):
         res[k] = pq[k]
@@ -530,7 +567,8 @@ def main(argv: list[str] | None = None) -> dict[str, object]:
     res["ref_cholesky100_us"] = 0.5 * (ref_us_start + ref_us_end)
     res["tick_p99_hyp_over_ref"] = res["tick_us_p99_hyp"] / res["ref_cholesky100_us"]  # type: ignore[operator]
     res["update_mean_over_ref"] = res["update_us_mean"] / res["ref_cholesky100_us"]  # type: ignore[operator]
-    res["settings"] = {"aggregation": args.aggregation, "overlap": args.overlap, "hyper_outputs": args.hyper_outputs, "hyper_every": args.hyper_every, "hyper_min_samples": args.hyper_min_samples, "hyper_prior_std": args.hyper_prior_std, "max_active_leaves": args.max_active_leaves}
+    res["settings"] = {"aggregation": args.aggregation, "overlap": args.overlap, "hyper_outputs": args.hyper_outputs, "hyper_every": args.hyper_every, "hyper_min_samples": args.hyper_min_samples, "hyper_prior_std": args.hyper_prior_std, "hyper_accept": args.hyper_accept, "max_active_leaves": args.max_active_leaves}
+    res["threads"] = {"blas": 1, "torch": torch.get_num_threads()}
     res["load_avg_1min_end"] = float(os.getloadavg()[0])
 
     if args.long:
@@ -573,6 +611,12 @@ def main(argv: list[str] | None = None) -> dict[str, object]:
     print("\nprequential (predict at x_k, then update), stream of another system:")
     for k, v in pq.items():
         print(f"  {k}: {v:.4g}" if isinstance(v, float) else f"  {k}: {v}")
+    print("\nheld-out nMSE, fixed hyperparameters vs RPROP (streams of other systems):")
+    print("| stream | fixed | RPROP | RPROP / fixed | longest update fixed / RPROP [us] |")
+    print("|---|---|---|---|---|")
+    print(f"| two-link 7-D (benchmark stream, {n_hyp}) | {nmse_fix_h:.3e} | {nmse_hyp:.3e} | {nmse_hyp / nmse_fix_h:.3f} | |")
+    for k, r in rp["streams"].items():  # type: ignore[union-attr]
+        print(f"| {k} seed {r['seed']} ({r['n']}) | {r['heldout_nmse_fixed']:.3e} | {r['heldout_nmse_rprop']:.3e} | {r['rprop_over_fixed']:.3f} | {r['update_us_max_fixed']:.0f} / {r['update_us_max_rprop']:.0f} |")
     print("\nsame data (held-out noise-free / noisy targets):")
     for k, v in same.items():
         print(f"  {k}: {v:.4g}")

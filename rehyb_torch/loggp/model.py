@@ -1054,7 +1054,8 @@ class LoGGP(nn.Module):
         return max(2, self.capacity // 8)
 
     def _slot_bytes(self) -> int:
-        return sum(math.prod(shape[1:]) * (8 if dt is None else 8) for shape, dt in self._slot_shapes(1).values())
+        item = self.X.element_size()
+        return sum(math.prod(shape[1:]) * (item if dt is None else 8) for shape, dt in self._slot_shapes(1).values())
 
     def _grow_rate(self) -> int:
         """Slots copied (or initialised) per update during a growth: ~256 KiB of buffers, and

@@ -1,0 +1,254 @@
+"""Work per update inside a control budget: incremental capacity growth (bounded copy per update,
+same model as a preallocated one, mid-growth checkpoints, copies and pickles continue
+identically), the sliced release of replaced buffers, the accept-if-improves RPROP rule, the
+predict-then-update reuse of the kernel solve, and the batched random draws and LAPACK calls
+behind them -- each against an independent oracle."""
+
+from __future__ import annotations
+
+import copy
+import io
+import math
+import pickle
+
+import numpy as np
+import pytest
+import torch
+
+from rehyb_torch.loggp import LoGGP, _blas
+from rehyb_torch.loggp import model as loggp_model
+
+F64 = torch.float64
+
+
+def _stream(n: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    X = torch.rand(n, 2, generator=g, dtype=F64)
+    Y = torch.cat([torch.sin(6 * X[:, :1]), torch.cos(4 * X[:, 1:])], 1) + 0.05 * torch.randn(n, 2, generator=g, dtype=F64)
+    return X, Y
+
+
+def _kw(**extra: object) -> dict[str, object]:
+    return {"n_bar": 12, "overlap_ratio": 0.3, "lengthscale": 0.3, "noise_std": 0.1, "hyper_update": "rprop", "hyper_outputs": "cycle", "hyper_prior_std": 0.3, "aggregation": "gpoe", **extra}
+
+
+def _np_lml(X: np.ndarray, y: np.ndarray, th: np.ndarray) -> float:
+    """Eq. (3) by a dense numpy Cholesky."""
+    ls, sf, sn = np.exp(th[:-2]), math.exp(th[-2]), math.exp(th[-1])
+    D = (((X[:, None, :] - X[None, :, :]) / ls) ** 2).sum(-1)
+    K = sf**2 * np.exp(-0.5 * D) + sn**2 * np.eye(len(X))
+    Lc = np.linalg.cholesky(K)
+    a = np.linalg.solve(Lc, y)
+    return float(-0.5 * a @ a - np.log(np.diag(Lc)).sum() - 0.5 * len(X) * math.log(2 * math.pi))
+
+
+def test_incremental_growth_equals_preallocated_model_and_bounds_copies(monkeypatch: pytest.MonkeyPatch) -> None:
+    X, Y = _stream(3000)
+    grow = LoGGP(2, 2, **_kw())  # type: ignore[arg-type]
+    pre = LoGGP(2, 2, initial_slots=1000, **_kw())  # type: ignore[arg-type]
+
+    def no_sync_growth(new_S: int) -> None:
+        raise AssertionError("synchronous whole-buffer growth")
+
+    monkeypatch.setattr(grow, "_grow", no_sync_growth)
+    caps, max_units, checked = {grow.capacity}, 0, 0
+    for k in range(3000):
+        before = int(grow.meta[6]) if int(grow.meta[5]) else 0
+        grow.update(X[k], Y[k])
+        pre.update(X[k], Y[k])
+        caps.add(grow.capacity)
+        if int(grow.meta[5]):
+            units = int(grow.meta[6]) - before
+            max_units = max(max_units, units)
+            assert units <= grow._grow_rate()
+            # invariant: every slot already copied equals the live slot
+            nxt = min(int(grow.meta[6]), grow.capacity)
+            if nxt and k % 7 == 0:
+                views = grow._mig["views"]
+                for name in ("X", "Y", "L", "z", "count", "log_ls", "rp_step", "slot_node"):
+                    assert np.array_equal(views[name][:nxt], grow._a[name][:nxt]), name
+                checked += 1
+    assert len(caps) >= 5 and checked > 0  # several growths happened, none synchronous
+    assert 0 < max_units * grow._slot_bytes() <= 1 << 18  # at most 256 KiB of slot buffers copied per update
+    used = int(grow.meta[1])
+    assert used == int(pre.meta[1]) and grow.leaf_ids() == pre.leaf_ids()
+    for name in ("X", "Y", "L", "z", "count", "log_ls", "log_sf", "log_sn", "rp_step", "rp_prev"):
+        assert torch.equal(getattr(grow, name)[:used], getattr(pre, name)[:used]), name
+    Xq = torch.rand(40, 2, generator=torch.Generator().manual_seed(3), dtype=F64)
+    assert torch.equal(grow.predict(Xq)[0], pre.predict(Xq)[0])
+    assert used <= grow.capacity <= 1.5 * used + 16  # memory stays proportional to the leaves
+
+
+def test_mid_growth_checkpoint_copy_and_pickle_continue_identically() -> None:
+    X, Y = _stream(2500, seed=1)
+    m = LoGGP(2, 2, **_kw())  # type: ignore[arg-type]
+    k = 0
+    while not (int(m.meta[5]) and int(m.meta[6]) > 3 and m.capacity >= 48):
+        m.update(X[k], Y[k])
+        k += 1
+    buf = io.BytesIO()
+    torch.save(m.state_dict(), buf)
+    buf.seek(0)
+    loaded = LoGGP(2, 2, **_kw())  # type: ignore[arg-type]
+    loaded.load_state_dict(torch.load(buf, weights_only=True))
+    others = [copy.deepcopy(m), pickle.loads(pickle.dumps(m)), loaded]
+    for o in others:
+        assert int(o.meta[5]) == int(m.meta[5]) and o._mig is not None
+    for j in range(k, 2500):
+        for mm in (m, *others):
+            mm.update(X[j], Y[j])
+    sa = m.state_dict()
+    for o in others:
+        sb = o.state_dict()
+        assert sa.keys() == sb.keys()
+        assert all(torch.equal(sa[key], sb[key]) for key in sa), [key for key in sa if not torch.equal(sa[key], sb[key])]
+
+
+def test_inconsistent_growth_state_in_checkpoint_is_rejected() -> None:
+    X, Y = _stream(200, seed=2)
+    m = LoGGP(2, 2, **_kw())  # type: ignore[arg-type]
+    m.update(X, Y)
+    sd = m.state_dict()
+    sd["meta"] = sd["meta"].clone()
+    sd["meta"][5] = m.capacity - 1  # a growth "target" below the capacity
+    sd["checksum"] = torch.zeros_like(sd["checksum"])
+    del sd["checksum"]  # legacy path: no checksum, the counters are checked
+    before = {k: v.clone() for k, v in m.state_dict().items()}
+    with pytest.raises(ValueError, match="growth state"):
+        m.load_state_dict(sd)
+    after = m.state_dict()
+    assert all(torch.equal(before[k], after[k]) for k in before)
+
+
+@pytest.mark.skipif(loggp_model._MADVISE is None, reason="needs Linux madvise")
+def test_replaced_buffer_pages_are_released_in_slices_outside_the_allocator_pages() -> None:
+    t = torch.ones(3 << 20, dtype=F64)  # 24 MiB
+    lo, hi = loggp_model._page_span(t)  # type: ignore[misc]
+    p, nbytes = t.data_ptr(), t.numel() * 8
+    assert lo % loggp_model._PAGE == 0 and hi % loggp_model._PAGE == 0 and p < lo < hi < p + nbytes
+    m = LoGGP(2, 1)
+    m._release.append([t, lo, hi])
+    steps = 0
+    while m._release:
+        m._release_step()
+        steps += 1
+    assert steps == math.ceil((hi - lo) / (1 << 20)) + 1  # 1 MiB per update
+    a = t.numpy()
+    i0, i1 = (lo - p) // 8, (hi - p) // 8
+    assert (a[:i0] == 1).all() and (a[i1:] == 1).all()  # first/last pages untouched
+    assert (a[i0:i1] == 0).all()  # released pages read back as zeros
+    assert loggp_model._page_span(torch.ones(100, dtype=F64)) is None  # small: freed at once
+
+
+def test_accept_if_improves_keeps_only_steps_that_raise_the_log_posterior(monkeypatch: pytest.MonkeyPatch) -> None:
+    X, Y = _stream(40, seed=4)
+    m = LoGGP(2, 2, n_bar=100, lengthscale=[0.5, 0.4], signal_std=[0.8, 0.9], noise_std=0.2, hyper_update="rprop", hyper_prior_std=0.3, hyper_accept="improve", rprop_init_step=0.05)
+    m.hyper_update = None
+    m.update(X, Y)
+    m.hyper_update = "rprop"
+    a, tau = m._a, 0.3
+    th0 = np.concatenate([m.init_log_ls.numpy(), m.init_log_sf.numpy()[:, None], m.init_log_sn.numpy()[:, None]], 1)
+
+    def theta(i: int) -> np.ndarray:
+        return np.concatenate([a["log_ls"][0, i], [a["log_sf"][0, i], a["log_sn"][0, i]]])
+
+    def post(i: int) -> float:
+        th = theta(i)
+        return _np_lml(X.numpy(), Y[:, i].numpy(), th) - 0.5 * float(((th - th0[i]) ** 2).sum()) / tau**2
+
+    # a step against the gradient lowers the objective: rejected, nothing but the step sizes change
+    true_grad = m._lml_grad
+    monkeypatch.setattr(m, "_lml_grad", lambda s, i, Kf=None, Xc=None: -10.0 * true_grad(s, i, Kf, Xc))
+    before = {k: v.clone() for k, v in m.state_dict().items()}
+    assert not m._hyper_step(0, [0])
+    after = m.state_dict()
+    for k in before:
+        if k in ("rp_step", "rp_prev", "checksum"):
+            continue
+        assert torch.equal(before[k], after[k]), k
+    assert torch.allclose(after["rp_step"][0, 0], 0.5 * before["rp_step"][0, 0]) and (after["rp_prev"][0, 0] == 0).all()
+    assert torch.equal(after["rp_step"][0, 1], before["rp_step"][0, 1])
+    # along the gradient (small steps): accepted, and the numpy log posterior rises every time
+    monkeypatch.setattr(m, "_lml_grad", true_grad)
+    a["rp_step"][0] = 0.01
+    accepted = 0
+    for r in range(12):
+        i = r % 2
+        p0 = post(i)
+        ok = m._hyper_step(0, [i])
+        accepted += ok
+        assert post(i) > p0 if ok else post(i) == p0
+    assert accepted >= 8
+    # the kept factor is the Cholesky of the new kernel matrix
+    for i in range(2):
+        th = theta(i)
+        ls, sf, sn = np.exp(th[:2]), math.exp(th[2]), math.exp(th[3])
+        D = (((X.numpy()[:, None, :] - X.numpy()[None, :, :]) / ls) ** 2).sum(-1)
+        Lc = np.linalg.cholesky(sf**2 * np.exp(-0.5 * D) + sn**2 * np.eye(40))
+        assert np.abs(np.tril(m.L[0, i, :40, :40].numpy()) - Lc).max() < 1e-10
+
+
+def test_predict_then_update_reuses_the_solve_and_gives_the_same_model(monkeypatch: pytest.MonkeyPatch) -> None:
+    X, Y = _stream(1500, seed=5)
+    a = LoGGP(2, 2, **_kw(max_active_leaves=4))  # type: ignore[arg-type]
+    b = LoGGP(2, 2, **_kw(max_active_leaves=4))  # type: ignore[arg-type]
+    calls = [0]
+    kvec = a._kvec
+
+    def counting(s: int, n: int, x: np.ndarray) -> np.ndarray:
+        calls[0] += 1
+        return kvec(s, n, x)
+
+    monkeypatch.setattr(a, "_kvec", counting)
+    for k in range(1500):
+        a.predict(X[k])
+        a.update(X[k], Y[k])
+        b.update(X[k], Y[k])
+    # the update's kernel row and solve came from the prediction, except after a split (the
+    # sample goes to a fresh child) or where the leaf it is routed to is outside the top K
+    assert calls[0] < (a.num_leaves - 1) + 0.05 * 1500, (calls[0], a.num_leaves)
+    sa, sb = a.state_dict(), b.state_dict()
+    for k in sa:
+        if k == "checksum":
+            continue
+        if sa[k].is_floating_point():
+            assert torch.allclose(sa[k], sb[k], rtol=1e-10, atol=1e-12), k
+        else:
+            assert torch.equal(sa[k], sb[k]), k
+    # a prediction at another x (or a changed model) is not reused
+    a.predict(X[0] + 0.5)
+    calls[0] = 0
+    a.update(X[1], Y[1])
+    assert calls[0] >= 1
+
+
+def test_batched_uniform_draws_equal_sequential_draws() -> None:
+    m1, m2 = LoGGP(2, 1, seed=7), LoGGP(2, 1, seed=7)
+    m1._uniform()
+    m2._uniform()
+    got = m1._uniforms(2500)  # crosses the 1,024-entry pool twice
+    ref = np.array([m2._uniform() for _ in range(2500)])
+    assert np.array_equal(got, ref)
+    assert int(m1.rng_idx[0]) == int(m2.rng_idx[0]) and torch.equal(m1.rng_pool, m2.rng_pool)
+    assert m1._uniform() == m2._uniform()
+
+
+@pytest.mark.skipif(not _blas.AVAILABLE, reason="needs scipy's BLAS/LAPACK capsules")
+def test_potrf_and_potri_on_slot_blocks_match_numpy() -> None:
+    rng = np.random.default_rng(0)
+    n, lda = 37, 50
+    A = rng.standard_normal((n, n))
+    K = A @ A.T + n * np.eye(n)
+    S = np.full((lda, lda), 7.0)
+    S[:n, :n] = K
+    assert _blas.potrf_lower(S.ctypes.data, lda, n) == 0
+    Lref = np.linalg.cholesky(K)
+    assert np.abs(np.tril(S[:n, :n]) - Lref).max() < 1e-12
+    assert np.array_equal(np.triu(S[:n, :n], 1), np.triu(K, 1)) and (S[n:] == 7.0).all()  # rest untouched
+    T = np.zeros((lda, lda))
+    T[:n, :n] = Lref
+    assert _blas.potri_lower(T.ctypes.data, lda, n) == 0
+    Ki = np.tril(T[:n, :n])
+    assert np.abs(Ki + np.tril(Ki, -1).T - np.linalg.inv(K)).max() < 1e-12
+    B = -np.eye(3)
+    assert _blas.potrf_lower(B.ctypes.data, 3, 3) != 0  # not positive definite
