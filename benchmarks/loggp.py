@@ -7,6 +7,8 @@ predict-then-update loop, one sample per tick, in a single Python process, and m
 
 * ``update_us_*`` / ``predict_us_*``: per-call wall time with fixed hyperparameters;
 * ``update_us_*_hyp``: with one RPROP step of the leaf's LML per update (eqs. (7)-(8));
+  ``*_hyp_spread``: the same schedule with every step spread over two updates
+  (``hyper_spread=True``);
 * ``update_us_mean_at_1k`` vs ``update_us_mean_at_n``: mean update in a 1,000-sample window
   around N = 1,000 and at the end of the stream (flatness in N);
 * ``nmse``: LoG-GP (all n samples) on held-out noise-free targets; ``nmse_exact_gp_subset``: an
@@ -452,6 +454,10 @@ def main(argv: list[str] | None = None) -> dict[str, object]:
         tick_h = tph + tuh
         Xt_h, Yt_h = gen.random(args.n_test, t_max=n_hyp / args.rate, seed=args.seed + 2)
         nmse_hyp = nmse(mh.predict(Xt_h)[0], Yt_h)
+        # the same schedule with each step spread over two updates (hyper_spread)
+        mhs = LoGGP(7, 2, **kw, **hkw, hyper_spread=True)  # type: ignore[arg-type]
+        tphs, tuhs = stream_loop(mhs, X[:n_hyp], Y[:n_hyp], prog, "loggp+rprop spread")
+        nmse_hyp_spread = nmse(mhs.predict(Xt_h)[0], Yt_h)
         kw1 = dict(kw, lengthscale=ls[0], signal_std=sf[0], noise_std=sn[0])
         m1 = LoGGP(7, 1, **kw1, **hkw)  # type: ignore[arg-type]
         tph1, tuh1 = stream_loop(m1, X[:n_hyp], Y[:n_hyp, :1], prog, "loggp+rprop 1 output")
@@ -510,6 +516,12 @@ def main(argv: list[str] | None = None) -> dict[str, object]:
         "cpu_us_update_max_hyp": float(CPU["loggp+rprop"][1].max()),
         "cpu_us_update_p99_hyp": float(np.percentile(CPU["loggp+rprop"][1], 99)),
         "tick_us_p99_hyp": float(np.percentile(tick_h, 99)),
+        "tick_us_p99_hyp_spread": float(np.percentile(tphs + tuhs, 99)),
+        "update_us_max_hyp_spread": float(tuhs.max()),
+        "cpu_us_tick_p99_hyp_spread": float(np.percentile(CPU["loggp+rprop spread"][0] + CPU["loggp+rprop spread"][1], 99)),
+        "cpu_us_update_max_hyp_spread": float(CPU["loggp+rprop spread"][1].max()),
+        "tick_us_p99_fixed": float(np.percentile(tp + tu, 99)),
+        "cpu_us_tick_p99_fixed": float(np.percentile(CPU["loggp"][0] + CPU["loggp"][1], 99)),
         "update_us_mean_hyp_1out": float(tuh1.mean()),
         "update_us_p99_hyp_1out": float(np.percentile(tuh1, 99)),
         "tick_us_p99_hyp_1out": float(np.percentile(tph1 + tuh1, 99)),
@@ -543,6 +555,7 @@ def main(argv: list[str] | None = None) -> dict[str, object]:
         "exact_gp_subset_s": t_exact,
         "nmse_hyp_at_n_hyp": nmse_hyp,
         "nmse_fixed_at_n_hyp": nmse_fix_h,
+        "nmse_hyp_spread_at_n_hyp": nmse_hyp_spread,
         "same_data": same,
         "gpytorch_fantasy_update_us_at_5k": fant[0],
         "gpytorch_fantasy_update_predict_us_at_5k": fant[1],

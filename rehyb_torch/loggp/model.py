@@ -195,6 +195,7 @@ class LoGGP(nn.Module):
         hyper_min_samples: int = 2,
         hyper_prior_std: float | None = None,
         hyper_accept: Literal["always", "improve"] = "always",
+        hyper_spread: bool = False,
     ) -> None:
         super().__init__()
         if not isinstance(input_dim, int) or input_dim < 1:
@@ -255,6 +256,7 @@ class LoGGP(nn.Module):
         if hyper_accept not in ("always", "improve"):
             raise ValueError(f"hyper_accept must be 'always' or 'improve', got {hyper_accept!r}")
         self.hyper_accept = hyper_accept
+        self.hyper_spread = bool(hyper_spread)
 
         ls = torch.as_tensor(lengthscale, dtype=torch.float64)
         if ls.numel() == 1:
@@ -281,8 +283,11 @@ class LoGGP(nn.Module):
         S = max(1, int(initial_slots) if max_leaves is None else min(int(initial_slots), max_leaves))
         dev = torch.device(device) if device is not None else torch.device("cpu")
         self._alloc(S, dtype, dev)
-        # n_nodes, n_slots, N, discarded, refused, growth target capacity (0: none), growth progress
-        self.register_buffer("meta", torch.zeros(7, dtype=torch.int64, device=dev))
+        # n_nodes, n_slots, N, discarded, refused, growth target capacity (0: none), growth progress,
+        # pending hyperparameter step (slot + 1, 0: none), its output, its leaf node
+        self.register_buffer("meta", torch.zeros(10, dtype=torch.int64, device=dev))
+        # pending step of hyper_spread: proposed theta~, RPROP step sizes, effective gradient
+        self.register_buffer("hyper_pend", torch.zeros(3, d + 2, dtype=dtype, device=dev))
         gen = torch.Generator(device="cpu")
         gen.manual_seed(self.seed)
         self._gen = gen
@@ -369,7 +374,7 @@ class LoGGP(nn.Module):
 
     def _refresh(self) -> None:
         """(Re)create the backend views after allocation, ``.to()`` or loading."""
-        names = (*self._slot_shapes(1), *self._node_shapes(1), "meta", "rng_pool", "rng_idx", "init_log_ls", "init_log_sf", "init_log_sn", "theta_lo", "theta_hi")
+        names = (*self._slot_shapes(1), *self._node_shapes(1), "meta", "hyper_pend", "rng_pool", "rng_idx", "init_log_ls", "init_log_sf", "init_log_sn", "theta_lo", "theta_hi")
         use_numpy = self.X.device.type == "cpu" and self.backend_name in ("auto", "numpy")
         if self.backend_name == "numpy" and self.X.device.type != "cpu":
             raise ValueError("backend='numpy' needs the buffers on the CPU")
@@ -480,16 +485,19 @@ class LoGGP(nn.Module):
             if key not in state_dict:
                 if k == "checksum":  # checkpoints written before checksums existed
                     continue
+                if k == "hyper_pend":  # written before hyper_spread existed: nothing pending
+                    got[k] = torch.zeros_like(self._buffers[k])
+                    continue
                 raise ValueError(f"state_dict is not a complete LoGGP checkpoint: missing {key!r}")
             v = state_dict[key]
             if not isinstance(v, Tensor):
                 raise ValueError(f"state_dict[{key!r}] must be a tensor, got {type(v).__name__}")  # noqa: TRY004 - the project's bad-input contract is ValueError
             got[k] = v.detach()
-        if "meta" in got and got["meta"].numel() in (4, 5):  # older checkpoints: no refused counter / growth state
-            got["meta"] = torch.cat([got["meta"].reshape(-1), got["meta"].new_zeros(7 - got["meta"].numel())])
+        if "meta" in got and got["meta"].numel() in (4, 5):  # older checkpoints: no refused counter / growth / pending step
+            got["meta"] = torch.cat([got["meta"].reshape(-1), got["meta"].new_zeros(10 - got["meta"].numel())])
         if "checksum" in got:
             ref = got["checksum"].reshape(-1).tolist()
-            cks = [k for k in names if k != "checksum"]
+            cks = [k for k in names if k != "checksum" and prefix + k in state_dict]
             if len(ref) != len(cks):
                 raise ValueError(f"corrupted LoGGP checkpoint: checksum has {len(ref)} entries, expected {len(cks)}")
             raw = {k: state_dict[prefix + k] for k in cks}
@@ -506,7 +514,7 @@ class LoGGP(nn.Module):
         if S < 1:
             raise ValueError("corrupted LoGGP checkpoint: zero slot capacity")
         shapes = {**self._slot_shapes(S), **self._node_shapes(S)}
-        fixed = {"meta": (7,), "rng_idx": (1,), "rng_pool": (_POOL,), "init_log_ls": (p, d), "init_log_sf": (p,), "init_log_sn": (p,), "theta_lo": (p, d + 2), "theta_hi": (p, d + 2), "checksum": (len(names) - 1,), "rng_state": tuple(self.rng_state.shape)}
+        fixed = {"meta": (10,), "hyper_pend": (3, d + 2), "rng_idx": (1,), "rng_pool": (_POOL,), "init_log_ls": (p, d), "init_log_sf": (p,), "init_log_sn": (p,), "theta_lo": (p, d + 2), "theta_hi": (p, d + 2), "checksum": (len(names) - 1,), "rng_state": tuple(self.rng_state.shape)}
         dev = self.X.device
         out: dict[str, Tensor] = {}
         for k, v in got.items():
@@ -536,7 +544,9 @@ class LoGGP(nn.Module):
         """Counters, pointers (acyclic, consistent), counts, caches and factors of a checkpoint."""
         nb, d = self.n_bar, self.input_dim
         meta = b["meta"].cpu().tolist()
-        nn_, ns, N, disc, refu, g_target, g_next = meta
+        nn_, ns, N, disc, refu, g_target, g_next, pend_s, pend_i, pend_node = meta
+        if pend_s != 0 and not (1 <= pend_s <= ns and 0 <= pend_i < self.output_dim and 0 <= pend_node < nn_):
+            raise ValueError(f"corrupted LoGGP checkpoint: inconsistent pending hyperparameter step meta={meta}")
         if g_target != 0 and not (S < g_target and 0 <= g_next < g_target and (self.max_leaves is None or g_target <= self.max_leaves)):
             raise ValueError(f"corrupted LoGGP checkpoint: inconsistent growth state meta={meta} for capacity {S}")
         if not (1 <= nn_ <= 2 * S and nn_ % 2 == 1 and ns == (nn_ + 1) // 2 and ns <= S and N >= 0 and disc >= 0 and refu >= 0):
@@ -1480,7 +1490,19 @@ class LoGGP(nn.Module):
         overhead); the O(n^3) work is one ``potri`` (in eq. (7)), one kernel matrix and one
         ``potrf``.
         """
-        a, be, xp = self._a, self._be, self._xp
+        r = self._hyper_propose(s, i, Kf, Xc)
+        if isinstance(r, bool):
+            return r
+        return self._hyper_apply(s, i, n, Xc, *r)
+
+    def _hyper_propose(self, s: int, i: int, Kf: Any, Xc: Any) -> bool | tuple[list[float], list[float], list[float] | None, list[float] | None]:
+        """Gradient (7) (+ prior) and the step rule of eq. (8) for output ``i`` of slot ``s``.
+
+        Returns a bool if the step is already complete (False: gradient not finite, steps
+        halved; True: nothing moves), else ``(theta, new, step, g_eff)`` (the last two None for
+        steepest ascent) for :meth:`_hyper_apply`.
+        """
+        a, be = self._a, self._be
         d = self.input_dim
         smin, smax = self.rprop_step_bounds
         G = self._lml_grad(s, i, Kf, Xc).tolist()
@@ -1491,16 +1513,16 @@ class LoGGP(nn.Module):
             G = [g - (t - t0) * it2 for g, t, t0 in zip(G, th, self._th0[i])]
         rprop = self.hyper_update == "rprop"
         if not all(math.isfinite(g) for g in G):
-            if rprop:
-                a["rp_step"][s, i] = be.clamp_min(a["rp_step"][s, i] * _ETA_MINUS, smin)
-                a["rp_prev"][s, i] = 0.0
+            self._hyper_keep(s, i, False, None, None)
             return False
         lo, hi = self._th_lo[i], self._th_hi[i]
         new: list[float] = []
+        st: list[float] | None = None
+        g_eff: list[float] | None = None
         if rprop:
             prev = a["rp_prev"][s, i].tolist()
             st = a["rp_step"][s, i].tolist()
-            g_eff: list[float] = []
+            g_eff = []
             for k in range(d + 2):
                 pk = G[k] * prev[k]
                 sk = st[k] * (_ETA_PLUS if pk > 0 else (_ETA_MINUS if pk < 0 else 1.0))
@@ -1515,19 +1537,31 @@ class LoGGP(nn.Module):
             for k in range(d + 2):
                 t = th[k] + lr * G[k]
                 new.append(lo[k] if t < lo[k] else (hi[k] if t > hi[k] else t))
-
-        def keep(accepted: bool) -> bool:
-            if rprop:
-                if accepted:
-                    a["rp_step"][s, i] = be.asarray(st)
-                    a["rp_prev"][s, i] = be.asarray(g_eff)
-                else:
-                    a["rp_step"][s, i] = be.clamp_min(a["rp_step"][s, i] * _ETA_MINUS, smin)
-                    a["rp_prev"][s, i] = 0.0
-            return accepted
-
         if new == th:  # nothing moves (sign changes, box): the factor stays valid
-            return keep(True)
+            self._hyper_keep(s, i, True, st, g_eff)
+            return True
+        del be
+        return th, new, st, g_eff
+
+    def _hyper_keep(self, s: int, i: int, accepted: bool, st: list[float] | None, g_eff: list[float] | None) -> bool:
+        """RPROP bookkeeping of a finished step: the new step sizes and gradient if accepted,
+        else halved steps and no gradient memory."""
+        if self.hyper_update == "rprop":
+            a, be = self._a, self._be
+            if accepted:
+                a["rp_step"][s, i] = be.asarray(st)
+                a["rp_prev"][s, i] = be.asarray(g_eff)
+            else:
+                a["rp_step"][s, i] = be.clamp_min(a["rp_step"][s, i] * _ETA_MINUS, self.rprop_step_bounds[0])
+                a["rp_prev"][s, i] = 0.0
+        return accepted
+
+    def _hyper_apply(self, s: int, i: int, n: int, Xc: Any, th: list[float], new: list[float], st: list[float] | None, g_eff: list[float] | None) -> bool:
+        """Refactorise output ``i`` of slot ``s`` (``n`` samples) at the proposed ``new``
+        log-hyperparameters, test acceptance (``hyper_accept``) and commit."""
+        a, be, xp = self._a, self._be, self._xp
+        d = self.input_dim
+        self._st["ver"] += 1
         inv_ls = xp.exp(-be.asarray(new[:d]))
         sf2 = math.exp(2.0 * new[d])
         sn2 = math.exp(2.0 * new[d + 1])
@@ -1536,14 +1570,19 @@ class LoGGP(nn.Module):
         be.add_diag_(K, sn2)
         f = be.trial_factor(K, a["Y"][s, :n, i])
         if f is None:
-            return keep(False)
+            return self._hyper_keep(s, i, False, st, g_eff)
         Lc, z = f
         if self.hyper_accept == "improve":
             old = self._log_posterior(i, n, th, a["z"][s, i, :n], be.half_logdet(a["L"][s, i, :n, :n]))
             if not self._log_posterior(i, n, new, z, be.half_logdet(Lc)) > old:
-                return keep(False)
+                return self._hyper_keep(s, i, False, st, g_eff)
         # noise-free K of this leaf at its new hyperparameters: the next rank-one add extends
         # it by the kernel row it computes anyway, so the next step needs no kernel matrix
+        kf = self._kf
+        if not (kf[0] == s and kf[1] == n):
+            kf[0], kf[1] = s, n
+            for k in range(self.output_dim):
+                self._kf_ok[k] = False
         self._kf_cache[i, :n, :n] = Kf_new
         self._kf_ok[i] = True
         be.commit_factor(s, i, n, Lc)
@@ -1555,7 +1594,46 @@ class LoGGP(nn.Module):
         a["nhil2"][s, i] = -0.5 * inv_ls * inv_ls
         a["sf2"][s, i] = sf2
         a["sn2"][s, i] = sn2
-        return keep(True)
+        return self._hyper_keep(s, i, True, st, g_eff)
+
+    def _hyper_spread_step(self, s: int, i: int | None) -> int:
+        """``hyper_spread``: finish the pending step if there is one (its slot, refactorised at
+        the leaf's current data; dropped if the leaf was split since), else propose a step for
+        output ``i`` of slot ``s`` (None: no step due).  Returns the slot changed, or -1."""
+        a = self._a
+        ps = int(a["meta"][7])
+        if ps:
+            s_p, i_p, node = ps - 1, int(a["meta"][8]), int(a["meta"][9])
+            a["meta"][7] = 0
+            if int(a["slot_node"][s_p]) != node:
+                return -1  # the leaf was split: the children start from the parent's values
+            n = self._cnt[s_p]
+            Xs = a["X"][s_p, :n]
+            pend = a["hyper_pend"].tolist()
+            th = [*a["log_ls"][s_p, i_p].tolist(), float(a["log_sf"][s_p, i_p]), float(a["log_sn"][s_p, i_p])]
+            rprop = self.hyper_update == "rprop"
+            self._hyper_apply(s_p, i_p, n, Xs - Xs.mean(0), th, pend[0], pend[1] if rprop else None, pend[2] if rprop else None)
+            return s_p
+        if i is None:
+            return -1
+        n = self._cnt[s]
+        kf, kok = self._kf, self._kf_ok
+        Kf = self._kf_cache[i, :n, :n] if (kf[0] == s and kf[1] == n and kok[i]) else None
+        Xs = a["X"][s, :n]
+        self._st["ver"] += 1
+        r = self._hyper_propose(s, i, Kf, Xs - Xs.mean(0))
+        if isinstance(r, bool):
+            return s
+        _th, new, st, g_eff = r
+        d2 = self.input_dim + 2
+        pend = a["hyper_pend"]
+        pend[0] = self._be.asarray(new)
+        pend[1] = self._be.asarray(st if st is not None else [0.0] * d2)
+        pend[2] = self._be.asarray(g_eff if g_eff is not None else [0.0] * d2)
+        a["meta"][7] = s + 1
+        a["meta"][8] = i
+        a["meta"][9] = int(a["slot_node"][s])
+        return s
 
     # ------------------------------------------------------------------------------------------
     # public: update
@@ -1599,12 +1677,20 @@ class LoGGP(nn.Module):
         # (bounds the worst tick; the children start from the parent's adapted values anyway)
         if self.hyper_update is not None and guard == 0:
             n = self._cnt[s]
-            if n >= self.hyper_min_samples and n % self.hyper_every == 0:
-                p = self.output_dim
-                self._hyper_step(s, None if self.hyper_outputs == "all" or p == 1 else [(n // self.hyper_every) % p])
+            due = n >= self.hyper_min_samples and n % self.hyper_every == 0
+            p = self.output_dim
+            outs = None if self.hyper_outputs == "all" or p == 1 else [(n // self.hyper_every) % p]
+            if self.hyper_spread:
+                # one half of a step per update; "all" outputs: one output per step, in turn
+                i = (outs[0] if outs is not None else (n // self.hyper_every) % p) if due else None
+                sp = self._hyper_spread_step(s, i)
+                if sp >= 0 and sp != s:
+                    self._st["touched"].append(sp)
+            elif due:
+                self._hyper_step(s, outs)
         self._a["meta"][2] += 1
         st = self._st
-        if st["touched"] or self._a["meta"][5] or self._release:
+        if st["touched"] or self._a["meta"][5] or self._release:  # growth in progress
             st["touched"].append(s)
             self._grow_step(st["touched"])
             st["touched"] = []

@@ -252,3 +252,75 @@ def test_potrf_and_potri_on_slot_blocks_match_numpy() -> None:
     assert np.abs(Ki + np.tril(Ki, -1).T - np.linalg.inv(K)).max() < 1e-12
     B = -np.eye(3)
     assert _blas.potrf_lower(B.ctypes.data, 3, 3) != 0  # not positive definite
+
+
+def test_spread_step_proposes_with_the_gradient_and_refactorises_on_the_next_update() -> None:
+    """hyper_spread: update k computes eq. (7) and the iRprop- rule, update k + 1 refactorises at
+    the proposed values on the leaf's data by then (one sample more) and commits."""
+    X, Y = _stream(60, seed=8)
+    kw = {"n_bar": 100, "lengthscale": [0.5, 0.4], "signal_std": [0.8, 0.9], "noise_std": 0.2, "hyper_update": "rprop", "hyper_outputs": "cycle", "rprop_init_step": 0.05}
+    m = LoGGP(2, 2, hyper_spread=True, **kw)  # type: ignore[arg-type]
+    ref = LoGGP(2, 2, **kw)  # type: ignore[arg-type]
+    m.hyper_update = ref.hyper_update = None
+    m.update(X[:40], Y[:40])
+    ref.update(X[:41], Y[:41])
+    m.hyper_update = ref.hyper_update = "rprop"
+    before = m.state_dict()
+    m.update(X[40], Y[40])  # 41 samples: proposal for output (41 % 2) = 1, nothing refactorised
+    i = 1
+    assert int(m.meta[7]) == 1 and int(m.meta[8]) == i
+    for k in ("log_ls", "log_sf", "log_sn", "rp_step"):
+        assert torch.equal(m.state_dict()[k], before[k]), k
+    g = np.asarray(ref._lml_grad(0, i))  # gradient on the 41 samples the proposal saw
+    th0 = np.concatenate([ref.log_ls[0, i].numpy(), [ref.log_sf[0, i].item(), ref.log_sn[0, i].item()]])
+    m.update(X[41], Y[41])  # 42 samples: refactorise at the proposal, commit; no new proposal
+    assert int(m.meta[7]) == 0
+    th1 = np.concatenate([m.log_ls[0, i].numpy(), [m.log_sf[0, i].item(), m.log_sn[0, i].item()]])
+    np.testing.assert_allclose(th1 - th0, 0.05 * np.sign(g), atol=1e-12)
+    Xn = X[:42].numpy()
+    ls, sf, sn = np.exp(th1[:2]), math.exp(th1[2]), math.exp(th1[3])
+    D = (((Xn[:, None, :] - Xn[None, :, :]) / ls) ** 2).sum(-1)
+    Lc = np.linalg.cholesky(sf**2 * np.exp(-0.5 * D) + sn**2 * np.eye(42))
+    assert np.abs(np.tril(m.L[0, i, :42, :42].numpy()) - Lc).max() < 1e-10
+    assert np.allclose(m.z[0, i, :42].numpy(), np.linalg.solve(Lc, Y[:42, i].numpy()), atol=1e-10)
+    assert torch.equal(m.log_ls[0, 0], before["log_ls"][0, 0])  # the other output untouched
+
+
+def test_spread_pending_step_is_dropped_by_a_split_and_survives_a_checkpoint() -> None:
+    X, Y = _stream(1200, seed=9)
+    m = LoGGP(2, 2, hyper_spread=True, hyper_accept="improve", **_kw())  # type: ignore[arg-type]
+    k, dropped = 0, 0
+    while k < 1200:
+        pend = int(m.meta[7])
+        node = int(m.meta[9])
+        m.update(X[k], Y[k])
+        k += 1
+        if pend and int(m.slot_node[pend - 1]) != node:
+            dropped += 1  # its leaf was split: the pending proposal was not applied anywhere
+        if k == 700:
+            while not int(m.meta[7]):
+                m.update(X[k], Y[k])
+                k += 1
+            buf = io.BytesIO()
+            torch.save(m.state_dict(), buf)
+            buf.seek(0)
+            c = LoGGP(2, 2, hyper_spread=True, hyper_accept="improve", **_kw())  # type: ignore[arg-type]
+            c.load_state_dict(torch.load(buf, weights_only=True))
+            start = k
+    assert dropped > 0
+    for j in range(start, 1200):
+        c.update(X[j], Y[j])
+    sa, sb = m.state_dict(), c.state_dict()
+    assert all(torch.equal(sa[key], sb[key]) for key in sa)
+    # a checkpoint of the previous layout (5 counters, no pending buffer, no checksum) loads
+    src = LoGGP(2, 2, initial_slots=64, **_kw())  # type: ignore[arg-type]
+    src.update(X[:300], Y[:300])
+    assert int(src.meta[5]) == 0 and int(src.meta[7]) == 0
+    old = {key: v.clone() for key, v in src.state_dict().items() if key not in ("hyper_pend", "checksum")}
+    old["meta"] = old["meta"][:5].clone()
+    c2 = LoGGP(2, 2, **_kw())  # type: ignore[arg-type]
+    c2.load_state_dict(old)
+    assert torch.equal(c2.predict(X[:20])[0], src.predict(X[:20])[0])
+    c2.update(X[300:400], Y[300:400])
+    src.update(X[300:400], Y[300:400])
+    assert torch.equal(c2.predict(X[:20])[0], src.predict(X[:20])[0])
