@@ -1181,7 +1181,7 @@ class LoGGP(nn.Module):
         _madvise_dontneed(lo, b)
         ent[1] = b
 
-    def _factor_rows(self, s: int, Xs: Any, Ys: Any) -> list[tuple[Any, Any]] | None:
+    def _factor_rows(self, s: int, Xs: Any, Ys: Any, Kb: Any = None) -> list[tuple[Any, Any]] | None:
         """Cholesky factors and ``z = L^{-1} y`` per output of data ``Xs [m, d]``, ``Ys [m, p]``
         under the hyperparameters of slot ``s`` -- computed into temporaries, nothing is written
         (commit with ``backend.commit_factor``).  The kernel matrices of all outputs are built
@@ -1191,7 +1191,8 @@ class LoGGP(nn.Module):
         m, p = Xs.shape[0], self.output_dim
         if m == 0:
             return [(None, None)] * p
-        Kb = self._kmat_batch(Xs - Xs.mean(0), a["inv_ls"][s], a["sf2"][s])
+        if Kb is None:  # else: the noise-free kernel matrices [p, m, m] are given (a scratch copy)
+            Kb = self._kmat_batch(Xs - Xs.mean(0), a["inv_ls"][s], a["sf2"][s])
         out = []
         for i in range(p):
             K = Kb[i]
@@ -1292,10 +1293,17 @@ class LoGGP(nn.Module):
             right[inside] = self._uniforms(k) < pr[inside]
         li, ri = np.flatnonzero(~right).tolist(), np.flatnonzero(right).tolist()
         parts = []
+        # the parent's noise-free K_f, if cached (RPROP: the leaf being split is usually the one
+        # just stepped), gives the children's kernel matrices as sub-blocks (same hyperparameters)
+        kf = self._kf
+        cached = kf[0] == s and kf[1] == n and all(self._kf_ok)
         for idx in (li, ri):
             ii = np.asarray(idx, dtype=np.int64) if be.is_numpy else torch.as_tensor(idx, dtype=torch.int64, device=Xs.device)
             Xc, Yc = Xs[ii], Ys[ii]
-            f = self._factor_rows(s, Xc, Yc)  # both children inherit the parent's hyperparameters
+            Kb = None
+            if cached and len(idx):
+                Kb = self._kf_cache[:, ii][:, :, ii]
+            f = self._factor_rows(s, Xc, Yc, Kb)  # both children inherit the parent's hyperparameters
             if f is None:
                 self._rng_restore(snap)
                 raise _SplitFailed("the kernel matrix of a child leaf is not positive definite")
