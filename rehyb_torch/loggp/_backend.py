@@ -121,7 +121,7 @@ class NumpyBackend:
     def solve_leaves_(self, slots: list[int], counts: list[int], R: np.ndarray) -> None:
         """In place on the C-contiguous ``R [m, p, n_max]``: row ``R[j, i, :n_j]`` becomes
         ``L_{s_j, i}[:n_j, :n_j]^{-1} R[j, i, :n_j]`` (entries from ``n_j`` on are untouched)."""
-        m, p, nmax = R.shape
+        _m, p, nmax = R.shape
         if not (self.fast and R.flags["C_CONTIGUOUS"] and R.dtype == self.dtype):
             for j, (s, n) in enumerate(zip(slots, counts)):
                 for i in range(p):

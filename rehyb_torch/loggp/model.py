@@ -16,8 +16,8 @@ Design (see ``docs/loggp.md``):
   ``L [S, p, N_bar, N_bar]`` (lower Cholesky factor of ``K + sigma_n^2 I``) and
   ``z [S, p, N_bar] = L^{-1} y``; the tree in integer/float arrays (split dim, split value,
   overlap width, children, parent, node -> slot).  On a split the left child reuses the parent's
-  slot and the right child takes a new one.  Capacity grows by 25% when needed (amortised, memory is
-  proportional to the stored samples).
+  slot and the right child takes a new one.  Capacity grows by 25% ahead of need, a few slots
+  copied per update (bounded work per update; memory proportional to the stored samples).
 * **Rank-one growth.** A new sample extends the leaf's factor by one row
   ``[l^T, sqrt(c - l^T l)]`` with ``l = L^{-1} k(X, x)`` and ``z`` by one entry: O(n^2), no
   refactorisation.  Predictions only need ``v = L^{-1} k(X, x)``: ``mu = v^T z``,
@@ -136,7 +136,9 @@ class LoGGP(nn.Module):
         hyper_range: ``(lo, hi)`` multiplicative box around the initial values within which
             adapted lengthscales, sigma_f and sigma_n stay (per-sample LML steps on a leaf with a
             handful of points would otherwise run to degenerate values).
-        initial_slots: initial slot capacity (grows by 25% when full).
+        initial_slots: initial slot capacity.  It grows by 25% (at least 16 slots) ahead of need:
+            new buffers are filled a few slots per update while the old ones stay the state, so
+            no update copies the whole model (see ``docs/loggp.md``, Storage).
         split_metric: how "largest spread" is measured when choosing the split dimension:
             ``"lengthscale"`` (extent divided by the leaf's length scale, i.e. in the kernel's
             own metric; default) or ``"raw"`` (extent in input units, as in the authors' code).
@@ -1173,7 +1175,7 @@ class LoGGP(nn.Module):
         """Give the pages of a replaced buffer back to the OS a slice (1 MiB) at a time, so that
         freeing hundreds of MiB at once (~10 ms) never falls into one update."""
         ent = self._release[0]
-        t, lo, hi = ent
+        _t, lo, hi = ent
         if lo >= hi:
             self._release.pop(0)  # the rest (first and last page) is freed with the tensor
             return
@@ -1534,17 +1536,17 @@ class LoGGP(nn.Module):
             for k in range(d + 2):
                 pk = G[k] * prev[k]
                 sk = st[k] * (_ETA_PLUS if pk > 0 else (_ETA_MINUS if pk < 0 else 1.0))
-                sk = smin if sk < smin else (smax if sk > smax else sk)
+                sk = min(max(sk, smin), smax)
                 gk = 0.0 if pk < 0 else G[k]  # iRprop-: no step (and no memory) after a sign change
                 t = th[k] + (sk if gk > 0 else (-sk if gk < 0 else 0.0))
-                new.append(lo[k] if t < lo[k] else (hi[k] if t > hi[k] else t))
+                new.append(min(max(t, lo[k]), hi[k]))
                 st[k] = sk
                 g_eff.append(gk)
         else:
             lr = self.lr
             for k in range(d + 2):
                 t = th[k] + lr * G[k]
-                new.append(lo[k] if t < lo[k] else (hi[k] if t > hi[k] else t))
+                new.append(min(max(t, lo[k]), hi[k]))
         if new == th:  # nothing moves (sign changes, box): the factor stays valid
             self._hyper_keep(s, i, True, st, g_eff)
             return True

@@ -162,10 +162,10 @@ def test_accept_if_improves_keeps_only_steps_that_raise_the_log_posterior(monkey
     before = {k: v.clone() for k, v in m.state_dict().items()}
     assert not m._hyper_step(0, [0])
     after = m.state_dict()
-    for k in before:
+    for k, v in before.items():
         if k in ("rp_step", "rp_prev", "checksum"):
             continue
-        assert torch.equal(before[k], after[k]), k
+        assert torch.equal(v, after[k]), k
     assert torch.allclose(after["rp_step"][0, 0], 0.5 * before["rp_step"][0, 0]) and (after["rp_prev"][0, 0] == 0).all()
     assert torch.equal(after["rp_step"][0, 1], before["rp_step"][0, 1])
     # along the gradient (small steps): accepted, and the numpy log posterior rises every time
