@@ -1512,7 +1512,7 @@ class LoGGP(nn.Module):
         halved; True: nothing moves), else ``(theta, new, step, g_eff)`` (the last two None for
         steepest ascent) for :meth:`_hyper_apply`.
         """
-        a, be = self._a, self._be
+        a = self._a
         d = self.input_dim
         smin, smax = self.rprop_step_bounds
         G = self._lml_grad(s, i, Kf, Xc).tolist()
@@ -1550,7 +1550,6 @@ class LoGGP(nn.Module):
         if new == th:  # nothing moves (sign changes, box): the factor stays valid
             self._hyper_keep(s, i, True, st, g_eff)
             return True
-        del be
         return th, new, st, g_eff
 
     def _hyper_keep(self, s: int, i: int, accepted: bool, st: list[float] | None, g_eff: list[float] | None) -> bool:
