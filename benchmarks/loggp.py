@@ -24,7 +24,8 @@ predict-then-update loop, one sample per tick, in a single Python process, and m
   GP of N_bar samples with the same hyperparameters; ``heldout_nmse_window_gp`` /
   ``heldout_nmse_prequential_stream``: both on held-out points of the whole stream;
 * ``update_us_max_hyp`` / ``update_us_max``: the longest single update with / without RPROP
-  (splits and capacity growth included; nothing is preallocated);
+  (splits and capacity growth included; nothing is preallocated); ``gc_us_*``: time Python's
+  cyclic garbage collector ran inside the longest update (``gc.callbacks``);
 * ``rprop_streams``: held-out nMSE with RPROP vs fixed hyperparameters on every MuJoCo stream
   (pusher, exo_arm, two_link_arm, seed 10), ``rprop_no_worse_all_streams``: RPROP <= fixed on
   all of them and on the benchmark's own stream;
@@ -47,6 +48,7 @@ samples.  Timings include Python overhead, input validation and conversion of to
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import math
 import os
@@ -81,6 +83,21 @@ def nmse(mu: torch.Tensor, y: torch.Tensor) -> float:
 
 
 CPU: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+GC: dict[str, np.ndarray] = {}  # per update: time [us] the cyclic garbage collector ran inside it
+
+
+class _GcClock:
+    """Time spent in Python's cyclic garbage collector (``gc.callbacks``)."""
+
+    def __init__(self) -> None:
+        self.total_ns = 0
+        self._t0 = 0
+
+    def __call__(self, phase: str, info: dict[str, int]) -> None:
+        if phase == "start":
+            self._t0 = time.perf_counter_ns()
+        else:
+            self.total_ns += time.perf_counter_ns() - self._t0
 
 
 def stream_loop(m: LoGGP, X: torch.Tensor, Y: torch.Tensor, progress: bool, desc: str) -> tuple[np.ndarray, np.ndarray]:
@@ -95,23 +112,32 @@ def stream_loop(m: LoGGP, X: torch.Tensor, Y: torch.Tensor, progress: bool, desc
     c_upd = np.empty(n)
     rows_x = list(X.unbind(0))
     rows_y = list(Y.unbind(0))
+    g_upd = np.zeros(n)
     clock = time.perf_counter_ns
     cpu = time.thread_time_ns
-    for j in _bar(range(n), n, desc, progress):
-        x, y = rows_x[j], rows_y[j]
-        c0 = cpu()
-        t0 = clock()
-        m.predict(x)
-        t1 = clock()
-        c1 = cpu()
-        m.update(x, y)
-        t2 = clock()
-        c2 = cpu()
-        t_pred[j] = (t1 - t0) * 1e-3
-        t_upd[j] = (t2 - t1) * 1e-3
-        c_pred[j] = (c1 - c0) * 1e-3
-        c_upd[j] = (c2 - c1) * 1e-3
+    gcc = _GcClock()
+    gc.callbacks.append(gcc)
+    try:
+        for j in _bar(range(n), n, desc, progress):
+            x, y = rows_x[j], rows_y[j]
+            c0 = cpu()
+            t0 = clock()
+            m.predict(x)
+            t1 = clock()
+            c1 = cpu()
+            g0 = gcc.total_ns
+            m.update(x, y)
+            t2 = clock()
+            c2 = cpu()
+            t_pred[j] = (t1 - t0) * 1e-3
+            t_upd[j] = (t2 - t1) * 1e-3
+            c_pred[j] = (c1 - c0) * 1e-3
+            c_upd[j] = (c2 - c1) * 1e-3
+            g_upd[j] = (gcc.total_ns - g0) * 1e-3
+    finally:
+        gc.callbacks.remove(gcc)
     CPU[desc] = (c_pred, c_upd)
+    GC[desc] = g_upd
     return t_pred, t_upd
 
 
@@ -513,6 +539,12 @@ def main(argv: list[str] | None = None) -> dict[str, object]:
         "update_us_p99_hyp": float(np.percentile(tuh, 99)),
         "update_us_max_hyp": float(tuh.max()),
         "cpu_us_update_max": float(CPU["loggp"][1].max()),
+        "gc_us_in_longest_update": float(GC["loggp"][int(np.argmax(tu))]),
+        "gc_us_in_longest_update_hyp": float(GC["loggp+rprop"][int(np.argmax(tuh))]),
+        "cpu_us_update_max_hyp_without_gc": float((CPU["loggp+rprop"][1] - GC["loggp+rprop"]).max()),
+        "cpu_us_update_max_without_gc": float((CPU["loggp"][1] - GC["loggp"]).max()),
+        "gc_us_in_longest_update_hyp_spread": float(GC["loggp+rprop spread"][int(np.argmax(tuhs))]),
+        "gc_us_max_in_an_update": float(max(GC["loggp"].max(), GC["loggp+rprop"].max(), GC["loggp+rprop spread"].max())),
         "cpu_us_update_max_hyp": float(CPU["loggp+rprop"][1].max()),
         "cpu_us_update_p99_hyp": float(np.percentile(CPU["loggp+rprop"][1], 99)),
         "tick_us_p99_hyp": float(np.percentile(tick_h, 99)),
