@@ -36,7 +36,8 @@ predict-then-update loop, one sample per tick, in a single Python process, and m
   ratios of the main timings to it, for comparisons across a shared machine's load.
 
 Defaults (aggregation gPoE, overlap 0.3, at most 6 leaves per prediction, RPROP cycling over the
-outputs with a Gaussian prior of std 0.3 on the log-hyperparameters) were chosen on
+outputs with a Gaussian prior of std 0.3 on the log-hyperparameters, a step kept only if it
+raises the leaf's log posterior) were chosen on
 development streams of other systems and seeds (see docs/loggp.md).
 
 Hyperparameters for every model come from an L-BFGS fit of the exact GP's LML on 300 stream
