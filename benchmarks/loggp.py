@@ -7,6 +7,8 @@ predict-then-update loop, one sample per tick, in a single Python process, and m
 
 * ``update_us_*`` / ``predict_us_*``: per-call wall time with fixed hyperparameters;
 * ``update_us_*_hyp``: with one RPROP step of the leaf's LML per update (eqs. (7)-(8));
+  ``*_hyp_spread``: the same schedule with every step spread over two updates
+  (``hyper_spread=True``);
 * ``update_us_mean_at_1k`` vs ``update_us_mean_at_n``: mean update in a 1,000-sample window
   around N = 1,000 and at the end of the stream (flatness in N);
 * ``nmse``: LoG-GP (all n samples) on held-out noise-free targets; ``nmse_exact_gp_subset``: an
@@ -21,8 +23,12 @@ predict-then-update loop, one sample per tick, in a single Python process, and m
   :class:`rehyb_torch.loggp.data.MujocoResidualStream`), LoG-GP against a sliding-window exact
   GP of N_bar samples with the same hyperparameters; ``heldout_nmse_window_gp`` /
   ``heldout_nmse_prequential_stream``: both on held-out points of the whole stream;
-* ``update_us_max_hyp``: the longest single update with RPROP on (splits included; slots
-  preallocated with ``initial_slots``);
+* ``update_us_max_hyp`` / ``update_us_max``: the longest single update with / without RPROP
+  (splits and capacity growth included; nothing is preallocated); ``gc_us_*``: time Python's
+  cyclic garbage collector ran inside the longest update (``gc.callbacks``);
+* ``rprop_streams``: held-out nMSE with RPROP vs fixed hyperparameters on every MuJoCo stream
+  (pusher, exo_arm, two_link_arm, seed 10), ``rprop_no_worse_all_streams``: RPROP <= fixed on
+  all of them and on the benchmark's own stream;
 * ``tree_depth_monotone_40k`` / ``update_us_median_monotone_40k``: a time input growing
   monotonically (40k samples), ``max_predict_ms_dense_point``: one prediction at a point holding
   ``--dense-n`` samples (at most ``max_active_leaves = 16`` leaves aggregated);
@@ -30,7 +36,8 @@ predict-then-update loop, one sample per tick, in a single Python process, and m
   ratios of the main timings to it, for comparisons across a shared machine's load.
 
 Defaults (aggregation gPoE, overlap 0.3, at most 6 leaves per prediction, RPROP cycling over the
-outputs with a Gaussian prior of std 0.3 on the log-hyperparameters) were chosen on
+outputs with a Gaussian prior of std 0.3 on the log-hyperparameters, a step kept only if it
+raises the leaf's log posterior) were chosen on
 development streams of other systems and seeds (see docs/loggp.md).
 
 Hyperparameters for every model come from an L-BFGS fit of the exact GP's LML on 300 stream
@@ -42,6 +49,7 @@ samples.  Timings include Python overhead, input validation and conversion of to
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import math
 import os
@@ -61,6 +69,10 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--hyper-outputs", default="cycle", choices=("all", "cycle"), help="RPROP: step all outputs or one per update")
     ap.add_argument("--hyper-every", type=int, default=1, help="RPROP: step on every k-th sample added to a leaf")
     ap.add_argument("--hyper-min-samples", type=int, default=2, help="RPROP: no step on leaves with fewer samples")
+    ap.add_argument("--hyper-accept", default="improve", choices=("always", "improve"), help="RPROP: keep a step only if it raises the leaf's log posterior (improve)")
+    ap.add_argument("--rprop-systems", default="pusher,exo_arm,two_link_arm", help="MujocoResidualStream systems of the RPROP-vs-fixed rows")
+    ap.add_argument("--rprop-seed", type=int, default=10, help="seed of those streams (settings were chosen on seeds 0-1)")
+    ap.add_argument("--rprop-n", type=int, default=10_000, help="samples per RPROP-vs-fixed stream")
     ap.add_argument("--hyper-prior-std", type=float, default=0.3, help="RPROP: std of the Gaussian prior on the log-hyperparameters around the fitted values (<= 0: none)")
     ap.add_argument("--preq-system", default="pusher", help="MujocoResidualStream system of the prequential section")
     ap.add_argument("--preq-seed", type=int, default=10, help="seed of that stream (development used seeds 0-1 of other systems)")
@@ -111,6 +123,21 @@ def nmse(mu: torch.Tensor, y: torch.Tensor) -> float:
 
 
 CPU: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+GC: dict[str, np.ndarray] = {}  # per update: time [us] the cyclic garbage collector ran inside it
+
+
+class _GcClock:
+    """Time spent in Python's cyclic garbage collector (``gc.callbacks``)."""
+
+    def __init__(self) -> None:
+        self.total_ns = 0
+        self._t0 = 0
+
+    def __call__(self, phase: str, info: dict[str, int]) -> None:
+        if phase == "start":
+            self._t0 = time.perf_counter_ns()
+        else:
+            self.total_ns += time.perf_counter_ns() - self._t0
 
 
 def stream_loop(m: LoGGP, X: torch.Tensor, Y: torch.Tensor, progress: bool, desc: str) -> tuple[np.ndarray, np.ndarray]:
@@ -125,23 +152,32 @@ def stream_loop(m: LoGGP, X: torch.Tensor, Y: torch.Tensor, progress: bool, desc
     c_upd = np.empty(n)
     rows_x = list(X.unbind(0))
     rows_y = list(Y.unbind(0))
+    g_upd = np.zeros(n)
     clock = time.perf_counter_ns
     cpu = time.thread_time_ns
-    for j in _bar(range(n), n, desc, progress):
-        x, y = rows_x[j], rows_y[j]
-        c0 = cpu()
-        t0 = clock()
-        m.predict(x)
-        t1 = clock()
-        c1 = cpu()
-        m.update(x, y)
-        t2 = clock()
-        c2 = cpu()
-        t_pred[j] = (t1 - t0) * 1e-3
-        t_upd[j] = (t2 - t1) * 1e-3
-        c_pred[j] = (c1 - c0) * 1e-3
-        c_upd[j] = (c2 - c1) * 1e-3
+    gcc = _GcClock()
+    gc.callbacks.append(gcc)
+    try:
+        for j in _bar(range(n), n, desc, progress):
+            x, y = rows_x[j], rows_y[j]
+            c0 = cpu()
+            t0 = clock()
+            m.predict(x)
+            t1 = clock()
+            c1 = cpu()
+            g0 = gcc.total_ns
+            m.update(x, y)
+            t2 = clock()
+            c2 = cpu()
+            t_pred[j] = (t1 - t0) * 1e-3
+            t_upd[j] = (t2 - t1) * 1e-3
+            c_pred[j] = (c1 - c0) * 1e-3
+            c_upd[j] = (c2 - c1) * 1e-3
+            g_upd[j] = (gcc.total_ns - g0) * 1e-3
+    finally:
+        gc.callbacks.remove(gcc)
     CPU[desc] = (c_pred, c_upd)
+    GC[desc] = g_upd
     return t_pred, t_upd
 
 
@@ -299,22 +335,46 @@ def prequential_section(args: argparse.Namespace, progress: bool) -> dict[str, o
     return out
 
 
+def hyper_kwargs(args: argparse.Namespace) -> dict[str, object]:
+    """LoGGP keyword arguments of the benchmark's RPROP schedule."""
+    return {
+        "hyper_update": "rprop",
+        "hyper_outputs": args.hyper_outputs,
+        "hyper_every": args.hyper_every,
+        "hyper_min_samples": args.hyper_min_samples,
+        "hyper_prior_std": args.hyper_prior_std if args.hyper_prior_std > 0 else None,
+        "hyper_accept": args.hyper_accept,
+    }
+
+
 def rprop_section(args: argparse.Namespace) -> dict[str, object]:
-    """Held-out nMSE with fixed hyperparameters vs the RPROP schedule of the benchmark on the
-    prequential stream (same fitted initial values, same settings otherwise)."""
-    gen = MujocoResidualStream(args.preq_system, seed=args.preq_seed)
-    X, Y = gen.stream(args.preq_n, rate=args.rate)
-    ls, sf, sn = fit_hyp(X, Y, args.seed)
-    Xt, Yt = gen.random(args.n_test, t_max=args.preq_n / args.rate, seed=args.preq_seed + 1)
-    out: dict[str, object] = {"system": args.preq_system, "seed": args.preq_seed, "n": args.preq_n}
-    base = {"n_bar": args.n_bar, "overlap_ratio": args.overlap, "aggregation": args.aggregation, "lengthscale": ls, "signal_std": sf, "noise_std": sn, "seed": args.seed, "max_active_leaves": args.max_active_leaves}
-    hyp = {"hyper_update": "rprop", "hyper_outputs": args.hyper_outputs, "hyper_every": args.hyper_every, "hyper_min_samples": args.hyper_min_samples, "hyper_prior_std": args.hyper_prior_std if args.hyper_prior_std > 0 else None}
-    with BlasThreadLimit(1):
-        for tag, kw in (("fixed", {}), ("rprop", hyp)):
-            m = LoGGP(gen.input_dim, gen.output_dim, **base, **kw)  # type: ignore[arg-type]
-            m.update(X, Y)
-            out["heldout_nmse_" + tag] = nmse_np(m.predict(Xt)[0].numpy(), Yt)
-    return out
+    """Held-out nMSE with fixed hyperparameters vs the benchmark's RPROP schedule, one row per
+    MuJoCo stream (``--rprop-systems``, seed ``--rprop-seed``, ``--rprop-n`` samples): same
+    fitted initial values, same settings otherwise.  Also the longest single update of each run
+    (capacity growth included: no slots are preallocated)."""
+    rows: dict[str, dict[str, object]] = {}
+    for system in args.rprop_systems.split(","):
+        gen = MujocoResidualStream(system, seed=args.rprop_seed)
+        n = args.rprop_n
+        X, Y = gen.stream(n, rate=args.rate)
+        ls, sf, sn = fit_hyp(X, Y, args.seed)
+        Xt, Yt = gen.random(args.n_test, t_max=n / args.rate, seed=args.rprop_seed + 1)
+        base = {"n_bar": args.n_bar, "overlap_ratio": args.overlap, "aggregation": args.aggregation, "lengthscale": ls, "signal_std": sf, "noise_std": sn, "seed": args.seed, "max_active_leaves": args.max_active_leaves}
+        row: dict[str, object] = {"seed": args.rprop_seed, "n": n, "input_dim": gen.input_dim}
+        with BlasThreadLimit(1):
+            for tag, kw in (("fixed", {}), ("rprop", hyper_kwargs(args))):
+                m = LoGGP(gen.input_dim, gen.output_dim, **base, **kw)  # type: ignore[arg-type]
+                rows_x, rows_y = list(X.unbind(0)), list(Y.unbind(0))
+                tmax = 0.0
+                for k in range(n):
+                    t0 = time.perf_counter_ns()
+                    m.update(rows_x[k], rows_y[k])
+                    tmax = max(tmax, (time.perf_counter_ns() - t0) * 1e-3)
+                row["heldout_nmse_" + tag] = nmse_np(m.predict(Xt)[0].numpy(), Yt)
+                row["update_us_max_" + tag] = tmax
+        row["rprop_over_fixed"] = float(row["heldout_nmse_rprop"]) / float(row["heldout_nmse_fixed"])  # type: ignore[arg-type]
+        rows[system] = row
+    return {"streams": rows}
 
 
 def cliff_section(args: argparse.Namespace) -> dict[str, object]:
@@ -401,9 +461,8 @@ def main(argv: list[str] | None = None) -> dict[str, object]:
     sn = hp_gp.noise_std.detach().clone()
 
     kw = {"n_bar": args.n_bar, "overlap_ratio": args.overlap, "lengthscale": ls, "signal_std": sf, "noise_std": sn, "seed": args.seed, "aggregation": args.aggregation, "max_active_leaves": args.max_active_leaves}
-    # the RPROP loops preallocate their slots (initial_slots): a capacity growth copies every
-    # buffer (a one-off pause proportional to the model size), which no control loop should take
-    hkw = {"hyper_update": "rprop", "hyper_outputs": args.hyper_outputs, "hyper_every": args.hyper_every, "hyper_min_samples": args.hyper_min_samples, "hyper_prior_std": args.hyper_prior_std if args.hyper_prior_std > 0 else None, "initial_slots": max(16, args.n_hyp // 25)}
+    # no preallocation: the capacity grows incrementally (a few slots copied per update)
+    hkw = hyper_kwargs(args)
     ref_us_start = reference_op_us()
     blas1 = BlasThreadLimit(1)  # small-matrix BLAS on one thread for the LoG-GP loops
     with blas1:
@@ -431,6 +490,10 @@ def main(argv: list[str] | None = None) -> dict[str, object]:
         tick_h = tph + tuh
         Xt_h, Yt_h = gen.random(args.n_test, t_max=n_hyp / args.rate, seed=args.seed + 2)
         nmse_hyp = nmse(mh.predict(Xt_h)[0], Yt_h)
+        # the same schedule with each step spread over two updates (hyper_spread)
+        mhs = LoGGP(7, 2, **kw, **hkw, hyper_spread=True)  # type: ignore[arg-type]
+        tphs, tuhs = stream_loop(mhs, X[:n_hyp], Y[:n_hyp], prog, "loggp+rprop spread")
+        nmse_hyp_spread = nmse(mhs.predict(Xt_h)[0], Yt_h)
         kw1 = dict(kw, lengthscale=ls[0], signal_std=sf[0], noise_std=sn[0])
         m1 = LoGGP(7, 1, **kw1, **hkw)  # type: ignore[arg-type]
         tph1, tuh1 = stream_loop(m1, X[:n_hyp], Y[:n_hyp, :1], prog, "loggp+rprop 1 output")
@@ -485,9 +548,22 @@ def main(argv: list[str] | None = None) -> dict[str, object]:
         "update_us_mean_hyp": float(tuh.mean()),
         "update_us_p99_hyp": float(np.percentile(tuh, 99)),
         "update_us_max_hyp": float(tuh.max()),
+        "cpu_us_update_max": float(CPU["loggp"][1].max()),
+        "gc_us_in_longest_update": float(GC["loggp"][int(np.argmax(tu))]),
+        "gc_us_in_longest_update_hyp": float(GC["loggp+rprop"][int(np.argmax(tuh))]),
+        "cpu_us_update_max_hyp_without_gc": float((CPU["loggp+rprop"][1] - GC["loggp+rprop"]).max()),
+        "cpu_us_update_max_without_gc": float((CPU["loggp"][1] - GC["loggp"]).max()),
+        "gc_us_in_longest_update_hyp_spread": float(GC["loggp+rprop spread"][int(np.argmax(tuhs))]),
+        "gc_us_max_in_an_update": float(max(GC["loggp"].max(), GC["loggp+rprop"].max(), GC["loggp+rprop spread"].max())),
         "cpu_us_update_max_hyp": float(CPU["loggp+rprop"][1].max()),
         "cpu_us_update_p99_hyp": float(np.percentile(CPU["loggp+rprop"][1], 99)),
         "tick_us_p99_hyp": float(np.percentile(tick_h, 99)),
+        "tick_us_p99_hyp_spread": float(np.percentile(tphs + tuhs, 99)),
+        "update_us_max_hyp_spread": float(tuhs.max()),
+        "cpu_us_tick_p99_hyp_spread": float(np.percentile(CPU["loggp+rprop spread"][0] + CPU["loggp+rprop spread"][1], 99)),
+        "cpu_us_update_max_hyp_spread": float(CPU["loggp+rprop spread"][1].max()),
+        "tick_us_p99_fixed": float(np.percentile(tp + tu, 99)),
+        "cpu_us_tick_p99_fixed": float(np.percentile(CPU["loggp"][0] + CPU["loggp"][1], 99)),
         "update_us_mean_hyp_1out": float(tuh1.mean()),
         "update_us_p99_hyp_1out": float(np.percentile(tuh1, 99)),
         "tick_us_p99_hyp_1out": float(np.percentile(tph1 + tuh1, 99)),
@@ -521,6 +597,7 @@ def main(argv: list[str] | None = None) -> dict[str, object]:
         "exact_gp_subset_s": t_exact,
         "nmse_hyp_at_n_hyp": nmse_hyp,
         "nmse_fixed_at_n_hyp": nmse_fix_h,
+        "nmse_hyp_spread_at_n_hyp": nmse_hyp_spread,
         "same_data": same,
         "gpytorch_fantasy_update_us_at_5k": fant[0],
         "gpytorch_fantasy_update_predict_us_at_5k": fant[1],
@@ -529,6 +606,12 @@ def main(argv: list[str] | None = None) -> dict[str, object]:
         "hyperparameter_fit_s": t_hp,
     }
 
+    rp = rprop_section(args)
+    res["rprop_streams"] = rp["streams"]
+    res["rprop_over_fixed_max"] = max([nmse_hyp / nmse_fix_h] + [float(r["rprop_over_fixed"]) for r in rp["streams"].values()])  # type: ignore[union-attr]
+    res["rprop_no_worse_all_streams"] = bool(res["rprop_over_fixed_max"] <= 1.0)  # type: ignore[operator]
+    res["update_us_max_all_streams"] = max([float(tu.max()), float(tuh.max())] + [float(r[k]) for r in rp["streams"].values() for k in ("update_us_max_fixed", "update_us_max_rprop")])  # type: ignore[union-attr]
+    res["capacity_final"] = {"fixed": m.capacity, "rprop": mh.capacity}
     pq = prequential_section(args, prog)
     for k in ("prequential_nmse", "prequential_nmse_window_gp", "heldout_nmse_window_gp"):
         res[k] = pq[k]
@@ -539,7 +622,8 @@ def main(argv: list[str] | None = None) -> dict[str, object]:
     res["ref_cholesky100_us"] = 0.5 * (ref_us_start + ref_us_end)
     res["tick_p99_hyp_over_ref"] = res["tick_us_p99_hyp"] / res["ref_cholesky100_us"]  # type: ignore[operator]
     res["update_mean_over_ref"] = res["update_us_mean"] / res["ref_cholesky100_us"]  # type: ignore[operator]
-    res["settings"] = {"aggregation": args.aggregation, "overlap": args.overlap, "hyper_outputs": args.hyper_outputs, "hyper_every": args.hyper_every, "hyper_min_samples": args.hyper_min_samples, "hyper_prior_std": args.hyper_prior_std, "max_active_leaves": args.max_active_leaves}
+    res["settings"] = {"aggregation": args.aggregation, "overlap": args.overlap, "hyper_outputs": args.hyper_outputs, "hyper_every": args.hyper_every, "hyper_min_samples": args.hyper_min_samples, "hyper_prior_std": args.hyper_prior_std, "hyper_accept": args.hyper_accept, "max_active_leaves": args.max_active_leaves}
+    res["threads"] = {"blas": 1, "torch": torch.get_num_threads()}
     res["load_avg_1min_end"] = float(os.getloadavg()[0])
 
     if args.long:
@@ -582,6 +666,12 @@ def main(argv: list[str] | None = None) -> dict[str, object]:
     print("\nprequential (predict at x_k, then update), stream of another system:")
     for k, v in pq.items():
         print(f"  {k}: {v:.4g}" if isinstance(v, float) else f"  {k}: {v}")
+    print("\nheld-out nMSE, fixed hyperparameters vs RPROP (streams of other systems):")
+    print("| stream | fixed | RPROP | RPROP / fixed | longest update fixed / RPROP [us] |")
+    print("|---|---|---|---|---|")
+    print(f"| two-link 7-D (benchmark stream, {n_hyp}) | {nmse_fix_h:.3e} | {nmse_hyp:.3e} | {nmse_hyp / nmse_fix_h:.3f} | |")
+    for k, r in rp["streams"].items():  # type: ignore[union-attr]
+        print(f"| {k} seed {r['seed']} ({r['n']}) | {r['heldout_nmse_fixed']:.3e} | {r['heldout_nmse_rprop']:.3e} | {r['rprop_over_fixed']:.3f} | {r['update_us_max_fixed']:.0f} / {r['update_us_max_rprop']:.0f} |")
     print("\nsame data (held-out noise-free / noisy targets):")
     for k, v in same.items():
         print(f"  {k}: {v:.4g}")
