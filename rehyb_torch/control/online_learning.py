@@ -45,11 +45,16 @@ Design decisions (documented in ``docs/study.md``):
 * **Plausible range.** Bad measurements (wrong shape, NaN or inf anywhere, including a
   non-finite ``y``) raise ``ValueError`` naming the argument. Finite outliers are rejected too,
   so that one sample can never poison the model: a label with ``|y_j| > target_limit`` (default
-  ``None``: no limit; the study uses the actuator force limit, since the human force plus the arm's
-  inertial force cannot exceed what the device can resist without hitting its own limit) or a
-  scaled input with ``|x_j| > input_limit`` (default 1000 length scales). A rejected sample raises
-  ``ValueError``, is counted in ``num_rejected`` and leaves the model and the acceleration filter
-  untouched.
+  1e4, in the units of ``u``: far above any human limb's force or torque and the envs' actuator
+  limits of at most 150 N; the study passes the actuator force limit, since the human force plus
+  the arm's inertial force cannot exceed what the device can resist without hitting its own
+  limit), a scaled input with ``|x_j| > input_limit`` (default 1000 length scales; the time entry
+  is exempt: it grows over a session and is only required to be finite and >= 0), or a
+  measured acceleration ``qdd`` outside that same input range (scaled like the acceleration
+  entry of ``x``; this keeps the acceleration filter, a convex combination of accepted
+  accelerations, inside the range, so one spike can never lock every later tick out). A rejected
+  sample raises ``ValueError``, is counted in ``num_rejected`` and leaves the model and the
+  acceleration filter untouched.
 """
 
 from __future__ import annotations
@@ -170,8 +175,10 @@ class OnlineResidualLearner(nn.Module):
             restricted through the observed torques, which are applied by the patient") enforced
             rather than assumed; a GP mean can overshoot its data where the kernel matrix is
             ill-conditioned.
-        target_limit: optional plausible bound on ``|y_j|``; larger labels are rejected.
-        input_limit: bound on the scaled inputs ``|x_j|`` (``None``: none); farther samples are rejected.
+        target_limit: plausible bound on ``|y_j|`` (default 1e4 in the units of ``u``; ``None``:
+            none); larger labels are rejected.
+        input_limit: bound on the scaled inputs ``|x_j|`` other than time and on the scaled
+            measured acceleration (``None``: none); farther samples are rejected.
         dtype: floating dtype of buffers and GP inputs (float64 recommended).
 
     Buffers: ``input_scale``, ``input_offset``, ``feedforward_limit``, ``accel_state`` ``[d]``,
@@ -192,7 +199,7 @@ class OnlineResidualLearner(nn.Module):
         control_period: float = 0.005,
         feedforward_limit: float | Tensor | None = None,
         clamp_to_observed: bool = False,
-        target_limit: float | None = None,
+        target_limit: float | None = 1e4,
         input_limit: float | None = 1e3,
         dtype: torch.dtype = torch.float64,
         **model_kwargs: Any,
@@ -287,10 +294,20 @@ class OnlineResidualLearner(nn.Module):
         """
         x = torch.cat([self._vec("q", q), self._vec("qd", qd), self._vec("accel", accel), self._time(t)])
         x = (x - self.input_offset) / self.input_scale
-        if self.input_limit is not None and bool((x.abs() > self.input_limit).any()):
+        if self.input_limit is not None and bool((x[:-1].abs() > self.input_limit).any()):  # t grows over a session
             raise ValueError(f"x is outside the plausible input range (|x_j| <= {self.input_limit:g} length scales): "
                              f"{x.tolist()}")
         return x
+
+    def _check_measured_accel(self, qdd: Any) -> Tensor:
+        """The measured ``qdd`` ``[d]``, finite and inside the plausible input range of the acceleration entry."""
+        a = self._vec("qdd", qdd)
+        if self.input_limit is not None:
+            sl = slice(2 * self.dof, 3 * self.dof)
+            if bool((((a - self.input_offset[sl]) / self.input_scale[sl]).abs() > self.input_limit).any()):
+                raise ValueError(f"qdd (measured acceleration) {a.tolist()} is outside the plausible input range "
+                                 f"(|qdd_j - offset_j| / scale_j <= {self.input_limit:g} length scales)")
+        return a
 
     def residual(self, q: Any, qd: Any, qdd: Any, u: Any) -> Tensor:
         """Training target ``y = u - u_hat(x)`` of eqs. (10)-(11) with the measured ``qdd``: ``[d]``."""
@@ -318,6 +335,7 @@ class OnlineResidualLearner(nn.Module):
         """
         try:
             x = self.features(q, qd, self.accel_input(qdd_ref), t)
+            a = self._check_measured_accel(qdd)
             y = self.residual(q, qd, qdd, u)
         except ValueError:
             self.num_rejected += 1
@@ -326,7 +344,7 @@ class OnlineResidualLearner(nn.Module):
         self.model.update(x, y)
         self.last_update_s = time.perf_counter() - t0
         self.num_updates += 1
-        self.accel_state += self._alpha * (self._vec("qdd", qdd) - self.accel_state)
+        self.accel_state += self._alpha * (a - self.accel_state)
         torch.maximum(self.label_max, y.abs(), out=self.label_max)
         return y
 
