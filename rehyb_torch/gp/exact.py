@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import math
 import warnings
+import zlib
 from typing import Any, Callable, Mapping
 
 import torch
@@ -63,14 +64,17 @@ class ExactGP(TransactionalLoad, nn.Module):
             matrix refactorised (at most 3 tries, then ``CholeskyError``); ``math.inf`` disables.
 
     ``load_state_dict`` is transactional (:class:`~rehyb_torch.gp._state.TransactionalLoad`):
-    checkpoints with NaN/inf, inconsistent data shapes or a model that does not factorise are
-    rejected and the model is left bit-identical.
+    checkpoints with NaN/inf, inconsistent data shapes, a checksum that does not match their
+    bytes (flipped bytes that stay finite) or a model that does not factorise are rejected and the
+    model is left bit-identical.
 
     Every jitter (condition bound exceeded, or Cholesky failure) is reported: a
     :class:`~rehyb_torch.gp.numerics.NumericalWarning`, the per-output amount in
     :attr:`jitter_added` and the count of jittered factorisations in :attr:`jitter_events`.
 
-    Buffers: ``train_X [N, d]``, ``train_Y [N, p]`` (in the ``state_dict``).
+    Buffers: ``train_X [N, d]``, ``train_Y [N, p]``, ``checksum [1]`` (CRC-32 of every other
+    ``state_dict`` entry of the model, kernel and mean included, refreshed by ``state_dict()``;
+    checkpoints without it, written before it existed, still load).
     Parameters: ``kernel.*``, ``raw_log_noise_std [p]`` (``sigma_on = exp(raw)``), ``mean.*``.
     """
 
@@ -119,6 +123,7 @@ class ExactGP(TransactionalLoad, nn.Module):
         self.jitter_events = 0
         self.register_buffer("train_X", torch.zeros(0, input_dim, dtype=dtype, device=device))
         self.register_buffer("train_Y", torch.zeros(0, output_dim, dtype=dtype, device=device))
+        self.register_buffer("checksum", torch.zeros(1, dtype=torch.int64, device=device))
         self._cache: dict[str, Tensor] | None = None
         self.register_load_state_dict_post_hook(ExactGP._after_load)
 
@@ -309,6 +314,29 @@ class ExactGP(TransactionalLoad, nn.Module):
     def _after_load(module: "ExactGP", incompatible: Any) -> None:
         module._cache = None
 
+    @staticmethod
+    def _crc_of(entries: Mapping[str, Tensor]) -> int:
+        """CRC-32 over the names and bytes of ``entries`` (relative ``state_dict`` keys), in name order."""
+        crc = 0
+        for name in sorted(entries):
+            t = entries[name]
+            crc = zlib.crc32(f"{name}:{t.dtype}:{tuple(t.shape)}".encode(), crc)
+            crc = zlib.crc32(t.detach().cpu().contiguous().reshape(-1).view(torch.uint8).numpy(), crc)
+        return crc & 0x7FFFFFFF
+
+    def _save_to_state_dict(self, destination: Any, prefix: str, keep_vars: bool) -> None:
+        # CRC-32 of every state_dict entry of this model (submodules included, as they are saved):
+        # a checkpoint with flipped bytes is rejected at load even where the values stay finite
+        entries: dict[str, Tensor] = {}
+        for mname, mod in self.named_modules():
+            for kind, tensors in (("p", mod._parameters), ("b", mod._buffers)):
+                for n, t in tensors.items():
+                    if t is None or n == "checksum" or (kind == "b" and n in mod._non_persistent_buffers_set):
+                        continue
+                    entries[f"{mname}.{n}" if mname else n] = t
+        self.checksum.fill_(self._crc_of(entries))
+        super()._save_to_state_dict(destination, prefix, keep_vars)
+
     def _load_from_state_dict(
         self,
         state_dict: Mapping[str, Any],
@@ -326,6 +354,13 @@ class ExactGP(TransactionalLoad, nn.Module):
                 torch.isfinite(v).all()
             ):
                 raise ValueError(f"state_dict[{key!r}] contains NaN or inf; a checkpoint must hold finite values")
+        ck = prefix + "checksum"
+        if ck in state_dict:
+            stored = state_dict[ck]
+            mine = {k[len(prefix):]: v for k, v in state_dict.items()
+                    if k.startswith(prefix) and isinstance(v, Tensor) and k.rsplit(".", 1)[-1] != "checksum"}
+            if not isinstance(stored, Tensor) or stored.numel() != 1 or int(stored.reshape(-1)[0]) != self._crc_of(mine):
+                raise ValueError(f"corrupted ExactGP checkpoint: checksum mismatch ({ck!r} does not match the stored bytes)")
         new_shapes: dict[str, torch.Size] = {}
         for name, cols in (("train_X", self.input_dim), ("train_Y", self.output_dim)):
             key = prefix + name
@@ -344,6 +379,8 @@ class ExactGP(TransactionalLoad, nn.Module):
         super()._load_from_state_dict(
             state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs
         )
+        if ck in missing_keys:  # a checkpoint written before checksums existed
+            missing_keys.remove(ck)
 
     def _validate_loaded(self) -> None:
         """After a load: refactorise (positive definite, finite ``alpha``) or raise ``ValueError``."""

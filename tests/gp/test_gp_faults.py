@@ -164,6 +164,7 @@ def test_failed_load_leaves_the_model_bit_identical(case):
     good = {k: v.clone() for k, v in other.state_dict().items()}
     good["train_X"] = torch.cat([good["train_X"], good["train_X"][:4] + 0.5])  # a different size
     good["train_Y"] = torch.cat([good["train_Y"], good["train_Y"][:4]])
+    del good["checksum"]  # edited by hand: loads like a checkpoint written before checksums existed
     bad = _bad_checkpoints(good)[case]
     sd, pred = _frozen(gp), gp.predict(Xs)
     with pytest.raises((ValueError, RuntimeError)):
@@ -174,6 +175,43 @@ def test_failed_load_leaves_the_model_bit_identical(case):
     ref = ExactGP(3, 2)
     ref.load_state_dict(good)
     assert gp.num_data == 34 and torch.equal(gp.predict(Xs)[0], ref.predict(Xs)[0])
+
+
+def test_flipped_bytes_that_stay_finite_are_rejected_by_the_checksum():
+    """4 KiB of flipped low mantissa bytes: every value stays finite and the GP still factorises,
+    so only the checksum can tell; the load is refused and the model stays bit-identical."""
+    gp, Xs = _fitted()
+    src = ExactGP(3, 2, noise_std=0.1)
+    src.kernel.lengthscale = torch.tensor([0.5, 0.7, 0.9], dtype=D64)
+    g = torch.Generator().manual_seed(8)
+    X = torch.rand(400, 3, generator=g, dtype=D64)
+    src.set_data(X, torch.stack([X[:, 0], X[:, 1] * X[:, 2]], -1))
+    good = src.state_dict()
+    for key in ("train_X", "kernel.raw_log_lengthscale"):
+        bad = {k: v.clone() for k, v in good.items()}
+        raw = bad[key].view(-1).view(torch.uint8).view(-1, 8)
+        raw[: 512, :4] ^= 0x5A  # the four low mantissa bytes of up to 512 values
+        assert torch.isfinite(bad[key]).all() and not torch.equal(bad[key], good[key])
+        plain = ExactGP(3, 2)  # without the checksum the corrupted model would load and predict differently
+        plain.load_state_dict({k: v for k, v in bad.items() if k != "checksum"})
+        mu = plain.predict(Xs)[0]
+        assert torch.isfinite(mu).all() and not torch.equal(mu, src.predict(Xs)[0])
+        sd, pred = _frozen(gp), gp.predict(Xs)
+        with pytest.raises(ValueError, match="checksum"):
+            gp.load_state_dict(bad)
+        _identical(gp, sd, Xs, pred)
+    gp.load_state_dict(good)  # the intact checkpoint loads, as a submodule too
+    assert torch.equal(gp.predict(Xs)[0], src.predict(Xs)[0])
+    from rehyb_torch.gp import UniformErrorBound
+
+    b1 = UniformErrorBound(src, [0, 0, 0], [1, 1, 1], delta=0.05, lipschitz_f=1.0)
+    b2 = UniformErrorBound(_fitted(seed=2)[0], [0, 0, 0], [1, 1, 1], delta=0.05, lipschitz_f=1.0)
+    sd = b1.state_dict()
+    b2.load_state_dict(sd)
+    torch.testing.assert_close(b2(Xs), b1(Xs), rtol=0, atol=0)
+    sd["gp.train_Y"].view(-1).view(torch.uint8)[0] ^= 0x01
+    with pytest.raises(ValueError, match="checksum"):
+        b2.load_state_dict(sd)
 
 
 def test_checkpoint_round_trip_weights_only_deepcopy_and_pickle():
