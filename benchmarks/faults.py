@@ -296,6 +296,7 @@ def net_zmq_service(args: argparse.Namespace) -> Iterator[Row]:
     """Issue point 1 over the real transport: ZeroMQ server process, fault-injecting proxy, server kill/restart."""
     if args.no_zmq:
         return
+    import shutil
     import tempfile
 
     from rehyb_torch.networked import ShapedLink
@@ -343,6 +344,7 @@ def net_zmq_service(args: argparse.Namespace) -> Iterator[Row]:
     finally:
         proxy.stop()
         srv.stop()
+        shutil.rmtree(tmp, ignore_errors=True)
 
 
 @scenario
