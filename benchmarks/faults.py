@@ -416,8 +416,8 @@ class _LinearFF:
 def controllers(args: argparse.Namespace) -> Iterator[Row]:
     """Issue point 4: every action finite and saturated, or a clear ValueError; invalid limits rejected."""
     import gymnasium as gym
-    import rehyb_envs  # noqa: F401
 
+    import rehyb_envs  # noqa: F401
     from rehyb_torch.control import (
         CTCPD,
         GAINS_TABLE_I,
@@ -1093,6 +1093,7 @@ ENV_SHORT = {"rehyb/Manipulandum-v0": {"repetitions": 1, "lap_time": 10.0}, "reh
 def envs(args: argparse.Namespace) -> Iterator[Row]:
     """Issue point 10: options validated before the simulation is touched; huge actions clipped; complex and NaN rejected."""
     import gymnasium as gym
+
     import rehyb_envs
 
     for env_id in rehyb_envs.ENV_IDS:
