@@ -27,11 +27,18 @@ Ends stdout with one JSON line ``{"bench": "threads", ...}``.
 from __future__ import annotations
 
 import argparse
+import contextlib
+import importlib.util
+import io
 import json
+import math
 import os
 import subprocess
 import sys
 import time
+from pathlib import Path
+from collections.abc import Callable, Sequence
+from typing import Any
 
 
 def _busy_process(cpu: int) -> subprocess.Popen:
@@ -86,46 +93,384 @@ def op_table(n: int, reps: int, thread_counts: list[int]) -> dict[str, dict[str,
     return out
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--n", type=int, default=2000, help="exact GP training points")
-    ap.add_argument("--d", type=int, default=7)
-    ap.add_argument("--steps", type=int, default=5, help="Adam steps of the exact GP fit")
-    ap.add_argument("--ticks", type=int, default=2000, help="LoG-GP stream length")
-    ap.add_argument("--lgp-calls", type=int, default=300, help="L-GP predictions per block")
-    ap.add_argument("--reps", type=int, default=2, help="rounds over all conditions (min reported)")
-    ap.add_argument("--threads", type=int, nargs="+", default=[1, 2])
-    ap.add_argument("--forced", action="store_true", help="also a fit with the hot-path count forced to max(threads), loaded")
-    ap.add_argument("--ops", action="store_true",
-                    help="only time single ops (potri, potrs, trsv, potrf, trsm) at --n under a busy process, "
-                         "also in a child process with OMP_WAIT_POLICY=PASSIVE")
-    ap.add_argument("--op-reps", type=int, default=8)
-    ap.add_argument("--seed", type=int, default=0)
-    args = ap.parse_args()
+# ---------------------------------------------------------------------------------------------
+# "experiments" section: every public fit / predict / update path and every experiment, each timed
+# in a fresh subprocess per thread count, idle and with one core busy.
+# ---------------------------------------------------------------------------------------------
+ROOT = Path(__file__).resolve().parents[1]
 
-    if args.ops:
-        if os.environ.get("_REHYB_OPS_CHILD"):
-            print(json.dumps(op_table(args.n, args.op_reps, args.threads)))
-            return
-        load0 = os.getloadavg()[0]
-        spin = op_table(args.n, args.op_reps, args.threads)
-        env = dict(os.environ, OMP_WAIT_POLICY="PASSIVE", _REHYB_OPS_CHILD="1")
-        child = subprocess.run([sys.executable, __file__, "--ops", "--n", str(args.n), "--op-reps", str(args.op_reps),
-                                "--threads", *map(str, args.threads)], env=env, capture_output=True, text=True, check=True)
-        passive = json.loads(child.stdout.strip().splitlines()[-1])
-        print(f"single ops at n={args.n}, float64, busy process pinned to one CPU; median / max [ms] over "
-              f"{args.op_reps} calls; load average {load0:.2f} -> {os.getloadavg()[0]:.2f}")
-        hi = str(max(args.threads))
-        print(f"{'op':36s} " + " ".join(f"{t + ' thr':>16s}" for t in map(str, args.threads)) + f" {hi + ' thr PASSIVE':>18s}")
-        for k, d in spin.items():
-            print(f"{k:36s} " + " ".join(f"{d[t][0]:8.1f}/{d[t][1]:<7.1f}" for t in map(str, args.threads))
-                  + f" {passive[k][hi][0]:9.1f}/{passive[k][hi][1]:<8.1f}")
-        print(json.dumps({"bench": "threads", "mode": "ops", "n": args.n, "ops_ms_loaded": spin,
-                          "ops_ms_loaded_passive_wait": passive, "load_avg_1min_start": round(load0, 2),
-                          "load_avg_1min_end": round(os.getloadavg()[0], 2)}))
-        return
+# sizes per scale: "default" (the full run), "quick" (--quick), "tiny" (the test)
+SIZES: dict[str, dict[str, int]] = {
+    "default": {"n": 2000, "nq": 2000, "lml": 3, "ticks": 1500, "nq_loggp": 20000, "net": 1200, "lgp_fit": 15,
+                "lgp_batch": 1000, "fes": 600, "res": 600, "sb3": 1000},
+    "quick": {"n": 1000, "nq": 1000, "lml": 2, "ticks": 500, "nq_loggp": 5000, "net": 400, "lgp_fit": 5,
+              "lgp_batch": 300, "fes": 200, "res": 200, "sb3": 300},
+    "tiny": {"n": 200, "nq": 200, "lml": 1, "ticks": 100, "nq_loggp": 200, "net": 100, "lgp_fit": 2,
+             "lgp_batch": 20, "fes": 50, "res": 50, "sb3": 50},
+}
 
-    import math
+
+def _w_exact_gp(s: dict[str, int], what: str) -> Callable[[], object]:
+    import torch
+
+    from rehyb_torch.gp import ExactGP
+
+    g = torch.Generator().manual_seed(0)
+    X = torch.rand(s["n"], 7, generator=g, dtype=torch.float64) * 4 - 2
+    y = torch.sin(X.sum(-1)) + 0.1 * torch.randn(s["n"], generator=g, dtype=torch.float64)
+    Xs = torch.rand(s["nq"], 7, generator=g, dtype=torch.float64) * 4 - 2
+    gp = ExactGP(7, 1, noise_std=0.1).set_data(X, y)
+    if what == "predict":
+        return lambda: gp.predict(Xs)
+    return lambda: [gp.lml_and_grad() for _ in range(s["lml"])]
+
+
+def _loggp_stream(n: int) -> tuple[Any, Any]:
+    import torch
+
+    g = torch.Generator().manual_seed(1)
+    X = torch.rand(n, 7, generator=g, dtype=torch.float64) * 2 - 1
+    Y = torch.stack([torch.sin(3 * X[:, 0]) * X[:, 1], torch.cos(2 * X[:, 2]) + X[:, 3]], -1)
+    return X, Y + 0.05 * torch.randn(Y.shape, generator=g, dtype=torch.float64)
+
+
+def _w_loggp(s: dict[str, int], what: str) -> Callable[[], object]:
+    import torch
+
+    from rehyb_torch.loggp import LoGGP
+
+    X, Y = _loggp_stream(s["ticks"])
+    Xq = torch.rand(s["nq_loggp"], 7, generator=torch.Generator().manual_seed(2), dtype=torch.float64) * 2 - 1
+
+    def make() -> Any:
+        return LoGGP(7, 2, n_bar=100, overlap_ratio=0.1, lengthscale=0.5, hyper_update="rprop", seed=0)
+
+    if what == "update":
+        def run() -> None:
+            m = make()
+            for i in range(X.shape[0]):
+                m.update(X[i], Y[i])
+        return run
+    m = make()
+    for i in range(X.shape[0]):
+        m.update(X[i], Y[i])
+    return lambda: m.predict(Xq)
+
+
+class _Ellipse:
+    """Joint-space ellipse reference x_ref(ts [J]) -> [J, 4] = (q, qd) of two joints, period 3 s."""
+
+    def __call__(self, ts: Any) -> Any:
+        import torch
+
+        w = 2 * math.pi / 3.0
+        ph = ts.to(torch.float64)[:, None] * w + torch.tensor([0.0, math.pi / 2], dtype=torch.float64)
+        a = torch.tensor([0.25, 0.2], dtype=torch.float64)
+        return torch.cat([torch.tensor([0.4, 0.9], dtype=torch.float64) + a * torch.sin(ph), a * w * torch.cos(ph)], 1)
+
+
+def _w_networked(s: dict[str, int]) -> Callable[[], object]:
+    """Networked LoG-GP scheme (local budget, simulated links): tick + predict + observe per 10 ms sample."""
+    import torch
+
+    from rehyb_torch.networked import GPHyper, NetworkConfig, NetworkedLoGGP
+
+    g = torch.Generator().manual_seed(3)
+    n = s["net"]
+    ref = _Ellipse()
+    t = torch.arange(n, dtype=torch.float64) * 0.01
+    X = ref(t) + 0.01 * torch.randn(n, 4, generator=g, dtype=torch.float64)
+    Y = torch.stack([torch.sin(2 * X[:, 0]) - 0.3 * X[:, 2], torch.cos(X[:, 1]) * X[:, 3]], 1)
+    cfg = NetworkConfig(m_bar=max(250, n // 3), bandwidth=2000, delay=0.05, n_bar=25, period=3.0, n_s=200, m_growth=100,
+                        seed=1, check_invariants=False)
+
+    def run() -> None:
+        m = NetworkedLoGGP(GPHyper((1.0, 1.0, 3.0, 3.0), 1.0, 0.05), 2, cfg, reference=ref, theta_const=0.03, L_ref=1.0)
+        for i in range(n):
+            ti = float(t[i])
+            m.tick(ti)
+            m.predict(X[i])
+            m.observe(X[i], Y[i], ti)
+    return run
+
+
+def _w_lgp(s: dict[str, int], what: str) -> Callable[[], object]:
+    import torch
+
+    from rehyb_torch.lagrangian import LagrangianGP, TwoLinkPrior, make_paper_dataset
+
+    data = make_paper_dataset(torch.Generator().manual_seed(0))
+
+    def model() -> Any:
+        m = LagrangianGP.paper_preset(TwoLinkPrior.paper_nominal())
+        return m.set_data(data["q"], data["qd"], data["qdd"], data["tau"])
+
+    if what == "fit":
+        return lambda: model().fit(steps=s["lgp_fit"])
+    m = model()
+    g = torch.Generator().manual_seed(4)
+    q, qd, qdd = (torch.randn(s["lgp_batch"], 2, generator=g, dtype=torch.float64) for _ in range(3))
+
+    def run() -> None:
+        with torch.no_grad():
+            for _ in range(5):
+                m.predict_torque(q, qd, qdd)
+    return run
+
+
+def _w_stable(s: dict[str, int]) -> Callable[[], object]:
+    from rehyb_torch.stable import evaluate_shape
+
+    kw: dict[str, Any] = {"max_steps": 300} if s is SIZES["tiny"] else {}
+    return lambda: evaluate_shape("Sshape", methods=("wsaqf",), time_grid=False, perturbed=0, **kw)
+
+
+def _w_fes_map(s: dict[str, int]) -> Callable[[], object]:
+    import torch
+
+    from rehyb_torch.fes import OnlineStimulationMap, RecruitmentCurveMap
+
+    T64 = torch.float64
+    I0 = torch.linspace(15.0, 48.0, 12, dtype=T64)
+    q0 = torch.linspace(0.1, 1.3, 12, dtype=T64)
+    cal = RecruitmentCurveMap().fit(I0, q0, 0.12 * torch.relu(I0 - 25.0) + 0.2, grid=331)
+    n = s["fes"]
+    g = torch.Generator().manual_seed(5)
+    t = torch.linspace(0.0, 40.0, n, dtype=T64)
+    q = 0.95 - 0.6 * torch.cos(2 * torch.pi * t / 6.0)
+    qd = 0.6 * (2 * torch.pi / 6.0) * torch.sin(2 * torch.pi * t / 6.0)
+    I = 30.0 + 12.0 * torch.rand(n, generator=g, dtype=T64)
+    tau = 0.08 * torch.exp(-t / 60.0) * torch.relu(I - 22.0) - 0.1 * qd + 0.1 + 0.5 * q
+
+    def run() -> None:
+        m = OnlineStimulationMap(cal)
+        for k in range(n):
+            m.update(q[k], qd[k], I[k], t[k], tau[k])
+            m.predict(q[k], qd[k], I[k], t[k])
+    return run
+
+
+def _w_residual(s: dict[str, int]) -> Callable[[], object]:
+    from rehyb_torch.control.online_learning import OnlineResidualLearner, make_loggp
+    from rehyb_torch.dynamics import PlanarTwoLink, PlanarTwoLinkParams
+
+    dyn = PlanarTwoLink(PlanarTwoLinkParams.uniform_rods(m=1.3, l=0.7, g=9.81, gravity="-y"))
+    n = s["res"]
+
+    def run() -> None:
+        L = OnlineResidualLearner(dyn, 2, make_loggp(2), accel_feature="reference")
+        prev = None
+        for k in range(n):
+            tk = k * 0.005
+            q = [0.5 * math.sin(tk), 0.4 * math.cos(0.7 * tk)]
+            qd = [0.5 * math.cos(tk), -0.28 * math.sin(0.7 * tk)]
+            qdd = [-0.5 * math.sin(tk), -0.196 * math.cos(0.7 * tk)]
+            mu = L.step(q, qd, qdd, tk, prev=prev)
+            u = [float(mu[0]) + 2.0 * q[0], float(mu[1]) - 1.5 * math.sin(q[1])]
+            prev = (q, qd, qdd, tk, u, qdd)
+    return run
+
+
+def _w_sb3(s: dict[str, int]) -> Callable[[], object]:
+    import numpy as np
+    from gymnasium import spaces
+    from stable_baselines3.common.policies import ActorCriticPolicy
+
+    obs_space = spaces.Box(-np.inf, np.inf, (12,), np.float32)
+    pol = ActorCriticPolicy(obs_space, spaces.Box(-1.0, 1.0, (2,), np.float32), lambda _: 3e-4)
+    obs = np.random.default_rng(0).normal(size=(s["sb3"], 12)).astype(np.float32)
+
+    def run() -> None:
+        for o in obs:
+            pol.predict(o, deterministic=True)
+    return run
+
+
+def _train_main(script: str) -> Callable[[list[str]], object]:
+    spec = importlib.util.spec_from_file_location(f"_rehyb_train_{script}", ROOT / "train" / f"{script}.py")
+    mod = importlib.util.module_from_spec(spec)
+    sys.path.insert(0, str(ROOT / "train"))
+    spec.loader.exec_module(mod)
+    return mod.main
+
+
+def _w_experiment(script: str, argv: list[str], out: str, threads_flag: bool) -> Callable[..., object]:
+    main = _train_main(script)
+
+    def run(threads: int) -> None:
+        with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+            main([*argv, "--out", out, *(["--threads", str(threads)] if threads_flag else [])])
+    return run
+
+
+# experiment name -> (script, argv per scale, has --threads)
+EXPERIMENTS: dict[str, tuple[str, dict[str, list[str]], bool]] = {
+    "exp_study": ("study", {sc: ["--participants", "1", "--repetitions", "1", "--test-runs", "1", "--train-runs", rr,
+                                 "--controllers", "gp", "--no-surrogate", "--no-adaptation", "--workers", "1",
+                                 "--no-progress"] for sc, rr in (("default", "1"), ("quick", "0"), ("tiny", "0"))}, False),
+    "exp_fes": ("fes", {"default": ["--duration", "40", "--controllers", "online"],
+                        "quick": ["--duration", "20", "--controllers", "online"],
+                        "tiny": ["--duration", "20", "--controllers", "online"]}, False),
+    "exp_lasa": ("lasa", {sc: ["--shapes", "Sshape", "--no-plots", "--perturbed", "0", "--t-test-shapes", "Sshape",
+                               "--grid", g] for sc, g in (("default", "40"), ("quick", "20"), ("tiny", "10"))}, True),
+    "exp_networked": ("networked", {sc: ["--horizon", h, "--settings", "low_bandwidth"]
+                                    for sc, h in (("default", "6"), ("quick", "2"), ("tiny", "1"))}, True),
+    "exp_lgp": ("lgp", {sc: ["--seeds", "0", "--t-end", te, "--grid", "11", "--fit-steps", fs, "--delan-steps", "0",
+                             "--pd-samples", "10"] for sc, te, fs in (("default", "2", "10"), ("quick", "1", "5"),
+                                                                     ("tiny", "0.5", "2"))}, True),
+}
+
+PATHS: dict[str, Callable[[dict[str, int]], Callable[[], object]]] = {
+    "exact_gp_predict": lambda s: _w_exact_gp(s, "predict"),
+    "exact_gp_lml_grad": lambda s: _w_exact_gp(s, "lml_grad"),
+    "loggp_update": lambda s: _w_loggp(s, "update"),
+    "loggp_predict_batch": lambda s: _w_loggp(s, "predict"),
+    "networked_step": _w_networked,
+    "lgp_fit": lambda s: _w_lgp(s, "fit"),
+    "lgp_predict_batch": lambda s: _w_lgp(s, "predict"),
+    "stable_ds_fit_rollout": _w_stable,
+    "fes_map_update_predict": _w_fes_map,
+    "residual_learner_step": _w_residual,
+    "sb3_policy_predict": _w_sb3,
+}
+ALL_ITEMS = (*PATHS, *EXPERIMENTS)
+
+
+def _child_env(threads: int, hot_path_match: bool) -> dict[str, str]:
+    """Environment of a child: the thread count set the way a user sets it in the shell."""
+    env = dict(os.environ)
+    for k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+        env[k] = str(threads)
+    if hot_path_match:
+        env["REHYB_TORCH_NUM_THREADS"] = str(threads)
+    env["PYTHONPATH"] = os.pathsep.join([str(ROOT), *([env["PYTHONPATH"]] if env.get("PYTHONPATH") else [])])
+    return env
+
+
+def child_main(names: list[str], threads: int, reps: int, scale: str) -> dict[str, Any]:
+    """Run in a fresh process: set up each item (untimed), time it ``reps`` times, return the times."""
+    import tempfile
+    import warnings
+
+    import torch
+
+    from rehyb_torch import threads as rt
+
+    warnings.simplefilter("ignore")
+    s = SIZES[scale]
+    out: dict[str, Any] = {"times": {}, "cpu_s": {}, "setup_s": {}, "hot_path_threads": {}, "torch_threads": {},
+                           "load_avg_1min": round(os.getloadavg()[0], 2), "other_runnable_tasks": rt.other_runnable_tasks()}
+    with tempfile.TemporaryDirectory(prefix="rehyb_threads_") as tmp:
+        for name in names:
+            torch.set_num_threads(threads)  # as a user would, before each item (an experiment may change it)
+            t0 = time.perf_counter()
+            if name in PATHS:
+                f = PATHS[name](s)
+                run: Callable[[], object] = f
+            else:
+                script, argv, flag = EXPERIMENTS[name]
+                g = _w_experiment(script, argv[scale], os.path.join(tmp, name), flag)
+                run = lambda g=g: g(threads)
+            out["setup_s"][name] = round(time.perf_counter() - t0, 3)
+            ts, cs = [], []
+            for _ in range(reps):
+                torch.set_num_threads(threads)
+                c0, t0 = time.process_time(), time.perf_counter()
+                run()
+                ts.append(time.perf_counter() - t0)
+                cs.append(time.process_time() - c0)
+            out["times"][name] = ts
+            out["cpu_s"][name] = cs
+            out["hot_path_threads"][name] = rt.last_choice()
+            out["torch_threads"][name] = torch.get_num_threads()
+    return out
+
+
+def _spawn_child(names: list[str], threads: int, reps: int, scale: str, hot_path_match: bool,
+                 timeout: float) -> dict[str, Any]:
+    cmd = [sys.executable, str(Path(__file__).resolve()), "--child", ",".join(names), "--child-threads", str(threads),
+           "--child-reps", str(reps), "--scale", scale]
+    p = subprocess.run(cmd, env=_child_env(threads, hot_path_match), capture_output=True, text=True, timeout=timeout, check=False)
+    if p.returncode != 0:
+        raise RuntimeError(f"child {names} threads={threads} failed (rc {p.returncode}):\n{p.stderr[-3000:]}")
+    return json.loads(p.stdout.strip().splitlines()[-1])
+
+
+def run_experiments(
+    items: Sequence[str] = ALL_ITEMS,
+    thread_counts: Sequence[int] = (1, 2),
+    reps: int = 2,
+    scale: str = "default",
+    rounds: int = 1,
+    conditions: Sequence[str] = ("idle", "loaded"),
+    group: bool = False,
+    hot_path_match: bool = False,
+    busy_cpu: int | None = None,
+    timeout: float = 600.0,
+    log: Callable[[str], None] = print,
+) -> dict[str, Any]:
+    """Time every item of ``items`` (keys of ``PATHS`` / ``EXPERIMENTS``) per thread count and
+    condition, each in a fresh subprocess; best over ``reps`` calls and ``rounds`` rounds.
+
+    ``group=True`` runs all library paths in one child and all experiments in another (per
+    thread count and condition) instead of one child per item (the ``--quick`` mode).
+    Returns ``{"experiments": {name: {"1": s, "2": s, "1_loaded": s, "2_loaded": s}}, "ratios":
+    {name: {"idle": r, "loaded": r}}, "blocks": [...], "hot_path_threads": {...}}``.
+    """
+    bad = [n for n in items if n not in PATHS and n not in EXPERIMENTS]
+    if bad:
+        raise ValueError(f"unknown items {bad}; choose from {list(ALL_ITEMS)}")
+    if busy_cpu is None:
+        busy_cpu = max(os.sched_getaffinity(0))
+    if group:
+        batches = [b for b in ([n for n in items if n in PATHS], [n for n in items if n in EXPERIMENTS]) if b]
+    else:
+        batches = [[n] for n in items]
+    times: dict[str, dict[str, list[float]]] = {n: {} for n in items}
+    chosen: dict[str, dict[str, int]] = {n: {} for n in items}
+    blocks: list[dict[str, Any]] = []
+    for rnd in range(rounds):
+        for batch in batches:
+            for cond in conditions:
+                proc = _busy_process(busy_cpu) if cond == "loaded" else None
+                try:
+                    time.sleep(0.5 if proc else 0.05)
+                    for t in thread_counts:
+                        key = f"{t}" if cond == "idle" else f"{t}_loaded"
+                        r = _spawn_child(batch, t, reps, scale, hot_path_match, timeout)
+                        for n in batch:
+                            times[n].setdefault(key, []).extend(r["times"][n])
+                            chosen[n][key] = r["hot_path_threads"][n]
+                        blocks.append({"round": rnd, "items": batch, "condition": key, "load_avg_1min": r["load_avg_1min"],
+                                       "other_runnable_tasks": r["other_runnable_tasks"]})
+                        log(f"  round {rnd} {cond:6s} threads={t}: " + ", ".join(f"{n} {min(r['times'][n]):.3f} s" for n in batch)
+                            + f" | load {r['load_avg_1min']:.2f}, other runnable {r['other_runnable_tasks']}")
+                finally:
+                    if proc is not None:
+                        proc.kill()
+                        proc.wait()
+    best = {n: {k: round(min(v), 4) for k, v in d.items()} for n, d in times.items()}
+    lo, hi = str(min(thread_counts)), str(max(thread_counts))
+    ratios = {n: {c: round(d[hi + sfx] / d[lo + sfx], 3) for c, sfx in (("idle", ""), ("loaded", "_loaded"))
+                  if hi + sfx in d and lo + sfx in d} for n, d in best.items()}
+    return {"experiments": best, "ratios": ratios, "blocks": blocks, "hot_path_threads": chosen,
+            "all_runs": {n: {k: [round(x, 4) for x in v] for k, v in d.items()} for n, d in times.items()}}
+
+
+def print_table(best: dict[str, dict[str, float]], thread_counts: Sequence[int], log: Callable[[str], None] = print) -> None:
+    lo, hi = str(min(thread_counts)), str(max(thread_counts))
+    log(f"{'path [s]':26s} {lo + ' thr idle':>11s} {hi + ' thr idle':>11s} {'ratio':>6s} "
+        f"{lo + ' thr loaded':>13s} {hi + ' thr loaded':>13s} {'ratio':>6s}")
+    for n, d in best.items():
+        cells = []
+        for sfx, w in (("", 11), ("_loaded", 13)):
+            a, b = d.get(lo + sfx, math.nan), d.get(hi + sfx, math.nan)
+            cells.append(f"{a:{w}.3f} {b:{w}.3f} {b / a:6.2f}")
+        log(f"{n:26s} " + " ".join(cells))
+
+
+def core_section(args: argparse.Namespace) -> dict[str, Any]:
+    """The exact GP fit / LoG-GP tick / L-GP predict section (in this process, interleaved rounds)."""
     import warnings
 
     import numpy as np
@@ -259,6 +604,120 @@ def main() -> None:
         "n": args.n, "d": args.d, "steps": args.steps, "ticks": args.ticks, "reps": args.reps,
         "load_avg_1min_end": round(os.getloadavg()[0], 2), "torch_version": torch.__version__,
     }
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--quick", action="store_true",
+                    help="about 2 minutes: smaller sizes, one round, library paths / experiments grouped per child")
+    ap.add_argument("--n", type=int, default=None, help="exact GP training points (default 2000, quick 1000)")
+    ap.add_argument("--d", type=int, default=7)
+    ap.add_argument("--steps", type=int, default=None, help="Adam steps of the exact GP fit (default 5, quick 3)")
+    ap.add_argument("--ticks", type=int, default=None, help="LoG-GP stream length (default 2000, quick 500)")
+    ap.add_argument("--lgp-calls", type=int, default=None, help="L-GP predictions per block (default 300, quick 100)")
+    ap.add_argument("--reps", type=int, default=None, help="rounds over all conditions (min reported; default 2, quick 1)")
+    ap.add_argument("--only", default=None,
+                    help="comma-separated subset of the experiments section: " + ",".join(ALL_ITEMS) + " ('none': skip it)")
+    ap.add_argument("--no-core", action="store_true", help="skip the exact GP fit / LoG-GP tick / L-GP predict section")
+    ap.add_argument("--exp-reps", type=int, default=None,
+                    help="calls per child in the experiments section, best reported (default: 3 for library paths, "
+                         "2 for experiments; quick 2 / 1)")
+    ap.add_argument("--scale", choices=tuple(SIZES), default=None, help="workload sizes of the experiments section")
+    ap.add_argument("--hot-path-match", action="store_true",
+                    help=f"children also set {'REHYB_TORCH_NUM_THREADS'} to the thread count (no automatic choice)")
+    ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--child-threads", type=int, default=1, help=argparse.SUPPRESS)
+    ap.add_argument("--child-reps", type=int, default=1, help=argparse.SUPPRESS)
+    ap.add_argument("--threads", type=int, nargs="+", default=[1, 2])
+    ap.add_argument("--forced", action="store_true", help="also a fit with the hot-path count forced to max(threads), loaded")
+    ap.add_argument("--ops", action="store_true",
+                    help="only time single ops (potri, potrs, trsv, potrf, trsm) at --n under a busy process, "
+                         "also in a child process with OMP_WAIT_POLICY=PASSIVE")
+    ap.add_argument("--op-reps", type=int, default=8)
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args()
+    if args.child:
+        print(json.dumps(child_main(args.child.split(","), args.child_threads, args.child_reps, args.scale or "default")))
+        return
+    q = args.quick
+    for k, dflt, quick in (("n", 2000, 1000), ("steps", 5, 3), ("ticks", 2000, 500), ("lgp_calls", 300, 100), ("reps", 2, 1)):
+        if getattr(args, k) is None:
+            setattr(args, k, quick if q else dflt)
+    scale = args.scale or ("quick" if q else "default")
+    if args.only is None:
+        items: list[str] = list(ALL_ITEMS)
+    elif args.only.strip().lower() == "none":
+        items = []
+    else:
+        items = [x.strip() for x in args.only.split(",") if x.strip()]
+        bad = [x for x in items if x not in ALL_ITEMS]
+        if bad:
+            raise SystemExit(f"--only: unknown {bad}; choose from {list(ALL_ITEMS)}")
+
+    if args.ops:
+        if os.environ.get("_REHYB_OPS_CHILD"):
+            print(json.dumps(op_table(args.n, args.op_reps, args.threads)))
+            return
+        load0 = os.getloadavg()[0]
+        spin = op_table(args.n, args.op_reps, args.threads)
+        env = dict(os.environ, OMP_WAIT_POLICY="PASSIVE", _REHYB_OPS_CHILD="1")
+        child = subprocess.run([sys.executable, __file__, "--ops", "--n", str(args.n), "--op-reps", str(args.op_reps),
+                                "--threads", *map(str, args.threads)], env=env, capture_output=True, text=True, check=True)
+        passive = json.loads(child.stdout.strip().splitlines()[-1])
+        print(f"single ops at n={args.n}, float64, busy process pinned to one CPU; median / max [ms] over "
+              f"{args.op_reps} calls; load average {load0:.2f} -> {os.getloadavg()[0]:.2f}")
+        hi = str(max(args.threads))
+        print(f"{'op':36s} " + " ".join(f"{t + ' thr':>16s}" for t in map(str, args.threads)) + f" {hi + ' thr PASSIVE':>18s}")
+        for k, d in spin.items():
+            print(f"{k:36s} " + " ".join(f"{d[t][0]:8.1f}/{d[t][1]:<7.1f}" for t in map(str, args.threads))
+                  + f" {passive[k][hi][0]:9.1f}/{passive[k][hi][1]:<8.1f}")
+        print(json.dumps({"bench": "threads", "mode": "ops", "n": args.n, "ops_ms_loaded": spin,
+                          "ops_ms_loaded_passive_wait": passive, "load_avg_1min_start": round(load0, 2),
+                          "load_avg_1min_end": round(os.getloadavg()[0], 2)}))
+        return
+
+    load_start = [round(x, 2) for x in os.getloadavg()]
+    out: dict[str, Any] = {"bench": "threads"}
+    if not args.no_core:
+        out.update(core_section(args))
+    w_idle_all = [out[k] for k in ("worst_ratio_2_over_1_idle",) if k in out]
+    w_loaded_all = [out[k] for k in ("worst_ratio_2_over_1_loaded",) if k in out]
+    if items:
+        paths_reps = args.exp_reps or (2 if args.quick else 3)
+        exp_reps = args.exp_reps or (1 if args.quick else 2)
+        print(f"\nexperiments section: {len(items)} paths / experiments, scale {scale!r}, fresh child per "
+              f"{'group' if args.quick else 'item'} and thread count (OMP/MKL/OPENBLAS_NUM_THREADS and "
+              f"torch.set_num_threads set to it{', REHYB_TORCH_NUM_THREADS too' if args.hot_path_match else ''}); "
+              f"best of {paths_reps} (paths) / {exp_reps} (experiments) calls; load average {os.getloadavg()[0]:.2f}",
+              flush=True)
+        res: dict[str, Any] = {"experiments": {}, "ratios": {}, "blocks": [], "hot_path_threads": {}, "all_runs": {}}
+        for sel, reps in (([n for n in items if n in PATHS], paths_reps), ([n for n in items if n in EXPERIMENTS], exp_reps)):
+            if sel:
+                r = run_experiments(sel, args.threads, reps=reps, scale=scale, group=args.quick,
+                                    hot_path_match=args.hot_path_match, log=lambda m: print(m, flush=True))
+                for k, acc in res.items():
+                    (acc.extend if isinstance(acc, list) else acc.update)(r[k])
+        print()
+        print_table(res["experiments"], args.threads)
+        out["experiments"] = res["experiments"]
+        w_idle_all += [r["idle"] for r in res["ratios"].values() if "idle" in r]
+        w_loaded_all += [r["loaded"] for r in res["ratios"].values() if "loaded" in r]
+        out["experiments_detail"] = {"scale": scale, "sizes": SIZES[scale], "ratios": res["ratios"],
+                                     "hot_path_threads": res["hot_path_threads"], "blocks": res["blocks"],
+                                     "all_runs": res["all_runs"], "hot_path_match": args.hot_path_match,
+                                     "argv": {n: EXPERIMENTS[n][1][scale] for n in items if n in EXPERIMENTS}}
+    out["worst_ratio_2_over_1_idle_all"] = round(max(w_idle_all), 3) if w_idle_all else None
+    out["worst_ratio_2_over_1_loaded_all"] = round(max(w_loaded_all), 3) if w_loaded_all else None
+    out["loadavg"] = {"start": load_start, "end": [round(x, 2) for x in os.getloadavg()]}
+    out["quick"] = bool(args.quick)
+    import torch
+
+    out.setdefault("threads", args.threads)
+    out.setdefault("torch_version", torch.__version__)
+    print(f"worst ratio {max(args.threads)}/{min(args.threads)} threads over everything: idle "
+          f"{out['worst_ratio_2_over_1_idle_all']}, one core busy {out['worst_ratio_2_over_1_loaded_all']} "
+          f"(targets: idle <= 1 within noise, loaded <= 1.5); load average {out['loadavg']}")
     print(json.dumps(out))
 
 
