@@ -36,8 +36,8 @@ import os
 import subprocess
 import sys
 import time
-from pathlib import Path
 from collections.abc import Callable, Sequence
+from pathlib import Path
 from typing import Any
 
 
@@ -74,7 +74,7 @@ def op_table(n: int, reps: int, thread_counts: list[int]) -> dict[str, dict[str,
         "solve_triangular(L, I) + product": trsm_product,
     }
     out: dict[str, dict[str, list[float]]] = {}
-    proc = _busy_process(sorted(os.sched_getaffinity(0))[-1])
+    proc = _busy_process(max(os.sched_getaffinity(0)))
     try:
         time.sleep(0.5)
         for t in thread_counts:
