@@ -19,9 +19,34 @@ machine may be shared: the 1-minute load average and the number of other runnabl
 printed for every block. ``--forced`` adds one fit with the hot-path count forced to 2 under load
 (``rehyb_torch.num_threads(2)``), i.e. the behaviour without the automatic choice.
 
-Ends stdout with one JSON line ``{"bench": "threads", ...}``.
+Experiments section (``"experiments"`` in the JSON): every other public fit / predict / update path
+and a short fixed workload of every experiment, each timed in a *fresh subprocess* per thread count
+``t``, started the way a user would start it: ``OMP_NUM_THREADS`` / ``MKL_NUM_THREADS`` /
+``OPENBLAS_NUM_THREADS`` = ``t``, ``torch.set_num_threads(t)``, and ``--threads t`` for the scripts
+that have that option (``train/lasa.py``, ``train/lgp.py``, ``train/networked.py``); the library's
+hot paths stay automatic unless ``--hot-path-match`` also sets ``REHYB_TORCH_NUM_THREADS=t``. Idle
+and with the busy process; setup untimed, best of 3 calls (library paths) / 2 calls (experiments,
+the first also pays first-call costs). Paths: exact GP predict (n = 2000, 2000 test points, mean
+and variance) and three LML + gradient evaluations; LoG-GP stream of 1500 updates (RPROP) and a
+batch predict of 20000 points; the networked LoG-GP scheme (tick + predict + observe per sample,
+local budget, simulated links); Lagrangian-GP fit (15 L-BFGS steps) and batch torque prediction;
+the stable GP dynamical system on LASA ``Sshape`` (GP-SSM fit, WSAQF fit, rollouts); the FES
+online stimulation map (update + predict per sample); the residual learner's predict-then-update
+step (LoG-GP); an SB3 MLP policy's ``predict``. Experiments (their ``main(argv)`` in-process, the
+arguments are in ``EXPERIMENTS``): ``train/study.py`` (one participant, GP controller, one
+training and one test run), ``train/fes.py`` (40 s online session), ``train/lasa.py`` (``Sshape``,
+all three methods, 40 x 40 grid), ``train/networked.py`` (6 s of the low-bandwidth setting),
+``train/lgp.py`` (one seed, 2 s runs, 10 fit steps). Table columns: 1 thread idle, 2 threads idle,
+ratio, the same with a core busy. ``--quick`` (about 2 minutes): smaller sizes, one round, one
+child per group (paths / experiments) instead of per item.
 
-    python benchmarks/threads.py [--n 2000] [--steps 5] [--ticks 2000] [--reps 2] [--forced]
+Ends stdout with one JSON line ``{"bench": "threads", ...}``: the three metrics above,
+``"experiments": {name: {"1": s, "2": s, "1_loaded": s, "2_loaded": s}}``,
+``"worst_ratio_2_over_1_idle(_all)"``, ``"worst_ratio_2_over_1_loaded(_all)"`` (``_all``: over the
+metrics and the experiments section) and ``"loadavg"`` (start and end, 1/5/15 min).
+
+    python benchmarks/threads.py [--quick] [--only NAMES|none] [--no-core] [--n 2000] [--steps 5]
+                                 [--ticks 2000] [--reps 2] [--forced] [--hot-path-match]
 """
 
 from __future__ import annotations

@@ -34,10 +34,12 @@ numpy/scipy, through their ctypes entry points (about 1 us per use).
 from __future__ import annotations
 
 import contextlib
+import functools
 import os
 import threading
 import time
-from typing import Any, Iterator
+from collections.abc import Callable, Iterator
+from typing import Any, TypeVar
 
 import torch
 
@@ -49,6 +51,7 @@ __all__ = [
     "get_num_threads",
     "num_threads",
     "hot_path",
+    "scoped",
     "choose_threads",
     "free_cores",
     "FREE_CORES_TTL_S",
@@ -62,6 +65,8 @@ MIN_FLOPS_PER_THREAD = 5e7
 
 5e7 flop is about 1.5 ms on one core at 30 GFlop/s, well above the 5-20 us cost of an OpenMP
 fork/join, so splitting such a call can pay; smaller calls gain nothing from threads."""
+
+F = TypeVar("F", bound=Callable[..., Any])
 
 _lock = threading.RLock()
 _override: int | None = None  # set_num_threads / num_threads; None: env var, else auto
@@ -316,3 +321,29 @@ def hot_path(flops: float | None = None, threads: int | None = None, blas: bool 
             raise ValueError(f"threads must be a positive int, got {threads!r}")
         n = threads
     return _HotPath(n, blas)
+
+
+def scoped(flops: float | Callable[..., float | None] | None = None, blas: bool = False) -> Callable[[F], F]:
+    """Decorator: run a function or method inside :func:`hot_path`.
+
+    Args:
+        flops: work estimate of one call, a number or a function of the call's arguments
+            (``None``: no work cap, only the free cores limit the count).
+        blas: also set the OpenBLAS pools of numpy/scipy.
+
+    Used on the library's public fit / predict / update / simulate entry points whose torch ops
+    are large enough to fork torch's intra-op pool (elementwise ops over more than about 32k
+    elements, LAPACK calls): with a core taken by another process they then run on one thread
+    instead of spin-waiting for a descheduled one. Nested scopes never raise the count.
+    """
+
+    def deco(fn: F) -> F:
+        @functools.wraps(fn)
+        def wrapper(*args: Any, **kwargs: Any) -> Any:
+            f = flops(*args, **kwargs) if callable(flops) else flops
+            with hot_path(f, blas=blas):
+                return fn(*args, **kwargs)
+
+        return wrapper  # type: ignore[return-value]
+
+    return deco

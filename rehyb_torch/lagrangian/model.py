@@ -35,6 +35,7 @@ from rehyb_torch.lagrangian.operators import (
     torque_kernel,
 )
 from rehyb_torch.lagrangian.priors import LagrangianPrior, ZeroPrior, christoffel_coriolis
+from rehyb_torch.threads import scoped
 
 __all__ = ["LagrangianGP", "HYPER_NAMES"]
 
@@ -523,6 +524,7 @@ class LagrangianGP(nn.Module):
                     raise ValueError(f"{nm} must be finite (NaN/inf never enters the model)")
         return ts[0], ts[1], ts[2]
 
+    @scoped()
     def set_data(self, q: Tensor, qd: Tensor, qdd: Tensor, tau: Tensor) -> "LagrangianGP":
         """Store the data set ``D = {Q, Xdot, Y}`` (Sec. II) and factorise the Gram matrix (eq. (20)).
 
@@ -548,6 +550,7 @@ class LagrangianGP(nn.Module):
         return self
 
     @torch.no_grad()
+    @scoped()
     def refresh(self) -> None:
         """Recompute the Cholesky factor, posterior weights ``K^{-1} [0; Delta y]`` and the
         query-independent tensors of the analytic path (call after changing hyperparameters)."""
@@ -577,6 +580,7 @@ class LagrangianGP(nn.Module):
         ny = r.shape[0] - m0
         return -0.5 * (v @ v) - 0.5 * logdet_D - 0.5 * ny * math.log(2 * math.pi)
 
+    @scoped()
     def fit(
         self,
         learn: Sequence[str] | None = None,
@@ -922,6 +926,7 @@ class LagrangianGP(nn.Module):
         g = self.prior.gravity(q) + self._fast_potential(q, True)[1]
         return M, c, g
 
+    @scoped()
     def predict_torque(
         self,
         q: Tensor,
@@ -1068,6 +1073,7 @@ class LagrangianGP(nn.Module):
         return mean, 0.5 * (cov + cov.T)
 
     @torch.no_grad()
+    @scoped()
     def pd_probability(
         self, q: Tensor, n_samples: int = 200, generator: torch.Generator | None = None, chunk: int = 1024
     ) -> tuple[float, Tensor]:
@@ -1097,6 +1103,7 @@ class LagrangianGP(nn.Module):
         return joint, pd.to(q.dtype).mean(-1).reshape(lead)
 
     @torch.no_grad()
+    @scoped()
     def min_eig_on_grid(self, lower: Sequence[float], upper: Sequence[float], n: int = 101) -> tuple[float, Tensor]:
         """Dense-grid check of ``lambda_min(M_hat)`` over the box ``[lower, upper]`` (``n`` points per axis).
 

@@ -73,6 +73,7 @@ from rehyb_torch.networked.tree import (
     aggregate,
     aggregate_batch,
 )
+from rehyb_torch.threads import scoped
 
 __all__ = ["InvariantError", "NetworkConfig", "NetworkedLoGGP", "active_models"]
 
@@ -553,6 +554,7 @@ class NetworkedLoGGP(nn.Module):
             self.stop_reason = reason
 
     # ------------------------------------------------------------------ schedule
+    @scoped()  # Algorithm 1 planning: batched ops over n_s samples per ball
     def tick(self, t: float) -> dict[str, object]:
         """Advance the network schedule to time ``t`` (Algorithms 2 and 3). Call every control step.
 

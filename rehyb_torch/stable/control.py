@@ -31,6 +31,7 @@ from torch import Tensor, nn
 
 from rehyb_torch.stable.gpssm import GPSSM
 from rehyb_torch.stable.lyapunov import LyapunovFunction
+from rehyb_torch.threads import scoped
 
 __all__ = ["StabilisedModel", "ControlInfo"]
 
@@ -98,6 +99,7 @@ class StabilisedModel(nn.Module):
         return v_x - self.rho * torch.log1p(v_x)
 
     @torch.no_grad()
+    @scoped()
     def control(self, x: Tensor) -> tuple[Tensor, ControlInfo]:
         """Optimal virtual control ``u*(x)`` of eqs. (19)/(24).
 
@@ -235,6 +237,7 @@ class StabilisedModel(nn.Module):
         return self.nominal(x.to(self.candidates.dtype)) + u
 
     @torch.no_grad()
+    @scoped()
     def simulate(self, x0: Tensor, target_radius: float = 10.0, max_steps: int = 1000) -> tuple[list[Tensor], Tensor]:
         """Roll out eq. (2) from ``x0 [n, d]`` until ``||x|| <= target_radius`` or ``max_steps``.
 

@@ -35,6 +35,7 @@ from rehyb_torch.stable.data import (
 from rehyb_torch.stable.gpssm import GPSSM
 from rehyb_torch.stable.lyapunov import LyapunovFunction, NonparametricLyapunov, SOSLyapunov, WSAQFLyapunov
 from rehyb_torch.stable.metrics import area_between_curves, steps_to_ball, truncate_at_ball
+from rehyb_torch.threads import scoped
 
 __all__ = [
     "METHODS",
@@ -226,6 +227,7 @@ def grid_box(demos: Tensor, margin: float = 0.1) -> tuple[Tensor, Tensor]:
     return lo - pad, hi + pad
 
 
+@scoped()
 def evaluate_shape(
     name: str,
     methods: tuple[str, ...] = METHODS,

@@ -16,6 +16,7 @@ import torch
 from torch import Tensor, nn
 
 from rehyb_torch.gp.numerics import psd_cholesky as _gp_psd_cholesky
+from rehyb_torch.threads import scoped
 
 __all__ = ["se_ard_kernel", "psd_cholesky", "GPSSM", "check_points"]
 
@@ -232,6 +233,7 @@ class GPSSM(nn.Module):
         return -0.5 * quad - 0.5 * logdet - 0.5 * n * math.log(2 * math.pi)
 
     # -- training --------------------------------------------------------------------------
+    @scoped()
     def fit(
         self,
         x_k: Tensor,
@@ -279,6 +281,7 @@ class GPSSM(nn.Module):
         return (self(X) - Y).abs().amax(0)
 
     @torch.no_grad()
+    @scoped()
     def rollout_error(self, X: Tensor, Y: Tensor) -> float:
         """Largest distance between the nominal rollout from any training state ``X[m]`` and its
         chain ``X[m] -> Y[m] -> Y[next(m)] -> ...`` (``next(m) = n`` where ``X[n] == Y[m]``), over
@@ -368,6 +371,7 @@ class GPSSM(nn.Module):
         self.X, self.Y, self.alpha, self.jitter = X.clone(), Y.clone(), alpha, jitter
 
     # -- prediction ------------------------------------------------------------------------
+    @scoped()
     def forward(self, x: Tensor) -> Tensor:
         """Posterior mean eq. (9), the nominal model eq. (11).
 

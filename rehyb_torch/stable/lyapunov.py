@@ -18,6 +18,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from rehyb_torch.stable.gpssm import check_points, psd_cholesky, se_ard_kernel
+from rehyb_torch.threads import scoped
 
 __all__ = ["PDMatrix", "LyapunovFunction", "ParametricLyapunov", "NonparametricLyapunov", "WSAQFLyapunov", "SOSLyapunov"]
 
@@ -122,6 +123,7 @@ class ParametricLyapunov(LyapunovFunction):
             if isinstance(mod, PDMatrix):
                 mod.randomise(gen, 0.7)
 
+    @scoped()
     def fit(
         self,
         x_k: Tensor,
@@ -428,6 +430,7 @@ class NonparametricLyapunov(LyapunovFunction):
             raise RuntimeError("NonparametricLyapunov.fit must be called before evaluation")
         return self.stage_cost(x) + torch.relu(self.v_inf(x) - self.v_inf0)
 
+    @scoped()
     def fit(
         self, x_k: Tensor, x_k1: Tensor, optimise: bool = True, max_iter: int = 10
     ) -> "NonparametricLyapunov":
