@@ -336,6 +336,7 @@ class NetworkedLoGGP(nn.Module):
             raise ValueError(f"{name} must be finite (no NaN/inf)")
         return x.to(self.dtype), xl
 
+    @scoped(0)  # per-sample leaf ops (n_bar x n_bar triangular solves): one thread
     def predict(self, x: Tensor) -> tuple[Tensor, Tensor]:
         """Local prediction eq. (13) with the resident leaves: ``x [d] -> mean [p], var []``.
 
@@ -478,6 +479,7 @@ class NetworkedLoGGP(nn.Module):
         """True while a transfer is overdue or could not be sent: learning pauses (no data is dropped)."""
         return any(a > 0 for _, a in self._up_retry.values()) or any(a > 0 for _, a in self._down_retry.values())
 
+    @scoped(0)  # per-sample leaf ops (n_bar x n_bar triangular solves): one thread
     def observe(self, x: Tensor, y: Tensor, t: float) -> bool:
         """Algorithm 3, lines 3-4: add ``(x [d], y [p])`` measured at time ``t`` if learning is on.
 
