@@ -5,11 +5,13 @@ threads *spin* at every barrier. When another process keeps a core busy, a two-t
 one of its threads descheduled, and the other burns its time slice waiting for it; LAPACK routines
 with many short parallel regions (``potri`` behind ``torch.cholesky_inverse``, ``potrs`` behind
 ``torch.cholesky_solve``, ``trsv``) then run 10-60x slower than on one thread (measured on the
-2-core development machine, see ``docs/gp.md``, section "Threads"). Level-3 kernels (``potrf``,
+2-core development machine, see ``docs/gp.md``, section "Threads", and ``docs/threads.md``). Level-3 kernels (``potrf``,
 ``trsm``, ``gemm``) only lose their parallel speed-up. One thread never collapses.
 
 What: every hot path of the library (exact-GP fit / predict / update, the LoG-GP's small-matrix
-BLAS, the Lagrangian-GP predict) runs inside :func:`hot_path`, which sets torch's intra-op pool
+BLAS, the networked scheme's tick / predict / observe, the Lagrangian-GP fit and predict, the
+stable GP dynamical system's fits, control and rollouts; functions use the :func:`scoped`
+decorator) runs inside :func:`hot_path`, which sets torch's intra-op pool
 (torch + MKL + OpenMP) and the OpenBLAS pools of numpy/scipy to a chosen count and restores them
 on exit. The count is
 
