@@ -37,7 +37,7 @@ arguments are in ``EXPERIMENTS``): ``train/study.py`` (one participant, GP contr
 training and one test run), ``train/fes.py`` (40 s online session), ``train/lasa.py`` (``Sshape``,
 all three methods, 40 x 40 grid), ``train/networked.py`` (6 s of the low-bandwidth setting),
 ``train/lgp.py`` (one seed, 2 s runs, 10 fit steps). Table columns: 1 thread idle, 2 threads idle,
-ratio, the same with a core busy. ``--quick`` (about 2 minutes): smaller sizes, one round, one
+ratio, the same with a core busy. ``--quick`` (meant for about 2 minutes; 10 min under ``nice`` at load 4-8): smaller sizes, one round, one
 child per group (paths / experiments) instead of per item.
 
 Ends stdout with one JSON line ``{"bench": "threads", ...}``: the three metrics above,
@@ -635,7 +635,7 @@ def core_section(args: argparse.Namespace) -> dict[str, Any]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true",
-                    help="about 2 minutes: smaller sizes, one round, library paths / experiments grouped per child")
+                    help="short run (meant for about 2 minutes): smaller sizes, one round, library paths / experiments grouped per child")
     ap.add_argument("--n", type=int, default=None, help="exact GP training points (default 2000, quick 1000)")
     ap.add_argument("--d", type=int, default=7)
     ap.add_argument("--steps", type=int, default=None, help="Adam steps of the exact GP fit (default 5, quick 3)")
