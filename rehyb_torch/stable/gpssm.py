@@ -18,6 +18,7 @@ from rehyb_torch.gp._state import TransactionalLoad
 from rehyb_torch.gp.constraints import Interval, register_constraint
 from rehyb_torch.gp.kernels import se_ard_kernel
 from rehyb_torch.gp.numerics import check_matrix, psd_cholesky
+from rehyb_torch.threads import scoped
 
 __all__ = ["GPSSM"]
 
@@ -165,6 +166,7 @@ class GPSSM(TransactionalLoad, nn.Module):
         return -0.5 * quad - 0.5 * logdet - 0.5 * n * math.log(2 * math.pi)
 
     # -- training --------------------------------------------------------------------------
+    @scoped()
     def fit(
         self,
         x_k: Tensor,
@@ -212,6 +214,7 @@ class GPSSM(TransactionalLoad, nn.Module):
         return (self(X) - Y).abs().amax(0)
 
     @torch.no_grad()
+    @scoped()
     def rollout_error(self, X: Tensor, Y: Tensor) -> float:
         """Largest distance between the nominal rollout from any training state ``X[m]`` and its
         chain ``X[m] -> Y[m] -> Y[next(m)] -> ...`` (``next(m) = n`` where ``X[n] == Y[m]``), over
@@ -300,6 +303,7 @@ class GPSSM(TransactionalLoad, nn.Module):
         self.X, self.Y, self.alpha, self.jitter = X.clone(), Y.clone(), alpha, jitter
 
     # -- prediction ------------------------------------------------------------------------
+    @scoped()
     def forward(self, x: Tensor) -> Tensor:
         """Posterior mean eq. (9), the nominal model eq. (11).
 

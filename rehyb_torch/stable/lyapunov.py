@@ -22,6 +22,7 @@ from rehyb_torch.gp.constraints import Interval, register_constraint
 from rehyb_torch.gp.kernels import se_ard_kernel
 from rehyb_torch.gp.numerics import check_matrix, psd_cholesky
 from rehyb_torch.stable.gpssm import MAX_JITTER_TRIES
+from rehyb_torch.threads import scoped
 
 __all__ = ["PDMatrix", "LyapunovFunction", "ParametricLyapunov", "NonparametricLyapunov", "WSAQFLyapunov", "SOSLyapunov"]
 
@@ -130,6 +131,7 @@ class ParametricLyapunov(LyapunovFunction):
             if isinstance(mod, PDMatrix):
                 mod.randomise(gen, 0.7)
 
+    @scoped()
     def fit(
         self,
         x_k: Tensor,
@@ -436,6 +438,7 @@ class NonparametricLyapunov(LyapunovFunction):
             raise RuntimeError("NonparametricLyapunov.fit must be called before evaluation")
         return self.stage_cost(x) + torch.relu(self.v_inf(x) - self.v_inf0)
 
+    @scoped()
     def fit(
         self, x_k: Tensor, x_k1: Tensor, optimise: bool = True, max_iter: int = 10
     ) -> "NonparametricLyapunov":
