@@ -35,7 +35,7 @@ LIBRARY = ("rehyb_torch", "envs")
 SCANNED = ("rehyb_torch", "envs", "docs", "train", "benchmarks")
 TEXT_SUFFIXES = {".py", ".md", ".rst", ".txt", ".toml", ".cfg", ".xml", ".json"}
 REF_PATTERNS = (
-    re.compile(r"(?<![a-z])issues?[ _#-]?\d+", re.I),  # the word, then a number (also inside identifiers)
+    re.compile(r"(?<![a-z])issues?[ _#-]?(point )?\d+", re.I),  # the word, then a number (also inside identifiers)
     re.compile(r"(?<![\w&/#])#\d{1,4}\b"),  # a GitHub-style hash reference (not a hex colour)
     re.compile(r"\.\./shared\b"),  # the sibling folder outside the repository
 )

@@ -201,7 +201,7 @@ def _net_fault_row(name: str, up: dict[str, Any] | None, down: dict[str, Any] | 
 
 @scenario
 def net_transport_faults(args: argparse.Namespace) -> Iterator[Row]:
-    """Issue point 1: each injected fault alone, on one link or both, then recovery and audit."""
+    """Each injected fault alone, on one link or both, then recovery and audit."""
     yield _net_fault_row("net_drop_upload", {"drop": 0.35}, None, 1, "dropped")
     yield _net_fault_row("net_drop_download", None, {"drop": 0.35}, 2, "dropped")
     yield _net_fault_row("net_duplicate", {"duplicate": 0.5}, {"duplicate": 0.5}, 3, "duplicated")
@@ -213,7 +213,7 @@ def net_transport_faults(args: argparse.Namespace) -> Iterator[Row]:
 
 @scenario
 def net_remote_down(args: argparse.Namespace) -> Iterator[Row]:
-    """Issue point 1: the remote is unreachable for 2 s (and, separately, for 5 s)."""
+    """The remote is unreachable for 2 s (and, separately, for 5 s)."""
     for name, (t0, t1), seed in (("net_remote_down_2s", (3.0, 5.0), 7), ("net_remote_down_5s", (2.0, 7.0), 8)):
         links = faulty_pair(seed, {"outages": [(t0, t1)]}, {"outages": [(t0, t1)]})
         model = net_model(links=links)
@@ -241,7 +241,7 @@ def _roundtrip(model: Any, fresh: Any) -> Any:
 
 @scenario
 def net_checkpoints(args: argparse.Namespace) -> Iterator[Row]:
-    """Issue point 2: save/load at arbitrary moments (incl. mid-transfer), stopped model, schedule."""
+    """Save/load at arbitrary moments (incl. mid-transfer), stopped model, schedule."""
     links = faulty_pair(11, {"drop": 0.2, "duplicate": 0.2}, {"drop": 0.2, "duplicate": 0.2})
     model = net_model(links=links)
     log: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
@@ -293,7 +293,7 @@ def net_checkpoints(args: argparse.Namespace) -> Iterator[Row]:
 
 @scenario
 def net_zmq_service(args: argparse.Namespace) -> Iterator[Row]:
-    """Issue point 1 over the real transport: ZeroMQ server process, fault-injecting proxy, server kill/restart."""
+    """Over the real transport: ZeroMQ server process, fault-injecting proxy, server kill/restart."""
     if args.no_zmq:
         return
     import shutil
@@ -349,7 +349,7 @@ def net_zmq_service(args: argparse.Namespace) -> Iterator[Row]:
 
 @scenario
 def net_time_inputs(args: argparse.Namespace) -> Iterator[Row]:
-    """Issue point 3: bad clocks raise at once (watchdog 5 s) and leave the model unchanged."""
+    """Bad clocks raise at once (watchdog 5 s) and leave the model unchanged."""
     from rehyb_torch.networked.scheme import _digest
 
     model = net_model()
@@ -414,7 +414,7 @@ class _LinearFF:
 
 @scenario
 def controllers(args: argparse.Namespace) -> Iterator[Row]:
-    """Issue point 4: every action finite and saturated, or a clear ValueError; invalid limits rejected."""
+    """Every action finite and saturated, or a clear ValueError; invalid limits rejected."""
     import gymnasium as gym
 
     import rehyb_envs  # noqa: F401
@@ -529,7 +529,7 @@ def _patient(q: np.ndarray, qd: np.ndarray, t: float) -> np.ndarray:
 
 @scenario
 def learner_outliers(args: argparse.Namespace) -> Iterator[Row]:
-    """Issue point 5: outliers between normal samples never poison or break the online learners."""
+    """Outliers between normal samples never poison or break the online learners."""
     from rehyb_torch.control.online_learning import OnlineResidualLearner
 
     dyn = _two_link()
@@ -633,7 +633,7 @@ def _loggp_counts_ok(m: Any) -> bool:
 
 @scenario
 def loggp_splits(args: argparse.Namespace) -> Iterator[Row]:
-    """Issue point 6: splits on extreme finite inputs complete (or refuse the sample) atomically."""
+    """Splits on extreme finite inputs complete (or refuse the sample) atomically."""
     from rehyb_torch.loggp import LoGGP
 
     g = torch.Generator().manual_seed(0)
@@ -684,7 +684,7 @@ def loggp_splits(args: argparse.Namespace) -> Iterator[Row]:
 # ======================================================================================= exact GP
 @scenario
 def exact_gp(args: argparse.Namespace) -> Iterator[Row]:
-    """Issue point 7: duplicated inputs with noise 1e-7 against the exact duplicate reduction; LML at 1e200."""
+    """Duplicated inputs with noise 1e-7 against the exact duplicate reduction; LML at 1e200."""
     from rehyb_torch.gp import ExactGP, NumericalWarning
 
     g = torch.Generator().manual_seed(0)
@@ -950,7 +950,7 @@ def _probe(kind: _Model, m: torch.nn.Module) -> torch.Tensor:
 
 @scenario
 def checkpoints(args: argparse.Namespace) -> Iterator[Row]:
-    """Issue point 8: corrupted checkpoints are rejected and the model is bit-identical; deep copy / pickle."""
+    """Corrupted checkpoints are rejected and the model is bit-identical; deep copy / pickle."""
     for factory in MODEL_KINDS:
         try:
             kind = factory()
@@ -1012,7 +1012,7 @@ def _depth(par: list[int], leaf: int) -> int:
 
 @scenario
 def latency_cliffs(args: argparse.Namespace) -> Iterator[Row]:
-    """Issue point 9: dense point (1e5 samples) latency and continuity, split-boundary continuity, monotone time input."""
+    """Dense point (1e5 samples) latency and continuity, split-boundary continuity, monotone time input."""
     from rehyb_torch.loggp import LoGGP
     from rehyb_torch.loggp._backend import BlasThreadLimit
 
@@ -1091,7 +1091,7 @@ ENV_SHORT = {"rehyb/Manipulandum-v0": {"repetitions": 1, "lap_time": 10.0}, "reh
 
 @scenario
 def envs(args: argparse.Namespace) -> Iterator[Row]:
-    """Issue point 10: options validated before the simulation is touched; huge actions clipped; complex and NaN rejected."""
+    """Options validated before the simulation is touched; huge actions clipped; complex and NaN rejected."""
     import gymnasium as gym
 
     import rehyb_envs
