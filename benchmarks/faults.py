@@ -667,14 +667,15 @@ def loggp_splits(args: argparse.Namespace) -> Iterator[Row]:
     m = LoGGP(2, 1, n_bar=10, overlap_ratio=0.1)
     m.update(X, torch.randn(10, 1, generator=g, dtype=F64))
     before = {k: v.clone() for k, v in m.state_dict().items() if k not in ("meta", "checksum")}
-    real = m._be.cholesky
-    m._be.cholesky = lambda K: None
+    real = m._be.cholesky, m._be.trial_factor
+    m._be.cholesky = lambda K: None  # every factorisation the split can use fails
+    m._be.trial_factor = lambda K, y: None
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
             m.update(X[0] + 0.1, torch.zeros(1, dtype=F64))
     finally:
-        m._be.cholesky = real
+        m._be.cholesky, m._be.trial_factor = real
     after = {k: v for k, v in m.state_dict().items() if k not in ("meta", "checksum")}
     same = before.keys() == after.keys() and all(torch.equal(before[k], after[k]) for k in before)
     yield {"name": "loggp_split_failure_is_atomic", "passed": same and m.num_refused == 1 and m.num_samples == 10,
