@@ -51,6 +51,21 @@ import warnings
 from collections.abc import Callable, Iterator
 from typing import Any, Self
 
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    ap.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
+    ap.add_argument("--dense-n", type=int, default=100_000, help="samples at one point (dense-point cliff)")
+    ap.add_argument("--monotone-n", type=int, default=40_000, help="samples of the monotone time input")
+    ap.add_argument("--zmq-seconds", type=float, default=6.0, help="simulated seconds of the ZeroMQ fault run")
+    ap.add_argument("--no-zmq", action="store_true", help="skip the ZeroMQ service scenario")
+    ap.add_argument("--only", default=None, help="run the scenario functions whose name contains this")
+    return ap
+
+
+if __name__ == "__main__":
+    build_parser().parse_args()  # answers --help (and rejects bad arguments) before the heavy imports below
+
 import numpy as np
 import torch
 
@@ -1137,13 +1152,7 @@ def _fmt(v: Any) -> str:
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    ap.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
-    ap.add_argument("--dense-n", type=int, default=100_000, help="samples at one point (dense-point cliff)")
-    ap.add_argument("--monotone-n", type=int, default=40_000, help="samples of the monotone time input")
-    ap.add_argument("--zmq-seconds", type=float, default=6.0, help="simulated seconds of the ZeroMQ fault run")
-    ap.add_argument("--no-zmq", action="store_true", help="skip the ZeroMQ service scenario")
-    ap.add_argument("--only", default=None, help="run the scenario functions whose name contains this")
+    ap = build_parser()
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     rows: list[Row] = []

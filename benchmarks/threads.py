@@ -314,7 +314,6 @@ def _w_sb3(s: dict[str, int]) -> Callable[[], object]:
 def _train_main(script: str) -> Callable[[list[str]], object]:
     spec = importlib.util.spec_from_file_location(f"_rehyb_train_{script}", ROOT / "train" / f"{script}.py")
     mod = importlib.util.module_from_spec(spec)
-    sys.path.insert(0, str(ROOT / "train"))
     spec.loader.exec_module(mod)
     return mod.main
 

@@ -68,6 +68,12 @@ SHARED: tuple[Source, ...] = (
            ("docs/envs.md",), ("benchmarks/envs.py",)),
     Source("sweeps", "Experiment sweeps", "tasks in local processes or on Ray", ("rehyb_torch.sweep",), (),
            ("docs/study.md",), ("benchmarks/sweep.py",)),
+    Source("threads", "Thread pools under contention",
+           "one place that sets and scopes torch / OpenMP / OpenBLAS threads for every hot path",
+           ("rehyb_torch.threads",), (), ("docs/threads.md",), ("benchmarks/threads.py",)),
+    Source("faults", "Faults, outliers and broken checkpoints",
+           "transport faults, bad clocks, outliers, atomic splits, validated all-or-nothing loads",
+           ("rehyb_torch.gp._state", "rehyb_torch.networked"), (), ("docs/faults.md",), ("benchmarks/faults.py",)),
 )
 """Pieces every paper's method stands on."""
 

@@ -98,10 +98,11 @@ def validate_state_dict(root: nn.Module, state_dict: Any, strict: bool = True) -
         prefix = f"{name}." if name else ""
         free: dict[str, tuple[int, ...]] = dict(getattr(mod, "_resizable_buffers", {}))
         nonfinite_ok = set(getattr(mod, "_nonfinite_ok", ()))
+        optional = set(getattr(mod, "_optional_state", ()))  # entries older checkpoints may lack
         for k, cur in _own_entries(mod).items():
             key = prefix + k
             if key not in state_dict:
-                if strict:
+                if strict and k not in optional:
                     missing.append(key)
                 continue
             v = state_dict[key]

@@ -82,6 +82,7 @@ class ExactGP(TransactionalLoad, nn.Module):
     train_X: Tensor
     train_Y: Tensor
     _resizable_buffers = {"train_X": (0,), "train_Y": (0,)}  # [N, d], [N, p]: N follows the data
+    _optional_state = ("checksum",)  # checkpoints written before the checksum existed still load
 
     def __init__(
         self,

@@ -84,7 +84,9 @@ class TestExactGP(ModelContract):
 
     def inconsistent(self, sd):
         # finite, but sigma_f^2 = exp(800) overflows: the loaded GP does not factorise
-        return {"no_factor": ({**sd, "kernel.raw_log_signal_std": torch.full_like(sd["kernel.raw_log_signal_std"], 400.0)},
+        # (edited by hand, so without its checksum, as docs/gp.md says)
+        edited = {k: v for k, v in sd.items() if k != "checksum"}
+        return {"no_factor": ({**edited, "kernel.raw_log_signal_std": torch.full_like(sd["kernel.raw_log_signal_std"], 400.0)},
                               "factorise")}
 
 
