@@ -1018,14 +1018,6 @@ def checkpoints(args: argparse.Namespace) -> Iterator[Row]:
 
 
 # ===================================================================================== latency cliffs
-def _depth(par: list[int], leaf: int) -> int:
-    d = 0
-    while leaf > 0:
-        leaf = par[leaf]
-        d += 1
-    return d
-
-
 @scenario
 def latency_cliffs(args: argparse.Namespace) -> Iterator[Row]:
     """Dense point (1e5 samples) latency and continuity, split-boundary continuity, monotone time input."""
@@ -1092,8 +1084,7 @@ def latency_cliffs(args: argparse.Namespace) -> Iterator[Row]:
             t0 = time.perf_counter_ns()
             mm.update(rows_x[k], rows_y[k])
             tu[k] = (time.perf_counter_ns() - t0) * 1e-3
-        par = mm.parent.tolist()
-        depth = max(_depth(par, leaf) for leaf in mm.leaf_ids())
+        depth = max(mm.leaf_depths().values())
         nl = mm.num_leaves
         yield {"name": "monotone_time_40k", "passed": depth <= 3 * math.log2(max(nl, 2)), "samples": n, "leaves": nl,
                "tree_depth": depth, "depth_limit_3log2_leaves": round(3 * math.log2(max(nl, 2)), 1),

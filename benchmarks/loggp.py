@@ -181,15 +181,6 @@ def stream_loop(m: LoGGP, X: torch.Tensor, Y: torch.Tensor, progress: bool, desc
     return t_pred, t_upd
 
 
-def _depth(par: list[int], leaf: int) -> int:
-    """Depth of node ``leaf`` given the parent array."""
-    d = 0
-    while leaf > 0:
-        leaf = par[leaf]
-        d += 1
-    return d
-
-
 def buffer_bytes(m: torch.nn.Module) -> int:
     return sum(t.numel() * t.element_size() for t in m.buffers())
 
@@ -393,8 +384,7 @@ def cliff_section(args: argparse.Namespace) -> dict[str, object]:
                 t0 = time.perf_counter_ns()
                 m.update(rows_x[k], rows_y[k])
                 tu[k] = (time.perf_counter_ns() - t0) * 1e-3
-            par = m.parent.tolist()
-            out["tree_depth_monotone_40k" + tag] = max(_depth(par, leaf) for leaf in m.leaf_ids())
+            out["tree_depth_monotone_40k" + tag] = max(m.leaf_depths().values())
             out["update_us_median_monotone_40k" + tag] = float(np.median(tu))
             out["leaves_monotone_40k" + tag] = m.num_leaves
         x0 = torch.tensor([0.3, -0.2], dtype=torch.float64)
@@ -636,7 +626,6 @@ def main(argv: list[str] | None = None) -> dict[str, object]:
                 Xc, Yc = gen.stream(min(chunk, args.long_n - c * chunk), rate=args.rate, t0=c * chunk / args.rate)
                 tpc, tuc = stream_loop(ml, Xc, Yc, prog, f"long {c + 1}")
                 cpc, cuc = CPU[f"long {c + 1}"]
-                par = ml.parent.tolist()
                 rows.append(
                     {
                         "n": ml.num_samples,
@@ -647,7 +636,7 @@ def main(argv: list[str] | None = None) -> dict[str, object]:
                         "cpu_us_update_mean": float(cuc.mean()),
                         "cpu_us_predict_mean": float(cpc.mean()),
                         "active_leaves_mean": float(np.mean([len(ml.active_leaves(x)) for x in Xc[::500]])),
-                        "depth_mean": float(np.mean([_depth(par, leaf) for leaf in ml.leaf_ids()[::50]])),
+                        "depth_mean": float(np.mean(list(ml.leaf_depths().values())[::50])),
                         "bytes_per_sample": buffer_bytes(ml) / ml.num_samples,
                         "rss_mib": rss_mib() - rss0,
                         "leaves": ml.num_leaves,

@@ -722,6 +722,17 @@ class LoGGP(nn.Module):
         """Ids (node indices) of all leaves, ascending."""
         return [i for i, c in enumerate(self._cl) if c < 0]
 
+    def leaf_depths(self) -> dict[int, int]:
+        """Depth of every leaf (edges from the root), keyed by leaf id; ``max(...values())`` is the tree depth."""
+        par = self.parent.tolist()
+        out: dict[int, int] = {}
+        for leaf in self.leaf_ids():
+            d, n = 0, leaf
+            while n > 0:
+                n, d = par[n], d + 1
+            out[leaf] = d
+        return out
+
     # ------------------------------------------------------------------------------------------
     # input validation
     # ------------------------------------------------------------------------------------------

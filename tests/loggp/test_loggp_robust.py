@@ -132,6 +132,7 @@ def test_monotone_time_input_keeps_tree_shallow_and_weights_unchanged() -> None:
     nl = mb.num_leaves
     assert nl >= 300
     assert max(_depth(mb, leaf) for leaf in mb.leaf_ids()) <= 3 * math.log2(nl)
+    assert mb.leaf_depths() == {leaf: _depth(mb, leaf) for leaf in mb.leaf_ids()}
     assert max(_depth(mu_, leaf) for leaf in mu_.leaf_ids()) >= nl // 4  # the chain it prevents
     # rotations preserve every leaf weight of eq. (9): same leaves and same predictions
     Xq = X[::37] + 0.001
