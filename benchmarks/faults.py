@@ -1046,10 +1046,12 @@ def latency_cliffs(args: argparse.Namespace) -> Iterator[Row]:
         used = len(md._pred_weights(x0.numpy()))
         mu_c = float(md.predict(x0)[0])
         jumps = {eps: max(abs(float(md.predict(x0 + eps)[0]) - mu_c), abs(float(md.predict(x0 - eps)[0]) - mu_c)) for eps in (1e-9, 1e-12)}
-        # bounded: at most K leaf GPs evaluated however many overlap (load-independent), and cheaper than all of them
         med, med_all = float(np.median(ts)), float(np.median(ts_all))
-        yield {"name": "dense_point_1e5_latency", "passed": used <= K and med < med_all, "samples": md.num_samples,
-               "active_leaves": len(md.active_leaves(x0)), "leaves_aggregated": used, "K": K, "max_predict_ms": round(max(ts), 3),
+        # bounded: at most K leaf GPs evaluated; if more than K leaves overlap x0, cheaper than all of them
+        n_active = len(md.active_leaves(x0))
+        yield {"name": "dense_point_1e5_latency", "passed": used <= K and (n_active <= K or med < med_all), "samples": md.num_samples,
+               "discarded": md.num_discarded, "leaves": md.num_leaves,
+               "active_leaves": n_active, "leaves_aggregated": used, "K": K, "max_predict_ms": round(max(ts), 3),
                "median_predict_ms": round(med, 3), "median_predict_ms_all_leaves": round(med_all, 2), "build_s": round(build_s, 2)}
         # eq. (6) continuity at the dense point: the change within eps must vanish as eps does
         across = abs(float(md.predict(x0 + 1e-9)[0]) - float(md.predict(x0 - 1e-9)[0]))

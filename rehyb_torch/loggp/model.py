@@ -706,7 +706,9 @@ class LoGGP(nn.Module):
 
     @property
     def num_discarded(self) -> int:
-        """Samples dropped because ``max_leaves`` was reached."""
+        """Samples dropped: the new one when ``max_leaves`` was reached, or the oldest one of a
+        full leaf whose inputs all equal the new input (that leaf keeps its ``n_bar`` most recent
+        samples instead of splitting identical inputs)."""
         return int(self._a["meta"][3])
 
     @property
@@ -1700,6 +1702,9 @@ class LoGGP(nn.Module):
         leaf = self._route_from(0, x)
         guard = 0
         while self._cnt[self._ns[leaf]] >= self.n_bar:
+            if self._point_leaf(self._ns[leaf], x):
+                self._replace_oldest(self._ns[leaf], x, y)
+                return
             guard += 1
             try:
                 ok = guard <= 64 and self._split(leaf)
@@ -1733,6 +1738,43 @@ class LoGGP(nn.Module):
         self._a["meta"][2] += 1
         st = self._st
         if st["touched"] or self._a["meta"][5] or self._release:  # growth in progress
+            st["touched"].append(s)
+            self._grow_step(st["touched"])
+            st["touched"] = []
+
+    def _point_leaf(self, s: int, x: Any) -> bool:
+        """True if every input stored in slot ``s`` equals ``x`` (a full leaf at one point).
+
+        Splitting such a leaf cannot separate its data: the cut would halve identical inputs at
+        random and every new duplicate would add leaves whose weights tie exactly at that point
+        (so a top-K aggregation would jump there, against the continuity of eq. (6)).
+        """
+        n = self._cnt[s]
+        X = self._a["X"][s, :n]
+        return bool((X == x).all())
+
+    def _replace_oldest(self, s: int, x: Any, y: Any) -> None:
+        """Sliding window at a full one-point leaf: drop its oldest sample, append ``(x, y)`` and
+        refactorise the leaf (O(n_bar^3 / 3), no split, no hyperparameter step).  The dropped
+        sample is counted in :attr:`num_discarded`; if the factor fails the sample is refused and
+        the leaf is exactly as before."""
+        a = self._a
+        n = self._cnt[s]
+        old = (self._be.copy(a["X"][s, :n]), self._be.copy(a["Y"][s, :n]))
+        a["X"][s, : n - 1] = old[0][1:]
+        a["Y"][s, : n - 1] = old[1][1:]
+        a["X"][s, n - 1] = x
+        a["Y"][s, n - 1] = y
+        if not self._refactor(s):
+            a["X"][s, :n], a["Y"][s, :n] = old
+            if not self._refactor(s):  # pragma: no cover - the old data factorised before
+                raise RuntimeError("LoGGP: could not restore a leaf after a refused replacement")
+            a["meta"][4] += 1
+            warnings.warn("LoGGP: sample refused, the one-point leaf could not be refactorised; the model is unchanged", RuntimeWarning, stacklevel=4)
+            return
+        a["meta"][3] += 1
+        st = self._st
+        if st["touched"] or a["meta"][5] or self._release:  # growth in progress: copy this slot too
             st["touched"].append(s)
             self._grow_step(st["touched"])
             st["touched"] = []

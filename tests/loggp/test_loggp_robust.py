@@ -144,23 +144,48 @@ def test_monotone_time_input_keeps_tree_shallow_and_weights_unchanged() -> None:
 
 
 def test_dense_point_prediction_is_bounded_and_sensible() -> None:
-    """5,000 samples at one point: hundreds of leaves overlap it; at most K are evaluated."""
+    """5,000 samples in a ball of radius ~1e-6 with wide ramps: hundreds of leaves overlap its
+    centre; at most K are evaluated and the aggregate is the sample mean."""
     x0 = torch.tensor([0.3, -0.2], dtype=F64)
     g = torch.Generator().manual_seed(3)
+    X = x0 + 1e-6 * torch.randn(5000, 2, generator=g, dtype=F64)
     Y = 1.0 + 0.1 * torch.randn(5000, 1, generator=g, dtype=F64)
-    m = LoGGP(2, 1, n_bar=20, overlap_ratio=0.1, noise_std=0.1, max_active_leaves=8)
-    m.update(x0.expand(5000, 2), Y)
+    m = LoGGP(2, 1, n_bar=20, overlap_ratio=1.0, noise_std=0.1, max_active_leaves=8)
+    m.update(X, Y)
     assert m.num_samples == 5000 and len(m.active_leaves(x0)) >= 200
     w = m._pred_weights(x0.numpy())
     assert len(w) <= 8
     mu, var = m.predict(x0)
-    # each leaf is a GP at one point with ~10-20 samples: its mean is close to the sample mean
+    # each leaf is a GP at (nearly) one point with ~10-20 samples: its mean is close to the sample mean
     assert abs(float(mu) - float(Y.mean())) < 0.1 and float(var) < 0.01
     mb, _ = m.predict(x0.expand(6, 2))
     assert torch.allclose(mb[:, 0], mu.expand(6), atol=1e-12)
-    # eq. (6) stays a continuous ramp at duplicate inputs (overlap = ratio * l there, not 0)
+
+
+def test_one_point_leaf_keeps_a_window_instead_of_splitting() -> None:
+    """Exact duplicates beyond n_bar: one leaf holding the n_bar most recent samples (oracle:
+    the closed-form GP posterior at n identical inputs), no tie between leaves, eq. (6) continuous."""
+    x0 = torch.tensor([0.3, -0.2], dtype=F64)
+    g = torch.Generator().manual_seed(3)
+    Y = 1.0 + 0.1 * torch.randn(5000, 1, generator=g, dtype=F64)
+    m = LoGGP(2, 1, n_bar=20, overlap_ratio=0.1, signal_std=1.0, noise_std=0.1, max_active_leaves=8)
+    m.update(x0.expand(5000, 2), Y)
+    assert m.num_leaves == 1 and m.num_samples == 20 and m.num_discarded == 4980
+    assert torch.equal(m.export_leaf(0)["Y"], Y[-20:])
+    # K = sf2 11^T + sn2 I at n identical inputs: mu = sf2 sum(y) / (sn2 + n sf2), var = sf2 sn2 / (sn2 + n sf2)
+    sf2, sn2, n = 1.0, 0.01, 20
+    mu, var = m.predict(x0)
+    assert abs(float(mu) - sf2 * float(Y[-20:].sum()) / (sn2 + n * sf2)) < 1e-10
+    assert abs(float(var) - sf2 * sn2 / (sn2 + n * sf2)) < 1e-10
+    for eps in (1e-9, 1e-12):
+        assert abs(float(m.predict(x0 + eps)[0]) - float(mu)) < 1e-8
+        assert abs(float(m.predict(x0 - eps)[0]) - float(mu)) < 1e-8
+    # a different input reaching the full one-point leaf still splits it
+    x1 = x0 + torch.tensor([0.5, 0.0], dtype=F64)
+    m.update(x1, torch.tensor([3.0], dtype=F64))
+    assert m.num_leaves == 2 and m.num_samples == 21 and m.num_discarded == 4980
     inner = [i for i in range(int(m.meta[0])) if int(m.child[i, 0]) >= 0]
-    assert all(float(m.overlap[i]) > 0 for i in inner)
+    assert all(float(m.overlap[i]) > 0 for i in inner)  # eq. (6) stays a ramp at duplicate inputs
 
 
 def test_top_k_aggregation_is_continuous_at_split_boundaries() -> None:

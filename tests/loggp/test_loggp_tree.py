@@ -246,7 +246,8 @@ def test_duplicates_constant_dims_far_points_and_max_leaves() -> None:
     x = torch.tensor([0.3, -0.2, 0.5], dtype=torch.float64)
     for _ in range(200):  # identical inputs: zero spread in every dim
         m.update(x, torch.tensor([1.0, 2.0]))
-    assert m.num_samples == 200 and m.num_leaves >= 10
+    # a full leaf at one input keeps its n_bar most recent samples instead of splitting
+    assert m.num_samples == 20 and m.num_leaves == 1 and m.num_discarded == 180
     mu, var = m.predict(x)
     assert torch.isfinite(mu).all() and torch.allclose(mu, torch.tensor([1.0, 2.0], dtype=torch.float64), atol=0.01)
     # constant dimension plus far-away points
