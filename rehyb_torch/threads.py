@@ -59,6 +59,9 @@ __all__ = [
     "FREE_CORES_TTL_S",
     "other_runnable_tasks",
     "last_choice",
+    "set_thread_budget",
+    "get_thread_budget",
+    "experiment_threads",
 ]
 
 ENV_VAR = "REHYB_TORCH_NUM_THREADS"
@@ -72,6 +75,8 @@ F = TypeVar("F", bound=Callable[..., Any])
 
 _lock = threading.RLock()
 _override: int | None = None  # set_num_threads / num_threads; None: env var, else auto
+_budget: int | None = None  # set_thread_budget / experiment_threads; None: torch.get_num_threads()
+_tls = threading.local()  # hot-path nesting depth per Python thread
 _last: dict[str, int] = {"threads": 0}
 
 
@@ -190,6 +195,47 @@ def free_cores(max_age: float = 0.0) -> int:
     return v
 
 
+def set_thread_budget(n: int | None) -> None:
+    """Most threads the automatic choice may give an outermost hot path (``None``: the default,
+    :func:`torch.get_num_threads` at the call).
+
+    With a budget, torch's own pool can stay at one thread for everything outside the hot paths
+    (see :func:`experiment_threads`) while a hot path that is big enough still gets up to ``n``
+    threads. Nested hot paths stay capped by the enclosing one. An override
+    (:func:`set_num_threads`, ``REHYB_TORCH_NUM_THREADS``) is used as given, budget or not.
+    """
+    global _budget
+    v = _check_n(n, "n")
+    with _lock:
+        _budget = v
+
+
+def get_thread_budget() -> int | None:
+    """The budget of :func:`set_thread_budget` (``None``: none set)."""
+    return _budget
+
+
+def experiment_threads(n: int) -> None:
+    """Thread policy of an experiment script run with ``--threads n`` (process wide).
+
+    The script's own code (simulation, MuJoCo/numpy glue, small torch ops) runs on **one**
+    thread: torch's pool and the OpenBLAS pools of numpy/scipy are set to 1, since such code only
+    pays the fork/join and spin-wait cost of a second thread. The library's hot paths then get up
+    to ``n`` threads from the automatic choice (work estimate and free cores), through
+    :func:`set_thread_budget`. So ``--threads 2`` can only change the scoped calls where a
+    second thread was judged to pay.
+
+    Args:
+        n: the user's thread count (>= 1).
+    """
+    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+        raise ValueError(f"n must be a positive int, got {n!r}")
+    set_thread_budget(n)
+    torch.set_num_threads(1)
+    for _get, set_ in BlasThreadLimit._get_fns():
+        set_(1)
+
+
 def choose_threads(flops: float | None = None, requested: int | None = None) -> int:
     """Thread count for one hot-path call of about ``flops`` floating point operations.
 
@@ -198,12 +244,17 @@ def choose_threads(flops: float | None = None, requested: int | None = None) -> 
         requested: upper bound (default :func:`torch.get_num_threads`).
 
     Returns the override if one is configured (see :func:`get_num_threads`), else
-    ``min(requested, flops / MIN_FLOPS_PER_THREAD, free_cores())``, at least 1.
+    ``min(requested, flops / MIN_FLOPS_PER_THREAD, free_cores())``, at least 1, where
+    ``requested`` defaults to the budget (:func:`set_thread_budget`) for an outermost hot path
+    and to :func:`torch.get_num_threads` otherwise.
     """
     cfg = get_num_threads()
     if cfg is not None:
         return cfg
-    n = int(torch.get_num_threads() if requested is None else requested)
+    if requested is None:
+        outer = _budget is not None and getattr(_tls, "depth", 0) == 0
+        requested = _budget if outer else torch.get_num_threads()
+    n = int(requested)
     if flops is not None:
         n = min(n, max(1, int(flops // MIN_FLOPS_PER_THREAD)))
     if n > 1:
@@ -290,6 +341,7 @@ class _HotPath:
 
     def __enter__(self) -> int:
         _last["threads"] = self.n
+        _tls.depth = getattr(_tls, "depth", 0) + 1
         self.old = torch.get_num_threads()
         if self.n != self.old:
             torch.set_num_threads(self.n)
@@ -297,6 +349,7 @@ class _HotPath:
         return self.n
 
     def __exit__(self, *exc: object) -> None:
+        _tls.depth = getattr(_tls, "depth", 1) - 1
         self.blas.__exit__()
         if self.n != self.old:
             torch.set_num_threads(self.old)

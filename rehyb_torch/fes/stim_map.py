@@ -40,6 +40,7 @@ from torch import Tensor, nn
 from rehyb_torch.fes.calibration import RecruitmentCurveMap
 from rehyb_torch.gp._state import TransactionalLoad
 from rehyb_torch.loggp import LoGGP
+from rehyb_torch.threads import scoped
 
 __all__ = ["OnlineStimulationMap"]
 
@@ -148,6 +149,7 @@ class OnlineStimulationMap(TransactionalLoad, nn.Module):
         return bool((x >= self.plausible_lower).all() and (x <= self.plausible_upper).all() and tau.abs() <= self.tau_limit)
 
     @torch.no_grad()
+    @scoped(0)  # per-tick scalar work: one thread (a second one only forks and spins)
     def update(self, q: Any, qd: Any, stim: Any, t: Any, tau: Any) -> bool:
         """Add one measured sample (scalars): torque ``tau`` [N m] at (q, qd, effective I, t).
 
@@ -169,6 +171,7 @@ class OnlineStimulationMap(TransactionalLoad, nn.Module):
         return True
 
     @torch.no_grad()
+    @scoped(0)  # per-tick scalar work: one thread (a second one only forks and spins)
     def predict(self, q: Tensor, qd: Tensor, stim: Tensor, t: Tensor) -> tuple[Tensor, Tensor]:
         """Learned torque and its latent std at broadcast inputs ``[M]``: ``([M], [M])``."""
         q, qd, stim, t = torch.broadcast_tensors(*(torch.as_tensor(v, dtype=torch.float64) for v in (q, qd, stim, t)))
@@ -185,6 +188,7 @@ class OnlineStimulationMap(TransactionalLoad, nn.Module):
         return torch.as_tensor(eta, dtype=torch.float64).reshape(z.shape[0], -1)[:, 0]
 
     @torch.no_grad()
+    @scoped(0)  # per-tick scalar work: one thread (a second one only forks and spins)
     def invert(
         self,
         q: Tensor,
