@@ -26,9 +26,10 @@ predict-then-update loop, one sample per tick, in a single Python process, and m
 * ``update_us_max_hyp`` / ``update_us_max``: the longest single update with / without RPROP
   (splits and capacity growth included; nothing is preallocated); ``gc_us_*``: time Python's
   cyclic garbage collector ran inside the longest update (``gc.callbacks``);
-* ``rprop_streams``: held-out nMSE with RPROP vs fixed hyperparameters on every MuJoCo stream
-  (pusher, exo_arm, two_link_arm, seed 10), ``rprop_no_worse_all_streams``: RPROP <= fixed on
-  all of them and on the benchmark's own stream;
+* ``rprop_streams`` / ``rprop_own_stream``: held-out nMSE with RPROP vs fixed hyperparameters on
+  every MuJoCo stream (pusher, exo_arm, two_link_arm, seed 10) and on the benchmark's own stream,
+  each the mean over ``--rprop-tree-seeds`` seeds of the tree's random routing (paired; one seed
+  alone varies by 2-4 %), ``rprop_no_worse_all_streams``: RPROP <= fixed on all of them;
 * ``tree_depth_monotone_40k`` / ``update_us_median_monotone_40k``: a time input growing
   monotonically (40k samples), ``max_predict_ms_dense_point``: one prediction at a point holding
   ``--dense-n`` samples (at most ``max_active_leaves = 16`` leaves aggregated);
@@ -36,7 +37,7 @@ predict-then-update loop, one sample per tick, in a single Python process, and m
   ratios of the main timings to it, for comparisons across a shared machine's load.
 
 Defaults (aggregation gPoE, overlap 0.3, at most 6 leaves per prediction, RPROP cycling over the
-outputs with a Gaussian prior of std 0.3 on the log-hyperparameters, a step kept only if it
+outputs with a Gaussian prior of std 0.1 on the log-hyperparameters, a step kept only if it
 raises the leaf's log posterior) were chosen on
 development streams of other systems and seeds (see docs/loggp.md).
 
@@ -73,7 +74,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--rprop-systems", default="pusher,exo_arm,two_link_arm", help="MujocoResidualStream systems of the RPROP-vs-fixed rows")
     ap.add_argument("--rprop-seed", type=int, default=10, help="seed of those streams (settings were chosen on seeds 0-1)")
     ap.add_argument("--rprop-n", type=int, default=10_000, help="samples per RPROP-vs-fixed stream")
-    ap.add_argument("--hyper-prior-std", type=float, default=0.3, help="RPROP: std of the Gaussian prior on the log-hyperparameters around the fitted values (<= 0: none)")
+    ap.add_argument("--rprop-tree-seeds", type=int, default=3, help="tree seeds averaged in every RPROP-vs-fixed row (paired)")
+    ap.add_argument("--hyper-prior-std", type=float, default=0.1, help="RPROP: std of the Gaussian prior on the log-hyperparameters around the fitted values (<= 0: none; chosen on development streams, docs/loggp.md)")
     ap.add_argument("--preq-system", default="pusher", help="MujocoResidualStream system of the prequential section")
     ap.add_argument("--preq-seed", type=int, default=10, help="seed of that stream (development used seeds 0-1 of other systems)")
     ap.add_argument("--preq-n", type=int, default=20_000, help="prequential stream length")
@@ -338,11 +340,45 @@ def hyper_kwargs(args: argparse.Namespace) -> dict[str, object]:
     }
 
 
+def _rprop_rows(args: argparse.Namespace, X: torch.Tensor, Y: torch.Tensor, Xt: torch.Tensor, Yt: torch.Tensor,
+                base: dict[str, object], timed: bool) -> dict[str, object]:
+    """Held-out nMSE of fixed hyperparameters vs the RPROP schedule on one stream, over
+    ``--rprop-tree-seeds`` seeds of the tree's Bernoulli draws (paired: both models use the same
+    seed).  The tree itself is random (eq. (6)), and with fixed hyperparameters alone the nMSE
+    varies by 2-4 % between seeds, so one seed cannot tell a 1 % difference."""
+    row: dict[str, object] = {"n": int(X.shape[0]), "input_dim": int(X.shape[1])}
+    vals: dict[str, list[float]] = {"fixed": [], "rprop": []}
+    tmax = {"fixed": 0.0, "rprop": 0.0}
+    with BlasThreadLimit(1):
+        for r in range(args.rprop_tree_seeds):
+            for tag, kw in (("fixed", {}), ("rprop", hyper_kwargs(args))):
+                m = LoGGP(X.shape[1], Y.shape[1], **{**base, "seed": int(base["seed"]) + r}, **kw)  # type: ignore[arg-type]
+                if timed and r == 0:
+                    rows_x, rows_y = list(X.unbind(0)), list(Y.unbind(0))
+                    for k in range(X.shape[0]):
+                        t0 = time.perf_counter_ns()
+                        m.update(rows_x[k], rows_y[k])
+                        tmax[tag] = max(tmax[tag], (time.perf_counter_ns() - t0) * 1e-3)
+                else:
+                    m.update(X, Y)
+                vals[tag].append(nmse_np(m.predict(Xt)[0].numpy(), Yt))
+    ratios = np.asarray(vals["rprop"]) / np.asarray(vals["fixed"])
+    row["heldout_nmse_fixed"] = float(np.mean(vals["fixed"]))
+    row["heldout_nmse_rprop"] = float(np.mean(vals["rprop"]))
+    row["rprop_over_fixed"] = row["heldout_nmse_rprop"] / row["heldout_nmse_fixed"]  # type: ignore[operator]
+    row["rprop_over_fixed_per_seed"] = [float(v) for v in ratios]
+    row["tree_seeds"] = args.rprop_tree_seeds
+    if timed:
+        row["update_us_max_fixed"], row["update_us_max_rprop"] = tmax["fixed"], tmax["rprop"]
+    return row
+
+
 def rprop_section(args: argparse.Namespace) -> dict[str, object]:
     """Held-out nMSE with fixed hyperparameters vs the benchmark's RPROP schedule, one row per
     MuJoCo stream (``--rprop-systems``, seed ``--rprop-seed``, ``--rprop-n`` samples): same
-    fitted initial values, same settings otherwise.  Also the longest single update of each run
-    (capacity growth included: no slots are preallocated)."""
+    fitted initial values, same settings otherwise, averaged over ``--rprop-tree-seeds`` tree
+    seeds (paired).  Also the longest single update of each run's first seed (capacity growth
+    included: no slots are preallocated)."""
     rows: dict[str, dict[str, object]] = {}
     for system in args.rprop_systems.split(","):
         gen = MujocoResidualStream(system, seed=args.rprop_seed)
@@ -351,20 +387,7 @@ def rprop_section(args: argparse.Namespace) -> dict[str, object]:
         ls, sf, sn = fit_hyp(X, Y, args.seed)
         Xt, Yt = gen.random(args.n_test, t_max=n / args.rate, seed=args.rprop_seed + 1)
         base = {"n_bar": args.n_bar, "overlap_ratio": args.overlap, "aggregation": args.aggregation, "lengthscale": ls, "signal_std": sf, "noise_std": sn, "seed": args.seed, "max_active_leaves": args.max_active_leaves}
-        row: dict[str, object] = {"seed": args.rprop_seed, "n": n, "input_dim": gen.input_dim}
-        with BlasThreadLimit(1):
-            for tag, kw in (("fixed", {}), ("rprop", hyper_kwargs(args))):
-                m = LoGGP(gen.input_dim, gen.output_dim, **base, **kw)  # type: ignore[arg-type]
-                rows_x, rows_y = list(X.unbind(0)), list(Y.unbind(0))
-                tmax = 0.0
-                for k in range(n):
-                    t0 = time.perf_counter_ns()
-                    m.update(rows_x[k], rows_y[k])
-                    tmax = max(tmax, (time.perf_counter_ns() - t0) * 1e-3)
-                row["heldout_nmse_" + tag] = nmse_np(m.predict(Xt)[0].numpy(), Yt)
-                row["update_us_max_" + tag] = tmax
-        row["rprop_over_fixed"] = float(row["heldout_nmse_rprop"]) / float(row["heldout_nmse_fixed"])  # type: ignore[arg-type]
-        rows[system] = row
+        rows[system] = {"seed": args.rprop_seed, **_rprop_rows(args, X, Y, Xt, Yt, base, timed=True)}
     return {"streams": rows}
 
 
@@ -490,6 +513,8 @@ def main(argv: list[str] | None = None) -> dict[str, object]:
         m_fix_h = LoGGP(7, 2, **kw)  # type: ignore[arg-type]
         m_fix_h.update(X[:n_hyp], Y[:n_hyp])
         nmse_fix_h = nmse(m_fix_h.predict(Xt_h)[0], Yt_h)
+    # the same comparison averaged over tree seeds (the timed models above are seed args.seed)
+    own_row = _rprop_rows(args, X[:n_hyp], Y[:n_hyp], Xt_h, Yt_h, kw, timed=False)
 
     # exact GP on a random subset (peer, same hyperparameters)
     ns = min(args.exact_subset, args.n)
@@ -598,7 +623,8 @@ def main(argv: list[str] | None = None) -> dict[str, object]:
 
     rp = rprop_section(args)
     res["rprop_streams"] = rp["streams"]
-    res["rprop_over_fixed_max"] = max([nmse_hyp / nmse_fix_h] + [float(r["rprop_over_fixed"]) for r in rp["streams"].values()])  # type: ignore[union-attr]
+    res["rprop_own_stream"] = own_row
+    res["rprop_over_fixed_max"] = max([float(own_row["rprop_over_fixed"])] + [float(r["rprop_over_fixed"]) for r in rp["streams"].values()])  # type: ignore[union-attr, arg-type]
     res["rprop_no_worse_all_streams"] = bool(res["rprop_over_fixed_max"] <= 1.0)  # type: ignore[operator]
     res["update_us_max_all_streams"] = max([float(tu.max()), float(tuh.max())] + [float(r[k]) for r in rp["streams"].values() for k in ("update_us_max_fixed", "update_us_max_rprop")])  # type: ignore[union-attr]
     res["capacity_final"] = {"fixed": m.capacity, "rprop": mh.capacity}
@@ -655,10 +681,10 @@ def main(argv: list[str] | None = None) -> dict[str, object]:
     print("\nprequential (predict at x_k, then update), stream of another system:")
     for k, v in pq.items():
         print(f"  {k}: {v:.4g}" if isinstance(v, float) else f"  {k}: {v}")
-    print("\nheld-out nMSE, fixed hyperparameters vs RPROP (streams of other systems):")
+    print(f"\nheld-out nMSE, fixed hyperparameters vs RPROP, mean over {args.rprop_tree_seeds} tree seeds (paired):")
     print("| stream | fixed | RPROP | RPROP / fixed | longest update fixed / RPROP [us] |")
     print("|---|---|---|---|---|")
-    print(f"| two-link 7-D (benchmark stream, {n_hyp}) | {nmse_fix_h:.3e} | {nmse_hyp:.3e} | {nmse_hyp / nmse_fix_h:.3f} | |")
+    print(f"| two-link 7-D (benchmark stream, {n_hyp}) | {own_row['heldout_nmse_fixed']:.3e} | {own_row['heldout_nmse_rprop']:.3e} | {own_row['rprop_over_fixed']:.3f} | |")
     for k, r in rp["streams"].items():  # type: ignore[union-attr]
         print(f"| {k} seed {r['seed']} ({r['n']}) | {r['heldout_nmse_fixed']:.3e} | {r['heldout_nmse_rprop']:.3e} | {r['rprop_over_fixed']:.3f} | {r['update_us_max_fixed']:.0f} / {r['update_us_max_rprop']:.0f} |")
     print("\nsame data (held-out noise-free / noisy targets):")
