@@ -37,13 +37,16 @@ arguments are in ``EXPERIMENTS``): ``train/study.py`` (one participant, GP contr
 training and one test run), ``train/fes.py`` (40 s online session), ``train/lasa.py`` (``Sshape``,
 all three methods, 40 x 40 grid), ``train/networked.py`` (6 s of the low-bandwidth setting),
 ``train/lgp.py`` (one seed, 2 s runs, 10 fit steps). Table columns: 1 thread idle, 2 threads idle,
-ratio, the same with a core busy. ``--quick`` (meant for about 2 minutes; 10 min under ``nice`` at load 4-8): smaller sizes, one round, one
+ratio, 1 thread idle once more in another fresh child and the noise ratio of the two 1-thread
+runs (how far apart two identical runs land), then the same with a core busy. ``--quick`` (meant for about 2 minutes; 10 min under ``nice`` at load 4-8): smaller sizes, one round, one
 child per group (paths / experiments) instead of per item.
 
 Ends stdout with one JSON line ``{"bench": "threads", ...}``: the three metrics above,
 ``"experiments": {name: {"1": s, "2": s, "1_loaded": s, "2_loaded": s}}``,
 ``"worst_ratio_2_over_1_idle(_all)"``, ``"worst_ratio_2_over_1_loaded(_all)"`` (``_all``: over the
-metrics and the experiments section) and ``"loadavg"`` (start and end, 1/5/15 min).
+metrics and the experiments section), ``"noise_ratio_1_over_1_idle_max"``,
+``"idle_slower_beyond_noise"`` (items whose idle 2/1 ratio exceeds both 1 and their own 1/1
+noise ratio) and ``"loadavg"`` (start and end, 1/5/15 min).
 
     python benchmarks/threads.py [--quick] [--only NAMES|none] [--no-core] [--n 2000] [--steps 5]
                                  [--ticks 2000] [--reps 2] [--forced] [--hot-path-match]
@@ -459,15 +462,19 @@ def run_experiments(
                 proc = _busy_process(busy_cpu) if cond == "loaded" else None
                 try:
                     time.sleep(0.5 if proc else 0.05)
-                    for t in thread_counts:
-                        key = f"{t}" if cond == "idle" else f"{t}_loaded"
+                    # idle: the lowest count once more in a fresh child, after the others, for the
+                    # noise floor (same setting twice: how far apart two identical runs land)
+                    runs = [(t, f"{t}" if cond == "idle" else f"{t}_loaded") for t in thread_counts]
+                    if cond == "idle":
+                        runs.append((min(thread_counts), f"{min(thread_counts)}_repeat"))
+                    for t, key in runs:
                         r = _spawn_child(batch, t, reps, scale, hot_path_match, timeout)
                         for n in batch:
                             times[n].setdefault(key, []).extend(r["times"][n])
                             chosen[n][key] = r["hot_path_threads"][n]
                         blocks.append({"round": rnd, "items": batch, "condition": key, "load_avg_1min": r["load_avg_1min"],
                                        "other_runnable_tasks": r["other_runnable_tasks"]})
-                        log(f"  round {rnd} {cond:6s} threads={t}: " + ", ".join(f"{n} {min(r['times'][n]):.3f} s" for n in batch)
+                        log(f"  round {rnd} {cond:6s} threads={key}: " + ", ".join(f"{n} {min(r['times'][n]):.3f} s" for n in batch)
                             + f" | load {r['load_avg_1min']:.2f}, other runnable {r['other_runnable_tasks']}")
                 finally:
                     if proc is not None:
@@ -477,19 +484,25 @@ def run_experiments(
     lo, hi = str(min(thread_counts)), str(max(thread_counts))
     ratios = {n: {c: round(d[hi + sfx] / d[lo + sfx], 3) for c, sfx in (("idle", ""), ("loaded", "_loaded"))
                   if hi + sfx in d and lo + sfx in d} for n, d in best.items()}
+    for n, d in best.items():  # noise floor: the same thread count in two fresh children, idle
+        if lo + "_repeat" in d and lo in d:
+            ratios[n]["noise_idle"] = round(max(d[lo + "_repeat"] / d[lo], d[lo] / d[lo + "_repeat"]), 3)
     return {"experiments": best, "ratios": ratios, "blocks": blocks, "hot_path_threads": chosen,
             "all_runs": {n: {k: [round(x, 4) for x in v] for k, v in d.items()} for n, d in times.items()}}
 
 
 def print_table(best: dict[str, dict[str, float]], thread_counts: Sequence[int], log: Callable[[str], None] = print) -> None:
     lo, hi = str(min(thread_counts)), str(max(thread_counts))
-    log(f"{'path [s]':26s} {lo + ' thr idle':>11s} {hi + ' thr idle':>11s} {'ratio':>6s} "
+    log(f"{'path [s]':26s} {lo + ' thr idle':>11s} {hi + ' thr idle':>11s} {'ratio':>6s} {lo + ' again':>8s} {'noise':>6s} "
         f"{lo + ' thr loaded':>13s} {hi + ' thr loaded':>13s} {'ratio':>6s}")
     for n, d in best.items():
         cells = []
         for sfx, w in (("", 11), ("_loaded", 13)):
             a, b = d.get(lo + sfx, math.nan), d.get(hi + sfx, math.nan)
             cells.append(f"{a:{w}.3f} {b:{w}.3f} {b / a:6.2f}")
+            if not sfx:
+                r = d.get(lo + "_repeat", math.nan)
+                cells.append(f"{r:8.3f} {max(r / a, a / r):6.2f}")
         log(f"{n:26s} " + " ".join(cells))
 
 
@@ -731,6 +744,10 @@ def main() -> None:
                                      "hot_path_threads": res["hot_path_threads"], "blocks": res["blocks"],
                                      "all_runs": res["all_runs"], "hot_path_match": args.hot_path_match,
                                      "argv": {n: EXPERIMENTS[n][1][scale] for n in items if n in EXPERIMENTS}}
+        noise = [r["noise_idle"] for r in res["ratios"].values() if "noise_idle" in r]
+        out["noise_ratio_1_over_1_idle_max"] = round(max(noise), 3) if noise else None
+        out["idle_slower_beyond_noise"] = sorted(n for n, r in res["ratios"].items()
+                                                 if "idle" in r and "noise_idle" in r and r["idle"] > max(r["noise_idle"], 1.0))
     out["worst_ratio_2_over_1_idle_all"] = round(max(w_idle_all), 3) if w_idle_all else None
     out["worst_ratio_2_over_1_loaded_all"] = round(max(w_loaded_all), 3) if w_loaded_all else None
     out["loadavg"] = {"start": load_start, "end": [round(x, 2) for x in os.getloadavg()]}
