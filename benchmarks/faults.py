@@ -1057,6 +1057,36 @@ def latency_cliffs(args: argparse.Namespace) -> Iterator[Row]:
         across = abs(float(md.predict(x0 + 1e-9)[0]) - float(md.predict(x0 - 1e-9)[0]))
         yield {"name": "dense_point_1e5_continuity", "passed": jumps[1e-9] < 1e-6 and jumps[1e-12] < 1e-6,
                "mean_jump_1e-9": jumps[1e-9], "mean_jump_1e-12": jumps[1e-12], "jump_across_x0_2e-9": across, "mean": round(mu_c, 6)}
+        # many leaves overlapping one point: 1e5 samples in a ball of radius ~1e-6 with wide ramps
+        # (exact duplicates no longer split, so this is the case where the top-K bound bites)
+        gb = torch.Generator().manual_seed(1)
+        Xb = x0 + 1e-6 * torch.randn(args.dense_n, 2, generator=gb, dtype=F64)
+        mb = LoGGP(2, 1, n_bar=100, overlap_ratio=1.0, noise_std=0.1)
+        t0 = time.perf_counter()
+        mb.update(Xb, Yd)
+        build_b = time.perf_counter() - t0
+        Kb = mb.max_active_leaves
+        tb, tb_all = [], []
+        for i in range(20):
+            t0 = time.perf_counter()
+            mb.predict(x0)
+            tb.append((time.perf_counter() - t0) * 1e3)
+            if i % 2 == 0:
+                mb.max_active_leaves = None
+                t0 = time.perf_counter()
+                mb.predict(x0)
+                tb_all.append((time.perf_counter() - t0) * 1e3)
+                mb.max_active_leaves = Kb
+        used_b, act_b = len(mb._pred_weights(x0.numpy())), len(mb.active_leaves(x0))
+        mu_b = float(mb.predict(x0)[0])
+        jb = {eps: max(abs(float(mb.predict(x0 + eps)[0]) - mu_b), abs(float(mb.predict(x0 - eps)[0]) - mu_b)) for eps in (1e-9, 1e-12)}
+        yield {"name": "dense_ball_1e5_latency", "passed": used_b <= Kb and act_b > Kb and float(np.median(tb)) < float(np.median(tb_all)),
+               "samples": mb.num_samples, "leaves": mb.num_leaves, "active_leaves": act_b, "leaves_aggregated": used_b, "K": Kb,
+               "max_predict_ms": round(max(tb), 3), "median_predict_ms": round(float(np.median(tb)), 3),
+               "median_predict_ms_all_leaves": round(float(np.median(tb_all)), 2), "build_s": round(build_b, 2)}
+        # eq. (6) ramps about 1e-6 wide: the mean may move at that scale, but must vanish with the step (Lipschitz)
+        yield {"name": "dense_ball_1e5_continuity", "passed": jb[1e-12] <= 1e-2 * jb[1e-9] + 1e-9,
+               "mean_jump_1e-9": jb[1e-9], "mean_jump_1e-12": jb[1e-12]}
         # continuity at split boundaries with a truncation that bites (K = 2)
         g = torch.Generator().manual_seed(4)
         X = torch.rand(400, 2, generator=g, dtype=F64) * 4 - 2
@@ -1179,7 +1209,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     out: dict[str, Any] = {"bench": "faults", "scenarios": len(rows)}
     for c in COUNTS:
         out[c] = int(sum(int(r.get(c, 0)) for r in rows))
-    out["max_predict_ms_dense_point"] = pick("dense_point_1e5_latency", "max_predict_ms")
+    out["max_predict_ms_dense_point"] = max(pick("dense_point_1e5_latency", "max_predict_ms"), pick("dense_ball_1e5_latency", "max_predict_ms"))
     out["tree_depth_monotone_40k"] = pick("monotone_time_40k", "tree_depth")
     out["update_us_median_monotone_40k"] = pick("monotone_time_40k", "update_us_median")
     out["loadavg"] = [round(v, 2) for v in os.getloadavg()]

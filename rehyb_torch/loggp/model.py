@@ -1754,25 +1754,21 @@ class LoGGP(nn.Module):
         return bool((X == x).all())
 
     def _replace_oldest(self, s: int, x: Any, y: Any) -> None:
-        """Sliding window at a full one-point leaf: drop its oldest sample, append ``(x, y)`` and
-        refactorise the leaf (O(n_bar^3 / 3), no split, no hyperparameter step).  The dropped
-        sample is counted in :attr:`num_discarded`; if the factor fails the sample is refused and
-        the leaf is exactly as before."""
+        """Sliding window at a full one-point leaf: drop its oldest sample and append ``(x, y)``.
+
+        All inputs of the leaf are equal, so its kernel matrix ``K~ = sigma_f^2 1 1^T +
+        sigma_n^2 I`` and hence its Cholesky factors are unchanged; only ``z = L^{-1} y`` is
+        recomputed (one triangular solve per output, O(n_bar^2)).  No split, no hyperparameter
+        step.  The dropped sample is counted in :attr:`num_discarded`.
+        """
         a = self._a
         n = self._cnt[s]
-        old = (self._be.copy(a["X"][s, :n]), self._be.copy(a["Y"][s, :n]))
-        a["X"][s, : n - 1] = old[0][1:]
-        a["Y"][s, : n - 1] = old[1][1:]
-        a["X"][s, n - 1] = x
+        a["Y"][s, : n - 1] = self._be.copy(a["Y"][s, 1:n])
         a["Y"][s, n - 1] = y
-        if not self._refactor(s):
-            a["X"][s, :n], a["Y"][s, :n] = old
-            if not self._refactor(s):  # pragma: no cover - the old data factorised before
-                raise RuntimeError("LoGGP: could not restore a leaf after a refused replacement")
-            a["meta"][4] += 1
-            warnings.warn("LoGGP: sample refused, the one-point leaf could not be refactorised; the model is unchanged", RuntimeWarning, stacklevel=4)
-            return
+        Yt = a["Y"][s, :n].T
+        a["z"][s, :, :n] = self._be.solve_all(s, n, Yt.copy() if self._be.is_numpy else Yt.clone())
         a["meta"][3] += 1
+        self._st["ver"] += 1
         st = self._st
         if st["touched"] or a["meta"][5] or self._release:  # growth in progress: copy this slot too
             st["touched"].append(s)

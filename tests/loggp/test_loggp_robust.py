@@ -162,13 +162,14 @@ def test_dense_point_prediction_is_bounded_and_sensible() -> None:
     assert torch.allclose(mb[:, 0], mu.expand(6), atol=1e-12)
 
 
-def test_one_point_leaf_keeps_a_window_instead_of_splitting() -> None:
+@pytest.mark.parametrize("backend", ["numpy", "torch"])
+def test_one_point_leaf_keeps_a_window_instead_of_splitting(backend: str) -> None:
     """Exact duplicates beyond n_bar: one leaf holding the n_bar most recent samples (oracle:
     the closed-form GP posterior at n identical inputs), no tie between leaves, eq. (6) continuous."""
     x0 = torch.tensor([0.3, -0.2], dtype=F64)
     g = torch.Generator().manual_seed(3)
     Y = 1.0 + 0.1 * torch.randn(5000, 1, generator=g, dtype=F64)
-    m = LoGGP(2, 1, n_bar=20, overlap_ratio=0.1, signal_std=1.0, noise_std=0.1, max_active_leaves=8)
+    m = LoGGP(2, 1, n_bar=20, overlap_ratio=0.1, signal_std=1.0, noise_std=0.1, max_active_leaves=8, backend=backend)  # type: ignore[arg-type]
     m.update(x0.expand(5000, 2), Y)
     assert m.num_leaves == 1 and m.num_samples == 20 and m.num_discarded == 4980
     assert torch.equal(m.export_leaf(0)["Y"], Y[-20:])
