@@ -18,6 +18,7 @@ from rehyb_torch.lagrangian import (
     lagrangian_operator,
     torque_kernel,
 )
+from rehyb_torch.lagrangian.kernels import equilibrium_cov, potential_gamma_cov
 
 DT = torch.float64
 
@@ -142,11 +143,11 @@ def test_noise_compensation_exact_matches_kernel_implied_inertia_covariance() ->
 def test_equilibrium_covariance_closed_form() -> None:
     """K_0 of eq. (19) for the metric gravity kernel is sigma_G^2 diag(1, Lambda_G) (proof of Thm. 2)."""
     m = LagrangianGP(2, gravity_std=1.7, gravity_lengthscale=[1.6, 2.7])
-    K0 = m._K0(m._hyper(), torch.zeros(1)).detach()
+    K0 = equilibrium_cov(m._hyper(), 2, torch.zeros(1)).detach()
     expected = 1.7**2 * torch.diag(torch.tensor([1.0, 1 / 1.6**2, 1 / 2.7**2]))
     torch.testing.assert_close(K0, expected, rtol=1e-12, atol=1e-14)
     # cross-covariance Cov(V(q), gamma_0) = [k(q, 0), Lambda_G q k(q, 0)] (eq. (21a))
     q = torch.tensor([0.4, -0.2])
-    c = m._gamma_cov(m._hyper(), q).detach()
+    c = potential_gamma_cov(m._hyper(), q).detach()
     k0 = 1.7**2 * math.exp(-0.5 * (0.4**2 / 1.6**2 + 0.2**2 / 2.7**2))
     torch.testing.assert_close(c, torch.tensor([k0, 0.4 / 1.6**2 * k0, -0.2 / 2.7**2 * k0]), rtol=1e-12, atol=1e-14)

@@ -227,8 +227,9 @@ def test_posterior_and_covariance_match_numpy_solve(small_model) -> None:
         ref = m0 + ks @ np.linalg.solve(K, r)
         np.testing.assert_allclose(tau[b].detach().numpy(), ref, rtol=1e-6, atol=1e-6)  # jitter
         from rehyb_torch.lagrangian import torque_kernel
+        from rehyb_torch.lagrangian.kernels import k_L
 
-        kxx = torque_kernel(lambda a, c: m._kL(h, a, c), z, w, z, w).detach().numpy()
+        kxx = torque_kernel(lambda a, c: k_L(h, a, c), z, w, z, w).detach().numpy()
         ref_cov = kxx - ks @ np.linalg.solve(K, ks.T)
         np.testing.assert_allclose(cov[b].detach().numpy(), ref_cov, rtol=1e-6, atol=1e-8)
         assert np.linalg.eigvalsh(ref_cov).min() > -1e-8
