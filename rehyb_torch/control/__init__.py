@@ -1,5 +1,7 @@
 """Model-based controllers: computed torque + PD + learned feedforward (paper 1 eqs. (13)-(15)),
-feedback linearisation (paper 3 eq. (19)), saturation and the gain presets of paper 1 Table I.
+feedback linearisation (paper 3 eq. (19)), saturation and the gain presets of paper 1 Table I;
+the one closed-loop driver of every experiment (:func:`run_episode`, :class:`Policy`,
+:class:`Transition`; ``rehyb_torch.control.loop``).
 
 ``rehyb_torch.control.online_learning`` (the paper 1 online-learning loop) is maintained by the
 study area and imported explicitly.
@@ -14,14 +16,20 @@ from rehyb_torch.control.ctc import (
     split_observation,
 )
 from rehyb_torch.control.gains import GAINS_TABLE_I, PDGains
+from rehyb_torch.control.loop import EpisodeResult, Policy, Transition, evaluate_policy, run_episode
 
 __all__ = [
     "CTCPD",
+    "EpisodeResult",
     "MAX_ABS_INPUT",
     "FeedbackLinearization",
     "GAINS_TABLE_I",
     "PDGains",
+    "Policy",
+    "Transition",
     "default_features",
+    "evaluate_policy",
+    "run_episode",
     "saturate",
     "split_observation",
 ]
