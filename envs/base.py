@@ -30,12 +30,17 @@ Spaces (``d`` = number of joints, ``D = 5 d + 1``):
   reset (the previous episode, its RNG and the simulation stay as they were).
 
 The human interaction ``f_i`` (:mod:`rehyb_envs.patients`) and the action are held constant over
-one control interval (zero-order hold) while MuJoCo integrates ``n_substeps`` device steps;
-``info["qdd"]`` is the mean acceleration over that interval ``(qd_{k+1} - qd_k) / dt``, i.e. what a
-device obtains by numerical differentiation (paper 1 Assumption 2). It pairs with the *previous*
-observation's ``q, qd`` and the action just applied, so ``u - u_hat(q_k, qd_k, qdd)`` is the
-learning label of paper 1 eq. (12); ``info["human_force"]`` is the true ``f_i`` (for validation
-only, never for control).
+one control interval (zero-order hold) while MuJoCo integrates ``n_substeps`` device steps.
+
+**The finished transition** is in the ``info`` of every ``step``, so a learner needs no one-tick
+buffer (:func:`rehyb_torch.control.run_episode` hands it out as a ``Transition``):
+``info["q_prev"]``, ``info["qd_prev"]`` ``[d]`` (float64, noise free) are the state the step started
+from (the previous observation's ``q, qd``), ``info["u"]`` ``[d]`` the force applied over the step
+(after clipping) and ``info["qdd"]`` ``[d]`` the mean acceleration over it ``(qd_{k+1} - qd_k) /
+dt``, i.e. what a device obtains by numerical differentiation (paper 1 Assumption 2); so
+``u - u_hat(q_prev, qd_prev, qdd)`` is the learning label of paper 1 eq. (12). After ``reset``
+``q_prev, qd_prev`` are the start state and ``u = qdd = 0``. ``info["human_force"]`` is the true
+``f_i`` (for validation only, never for control).
 """
 
 from __future__ import annotations
@@ -272,8 +277,8 @@ class RehybMujocoEnv(_NormalisedSpec, gym.Env):
         q_ref, qd_ref, qdd_ref = self._ref
         return np.concatenate([self.data.qpos, self.data.qvel, q_ref, qd_ref, qdd_ref, [self._t]]).astype(self.obs_dtype)
 
-    def _info(self, u: np.ndarray, qdd: np.ndarray, f_i: np.ndarray, clipped: bool, failure: bool,
-              rt: float, re: float, rf: float, ra: float) -> dict[str, Any]:
+    def _info(self, q_prev: np.ndarray, qd_prev: np.ndarray, u: np.ndarray, qdd: np.ndarray, f_i: np.ndarray,
+              clipped: bool, failure: bool, rt: float, re: float, rf: float, ra: float) -> dict[str, Any]:
         q_ref, qd_ref, qdd_ref = self._ref
         e = self.data.qpos - q_ref
         return {
@@ -282,6 +287,7 @@ class RehybMujocoEnv(_NormalisedSpec, gym.Env):
             "participant_id": self.participant.participant_id,
             "failure": bool(failure),
             "q_ref": q_ref.copy(), "qd_ref": qd_ref.copy(), "qdd_ref": qdd_ref.copy(),
+            "q_prev": q_prev, "qd_prev": qd_prev,
             "qdd": qdd, "u": u, "human_force": f_i, "action_clipped": bool(clipped), "time": self._t,
             "reward_alive": ra, "reward_tracking": rt, "reward_effort": re, "reward_failure": rf,
         }
@@ -312,7 +318,8 @@ class RehybMujocoEnv(_NormalisedSpec, gym.Env):
         self._last_u = np.zeros(self.dof)
         self._done = False
         z = np.zeros(self.dof)
-        return self._obs(), self._info(z, z.copy(), z.copy(), False, False, 0.0, 0.0, 0.0, 0.0)
+        return self._obs(), self._info(np.array(self.data.qpos), np.array(self.data.qvel), z, z.copy(), z.copy(),
+                                       False, False, 0.0, 0.0, 0.0, 0.0)
 
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict]:
         if self._done:
@@ -322,7 +329,7 @@ class RehybMujocoEnv(_NormalisedSpec, gym.Env):
         clipped = not np.array_equal(uc, u)
         d = self.data
         q_ref, qd_ref, _ = self._ref
-        qd_prev = d.qvel.copy()
+        q_prev, qd_prev = d.qpos.copy(), d.qvel.copy()
         f_i = self.participant.interaction(d.qpos, d.qvel, q_ref, qd_ref, self._t, self.dt, self._human, self.np_random)
         d.ctrl[:] = uc
         d.qfrc_applied[:] = -f_i
@@ -344,7 +351,7 @@ class RehybMujocoEnv(_NormalisedSpec, gym.Env):
         ra = self.step_cost_max
         rf = -(self.failure_penalty + self._n_steps * self.step_cost_max) if failure else 0.0
         self._done = failure or truncated
-        info = self._info(uc, qdd, f_i, clipped, failure, rt, re, rf, ra)
+        info = self._info(q_prev, qd_prev, uc, qdd, f_i, clipped, failure, rt, re, rf, ra)
         # max(., 0): the three bounded terms sum to >= 0 exactly, also after float rounding
         return self._obs(), float(max(ra + rt + re, 0.0) + rf), bool(failure), bool(truncated), info
 

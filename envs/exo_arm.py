@@ -83,6 +83,12 @@ class ExoArm4Env(RehybMujocoEnv):
         or the state turns non-finite; ``truncated`` after the reference (2 s ramp + ``repetitions``
         ellipse periods of 6 s: 61,000 steps at 1 kHz).
 
+    Transition info:
+        Every ``step``'s ``info`` holds the finished transition (:mod:`rehyb_envs.base`): ``q_prev``,
+        ``qd_prev`` ``[4]`` the state the step started from, ``u`` ``[4]`` the torque applied over it
+        (after clipping) and ``qdd`` ``[4]`` the mean acceleration over it; the label of paper 1
+        eq. (12) is ``u - u_hat(q_prev, qd_prev, qdd)``.
+
     Arguments:
         participant: ``None`` or a 4-DoF joint-space participant, or the JSON forms ``"none"``,
             ``{"seed": s, "index": i}`` (joint-space participants).

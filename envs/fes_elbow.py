@@ -93,6 +93,14 @@ class FESElbowEnv(_NormalisedSpec, gym.Env):
         Truncated after the therapy session of ``session_duration`` seconds (9,000 steps at 50 Hz by
         default); ``terminated`` is always False (the joint limit is anatomical and soft).
 
+    Transition info:
+        Every ``step``'s ``info`` holds the finished transition: ``u`` ``[1]`` (and ``stimulation``,
+        a float) the stimulation applied over the step after clipping [mA], and ``qdd`` the angular
+        acceleration measured *at the new observation's* (noisy) state ``q, qd = obs[0], obs[1]``
+        [rad/s^2] (an IMU reading; it pairs with the new observation, not with the previous one as in
+        :mod:`rehyb_envs.base`), so a controller learns from ``(obs, info["qdd"])`` of one step alone.
+        The noise-free state is not handed out (only what a clinician could measure).
+
     Arguments:
         muscle: hidden muscle parameters (:class:`MuscleParams` or a dict of its fields, the JSON
             form); default nominal, or drawn with :func:`sample_muscle_params` when ``patient_seed`` is given.

@@ -55,6 +55,12 @@ class ManipulandumEnv(RehybMujocoEnv):
         safety shutdown, ``info["failure"]``) or the state turns non-finite; ``truncated`` after the
         reference (2 s ramp + ``repetitions`` laps of ``lap_time`` s: 10,200 steps at 200 Hz).
 
+    Transition info:
+        Every ``step``'s ``info`` holds the finished transition (:mod:`rehyb_envs.base`): ``q_prev``,
+        ``qd_prev`` ``[2]`` the state the step started from, ``u`` ``[2]`` the rail force applied over it
+        (after clipping) and ``qdd`` ``[2]`` the mean acceleration over it; the label of paper 1
+        eq. (12) is ``u - u_hat(q_prev, qd_prev, qdd)``.
+
     Arguments:
         participant: a :class:`~rehyb_envs.patients.Participant` (``None``: the surrogate participant;
             :func:`~rehyb_envs.patients.no_participant` for the device alone), or its JSON form

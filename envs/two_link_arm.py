@@ -54,6 +54,12 @@ class TwoLinkArmEnv(RehybMujocoEnv):
         ``terminated`` only when the state turns non-finite (no joint limits); ``truncated`` after
         ``duration`` seconds (4 pi s: 12,566 steps at 1 kHz).
 
+    Transition info:
+        Every ``step``'s ``info`` holds the finished transition (:mod:`rehyb_envs.base`): ``q_prev``,
+        ``qd_prev`` ``[2]`` the state the step started from, ``u`` ``[2]`` the torque applied over it
+        (after clipping) and ``qdd`` ``[2]`` the mean acceleration over it; the label of paper 1
+        eq. (12) is ``u - u_hat(q_prev, qd_prev, qdd)``.
+
     Arguments:
         participant: ``None`` (no human) or a 2-DoF joint-space participant, or the JSON forms
             ``"none"``, ``{"seed": s, "index": i}`` (joint-space participants).
