@@ -1,7 +1,9 @@
 """Closed-loop experiment of paper 3 Sec. V: feedback-linearising control (19) with a networked LoG-GP.
 
 The plant is simulated directly with MuJoCo at 1 kHz (``mj_step`` with the control torque in
-``qfrc_applied``), bypassing the gym wrapper for speed. Per step:
+``qfrc_applied``; :class:`PlantEnv`, a thin env without the gymnasium wrappers, for speed) and
+driven by the library's one closed-loop driver :func:`rehyb_torch.control.run_episode` with the
+:class:`FeedbackLinearisingPolicy`. Per step:
 
     x = [q, qd];  M = M(q) (known input gain g = M^{-1}, Assumption 3)
     u = M (qdd_ref - mu(x) + nu),   nu = -k_c (lambda e_q + e_qd)             (eq. (19))
@@ -36,7 +38,9 @@ __all__ = [
     "PAPER_T_S",
     "TABLE_I",
     "ExperimentSetup",
+    "FeedbackLinearisingPolicy",
     "MujocoPlant",
+    "PlantEnv",
     "RunResult",
     "SettingTask",
     "estimate_lipschitz_f",
@@ -89,6 +93,7 @@ class MujocoPlant:
         if qd0 is not None:
             self.data.qvel[:] = qd0
         self.data.ctrl[:] = 0.0
+        self.q0, self.qd0 = self.data.qpos.copy(), self.data.qvel.copy()
         self.dt = float(self.model.opt.timestep)
         self._M = np.zeros((self.n, self.n))
 
@@ -196,86 +201,185 @@ class RunResult:
     summary: dict[str, Any] = field(default_factory=dict)
 
 
+class PlantEnv:
+    """The plant as an env for :func:`rehyb_torch.control.run_episode` (gymnasium API, duck-typed).
+
+    Observation ``[5 n + 1]``: ``[q, qd, q_ref, qd_ref, qdd_ref, t]`` (true state, reference at
+    ``t = k dt``, ``dt`` the plant's timestep). Action: joint torques ``u [n]`` (``qfrc_applied``,
+    no saturation). Reward: 0 (the experiment reports tracking errors). ``terminated`` when the
+    state turns non-finite (``info["failure"]``), ``truncated`` after ``round(horizon / dt)`` steps.
+    ``info`` of every step holds the finished transition: ``q_prev``, ``qd_prev`` (the state it
+    started from), ``u`` (the torque applied) and ``qdd`` (the acceleration MuJoCo used in the step,
+    ``qdd = f(x) + M^{-1} u``), plus ``time`` (of the new observation) and ``failure``.
+    ``reset`` restores the plant's start state ``plant.q0, plant.qd0``.
+    """
+
+    def __init__(self, plant: MujocoPlant, reference: Any, horizon: float) -> None:
+        if not (math.isfinite(horizon) and horizon > 0):
+            raise ValueError(f"horizon must be a positive number of seconds, got {horizon}")
+        self.plant, self.reference, self.horizon = plant, reference, float(horizon)
+        self.unwrapped = self
+        self.dt = plant.dt
+        self.n_steps = round(horizon / plant.dt)
+        self._k = 0
+
+    def _obs(self, t: float) -> np.ndarray:
+        q_ref, qd_ref, qdd_ref = self.reference(t)
+        d = self.plant.data
+        return np.concatenate([d.qpos, d.qvel, q_ref, qd_ref, qdd_ref, [t]])
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict[str, Any]]:
+        p = self.plant
+        p._mj.mj_resetData(p.model, p.data)
+        p.data.qpos[:], p.data.qvel[:] = p.q0, p.qd0
+        self._k = 0
+        q, qd = p.state()
+        return self._obs(0.0), {"q_prev": q, "qd_prev": qd, "u": np.zeros(p.n), "qdd": np.zeros(p.n), "time": 0.0,
+                                "failure": False}
+
+    def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        u = np.asarray(action, dtype=np.float64)
+        if u.shape != (self.plant.n,):
+            raise ValueError(f"action must be joint torques of shape ({self.plant.n},), got {u.shape}")
+        q, qd = self.plant.state()
+        qdd = self.plant.step(u)
+        self._k += 1
+        t = self._k * self.dt
+        failure = not bool(np.all(np.isfinite(self.plant.data.qpos)))
+        info = {"q_prev": q, "qd_prev": qd, "u": u, "qdd": qdd, "time": t, "failure": failure}
+        return self._obs(t), 0.0, failure, (not failure) and self._k >= self.n_steps, info
+
+
+class FeedbackLinearisingPolicy:
+    """Control law (19) with a networked LoG-GP (or none) as a :class:`rehyb_torch.control.Policy`.
+
+    ``act``: the measured state ``x = [q, qd] + N(0, state_noise^2)`` (Table I's sigma_x; drawn from
+    the policy's own generator, so the run is seeded by ``seed`` alone), ``model.tick(t)``, the local
+    prediction ``mu(x)`` (eq. (13)) and ``u = M(q) (qdd_ref - mu + nu)`` (eq. (19)) with the known
+    input gain ``M(q)`` of ``dynamics`` at the true angle (Assumption 3). ``observe``: every
+    ``every`` steps the training pair ``(x, y = qdd - M^{-1} u + eps)``, ``eps ~ N(0, noise_y^2)``
+    (Assumption 2), from the transition's ``qdd`` and applied ``u``, paired with the ``x`` this
+    policy measured for that step (kept from ``act``: the measurement noise is the policy's).
+    ``check_agreement_every = k > 0`` compares the local prediction (13) with the full-tree
+    prediction (8) every ``k`` steps (``agree_num / agree_den``). ``pred_s``: wall time of every
+    prediction [s].
+    """
+
+    def __init__(self, model: NetworkedLoGGP | None, dynamics: Any, n: int, k_c: float = 400.0, lam: float = 1.0,
+                 every: int = 10, noise_y: float = 0.05, state_noise: float = 0.0, seed: int = 0,
+                 check_agreement_every: int = 0) -> None:
+        if not callable(getattr(dynamics, "inertia_np", None)) or getattr(dynamics, "dof", None) != n:
+            raise ValueError(f"dynamics must provide inertia_np(q) for the plant's {n} dofs "
+                             f"(rehyb_torch.dynamics.load_dynamics), got {type(dynamics).__name__}")
+        if every < 1:
+            raise ValueError(f"every must be >= 1 control steps, got {every}")
+        self.model, self.dynamics, self.n = model, dynamics, n
+        self.k_c, self.lam, self.every = k_c, lam, every
+        self.noise_y, self.state_noise, self.seed = noise_y, state_noise, seed
+        self.check_agreement_every = check_agreement_every
+        self.reset()
+
+    def reset(self, seed: int | None = None) -> None:
+        """Restart the measurement-noise generator (from the constructor's ``seed``) and the counters."""
+        self.gen = torch.Generator().manual_seed(self.seed)
+        self._k = 0
+        self._x: torch.Tensor | None = None
+        self._M: np.ndarray | None = None
+        self.agree_num = self.agree_den = 0
+        self.pred_s: list[float] = []
+
+    def act(self, obs: np.ndarray, info: Any) -> np.ndarray:
+        n, t = self.n, float(info["time"])
+        q, qd, q_ref, qd_ref, qdd_ref = (obs[i * n:(i + 1) * n] for i in range(5))
+        if self.state_noise > 0:
+            nz = self.state_noise * torch.randn(2 * n, generator=self.gen, dtype=torch.float64).numpy()
+            qm, qdm = q + nz[:n], qd + nz[n:]
+        else:
+            qm, qdm = q, qd
+        x = torch.from_numpy(np.concatenate([qm, qdm]))
+        M = self.dynamics.inertia_np(q)  # known input gain M(q) (Assumption 3), CRBA of the plant's MJCF
+        model = self.model
+        if model is not None:
+            model.tick(t)
+            t0 = time.perf_counter()
+            mu_t, _ = model.predict(x)
+            self.pred_s.append(time.perf_counter() - t0)
+            mu = mu_t.numpy()
+            if self.check_agreement_every and self._k % self.check_agreement_every == 0:
+                full, _ = model.predict_full(x)
+                self.agree_den += 1
+                self.agree_num += int(torch.allclose(mu_t, full, rtol=0, atol=1e-10))
+        else:
+            mu = np.zeros(n)
+        self._k += 1
+        self._x, self._M = x, M
+        return feedback_linearising_control(M, mu, qm, qdm, q_ref, qd_ref, qdd_ref, self.k_c, self.lam)
+
+    def observe(self, tr: Any) -> None:
+        if self.model is None or tr.terminated or tr.step % self.every != 0:
+            return
+        y = tr.qdd - np.linalg.solve(self._M, tr.action) + self.noise_y * torch.randn(
+            self.n, generator=self.gen, dtype=torch.float64).numpy()
+        self.model.observe(self._x, torch.from_numpy(y), tr.time)
+
+
 def run_closed_loop(name: str, plant: MujocoPlant, reference: Any, model: NetworkedLoGGP | None, horizon: float,
                     k_c: float = 400.0, lam: float = 1.0, tau: float = 0.01, noise_y: float = 0.05,
                     state_noise: float = 0.0, seed: int = 0, record_every: int = 10,
                     check_invariants: bool = False, check_agreement_every: int = 0,
                     progress: Callable[[int], None] | None = None, dynamics: Any = None) -> RunResult:
-    """Simulate ``horizon`` seconds at the plant's timestep (1 kHz) with control law (19).
+    """Simulate ``horizon`` seconds at the plant's timestep (1 kHz) with control law (19): the
+    :class:`FeedbackLinearisingPolicy` on the :class:`PlantEnv` through :func:`rehyb_torch.control.run_episode`.
 
     ``dynamics``: the controller's known model, anything with ``dof`` and ``inertia_np(q [n]) ->
     M [n, n]`` (default ``load_dynamics(plant.xml_path, "pinocchio")``, the plant's MJCF); ``M`` is
     evaluated at the plant's angle ``q`` (the input gain of Assumption 3 is known exactly; state
     noise enters the feedback law and the learner only).
-    ``model=None`` is the no-learning baseline (mu = 0). ``check_invariants`` verifies at every
-    step that the local memory is within M_bar and that every accepted sample id is in exactly one
-    place (raises AssertionError otherwise; the id check runs after every step in which data moved,
-    which is equivalent since nothing moves otherwise); ``check_agreement_every = k > 0`` compares the local
-    prediction (13) with the full-tree prediction (8) numerically every ``k`` steps.
+    ``model=None`` is the no-learning baseline (mu = 0). Every ``record_every`` steps the time, the
+    tracking error ``||q - q_ref||`` before the step and the local memory after it are recorded.
+    ``check_invariants`` verifies at every step that the local memory is within M_bar and that every
+    accepted sample id is in exactly one place (raises AssertionError otherwise; the id check runs
+    after every step in which data moved, which is equivalent since nothing moves otherwise);
+    ``check_agreement_every = k > 0`` compares the local prediction (13) with the full-tree
+    prediction (8) numerically every ``k`` steps. Raises ``FloatingPointError`` if the simulation diverges.
     """
-    gen = torch.Generator().manual_seed(seed)
-    dt = plant.dt
-    n_steps = round(horizon / dt)
-    every = max(1, round(tau / dt))
-    n = plant.n
+    from rehyb_torch.control.loop import run_episode
+
     if dynamics is None:
         from rehyb_torch.dynamics import load_dynamics
 
         dynamics = load_dynamics(plant.xml_path, backend="pinocchio")
-    if not callable(getattr(dynamics, "inertia_np", None)) or getattr(dynamics, "dof", None) != n:
-        raise ValueError(f"dynamics must provide inertia_np(q) for the plant's {n} dofs "
-                         f"(rehyb_torch.dynamics.load_dynamics), got {type(dynamics).__name__}")
-    ts, errs, mems = [], [], []
-    max_mem = 0
-    agree_num = agree_den = 0
-    last_events = -1
-    pred_s: list[float] = []
-    for k in range(n_steps):
-        t = k * dt
-        q, qd = plant.state()
-        q_ref, qd_ref, qdd_ref = reference(t)
-        if state_noise > 0:
-            nz = state_noise * torch.randn(2 * n, generator=gen, dtype=torch.float64).numpy()
-            qm, qdm = q + nz[:n], qd + nz[n:]
-        else:
-            qm, qdm = q, qd
-        x = torch.from_numpy(np.concatenate([qm, qdm]))
-        M = dynamics.inertia_np(q)  # known input gain M(q) (Assumption 3), CRBA of the plant's MJCF
-        if model is not None:
-            model.tick(t)
-            t0 = time.perf_counter()
-            mu_t, _ = model.predict(x)
-            pred_s.append(time.perf_counter() - t0)
-            mu = mu_t.numpy()
-            if check_agreement_every and k % check_agreement_every == 0:
-                full, _ = model.predict_full(x)
-                agree_den += 1
-                agree_num += int(torch.allclose(mu_t, full, rtol=0, atol=1e-10))
-        else:
-            mu = np.zeros(n)
-        u = feedback_linearising_control(M, mu, qm, qdm, q_ref, qd_ref, qdd_ref, k_c, lam)
-        qdd = plant.step(u)
-        if not np.all(np.isfinite(plant.data.qpos)):
-            raise FloatingPointError(f"{name}: simulation diverged at t={t:.3f} s")
-        if model is not None and k % every == 0:
-            y = qdd - np.linalg.solve(M, u) + noise_y * torch.randn(n, generator=gen, dtype=torch.float64).numpy()
-            model.observe(x, torch.from_numpy(y), t)
+    n = plant.n
+    policy = FeedbackLinearisingPolicy(model, dynamics, n, k_c=k_c, lam=lam, every=max(1, round(tau / plant.dt)),
+                                       noise_y=noise_y, state_noise=state_noise, seed=seed,
+                                       check_agreement_every=check_agreement_every)
+    ts: list[float] = []
+    errs: list[float] = []
+    mems: list[int] = []
+    max_mem, last_events = 0, -1
+
+    def record(tr: Any) -> None:
+        nonlocal max_mem, last_events
         used = model.local.used if model is not None else 0
         if model is not None:
             max_mem = max(max_mem, used)
             if check_invariants:
-                assert used <= model.cfg.m_bar, f"memory {used} > M_bar at t={t}"
+                assert used <= model.cfg.m_bar, f"memory {used} > M_bar at t={tr.time}"
             if check_invariants and model.events != last_events:  # data only moves at events
                 last_events = model.events
                 loc = model.sample_locations()
                 allids = loc["local"] + loc["remote"] + loc["transit"]
                 assert len(allids) == model.n_samples and len(set(allids)) == model.n_samples, "lost or duplicated sample"
-        if k % record_every == 0:
-            ts.append(t)
-            errs.append(float(np.linalg.norm(q - q_ref)))
+        if tr.step % record_every == 0:
+            ts.append(tr.time)
+            errs.append(float(np.linalg.norm(tr.obs[:n] - tr.obs[2 * n:3 * n])))
             mems.append(used)
         if progress is not None:
             progress(1)
+
+    res = run_episode(PlantEnv(plant, reference, horizon), policy, seed=seed, callback=record)
+    if res.terminated:
+        raise FloatingPointError(f"{name}: simulation diverged at t={(res.length - 1) * plant.dt:.3f} s")
     summary: dict[str, Any] = {"name": name, "horizon_s": horizon}
     e = np.asarray(errs)
     tt = np.asarray(ts)
@@ -283,8 +387,7 @@ def run_closed_loop(name: str, plant: MujocoPlant, reference: Any, model: Networ
     summary["err_last_period_mean"] = float(e[last].mean())
     summary["err_mean"] = float(e.mean())
     if model is not None:
-        locs = model.sample_locations()
-        allids = locs["local"] + locs["remote"] + locs["transit"]
+        pred_s = policy.pred_s
         summary.update(
             T_s=model.stop_time,
             stop_reason=model.stop_reason,
@@ -292,7 +395,7 @@ def run_closed_loop(name: str, plant: MujocoPlant, reference: Any, model: Networ
             lost_samples=model.audit()["lost_samples"],
             duplicated_samples=model.audit()["duplicated_samples"],
             counters=dict(model.counters),
-            max_local_samples=max_max(max_mem, mems),
+            max_local_samples=int(max([max_mem, *mems])),
             m_bar=model.cfg.m_bar,
             interval_s=model.interval,
             q=model.q,
@@ -302,16 +405,12 @@ def run_closed_loop(name: str, plant: MujocoPlant, reference: Any, model: Networ
             update_ms_mean=model.update_ms_mean(),
             predict_ms_mean=1e3 * float(np.mean(pred_s)) if pred_s else float("nan"),
             agree_fraction=1.0 - model.stats.misses / max(1, model.stats.predictions),
-            agree_numeric=(agree_num / agree_den) if agree_den else None,
+            agree_numeric=(policy.agree_num / policy.agree_den) if policy.agree_den else None,
             late_downloads=model.stats.late_downloads,
             download_shortfall=model.stats.download_shortfall,
             n_leaves=len(model.tree.leaf_ids()),
         )
     return RunResult(name, tt, e, np.asarray(mems), summary)
-
-
-def max_max(a: int, b: list[int]) -> int:
-    return int(max([a, *b]))
 
 
 @dataclass
