@@ -128,8 +128,6 @@ def main(argv: list[str] | None = None) -> None:
             log = run_session(env, make_controller(name, env), seed=args.seed, eval_every=args.eval_every,
                               progress=bar, callback=cb)
             walls[name] = time.perf_counter() - tic
-            # the calibration ticks were not counted by the harness; complete the bar
-            bar.update(max(0, env.max_steps - bar.n))
         logs[name] = log
 
     metrics = {n: session_metrics(logs[n]) for n in names}

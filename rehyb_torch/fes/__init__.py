@@ -8,7 +8,9 @@
   with inverse and uniform error bound (paper 1 Sec. III-B, paper 3 eqs. (9)-(12));
 * :class:`MapController` -- CTC + PD (paper eqs. (14)-(15)) through a stimulation map, with
   bounds, rate limit and the error-bound fallback; :class:`PIDStimController` -- model-free PID;
-* :func:`run_session`, :func:`session_metrics` -- therapy-session harness (no gymnasium import).
+* :class:`TherapySession` -- the session (calibration staircase, then a controller) as one policy of
+  :func:`rehyb_torch.control.run_episode`; :func:`run_session`, :func:`session_metrics` --
+  therapy-session harness and its numbers (no gymnasium import).
 
 See ``docs/fes.md``.
 """
@@ -17,9 +19,9 @@ from rehyb_torch.fes.calibration import RecruitmentCurveMap, staircase_levels
 from rehyb_torch.fes.controller import MapController, PIDStimController, StimulationSafety, parse_observation
 from rehyb_torch.fes.elbow import ElbowDynamics, elbow_inverse_dynamics
 from rehyb_torch.fes.session import (
+    TherapySession,
     feedback_delay,
     measurement_noise,
-    run_calibration,
     run_session,
     session_metrics,
     window_rmse,
@@ -36,7 +38,7 @@ __all__ = [
     "PIDStimController",
     "StimulationSafety",
     "parse_observation",
-    "run_calibration",
+    "TherapySession",
     "run_session",
     "session_metrics",
     "feedback_delay",

@@ -1,6 +1,8 @@
 """Therapy-session harness for the FES elbow (duck-typed env: no gymnasium import here).
 
-A session on ``rehyb/FESElbow-v0`` (or any env with its observation layout and ``info["qdd"]``):
+A session on ``rehyb/FESElbow-v0`` (or any env with its observation layout and ``info["qdd"]``) is
+one episode of the library's closed-loop driver :func:`rehyb_torch.control.run_episode`, whose
+policy is the :class:`TherapySession`:
 
 1. ``reset(seed)``; **calibration**: a stimulation staircase (:func:`staircase_levels`), each
    level held ``hold_s`` seconds; the steady torque at each level is estimated from the measured
@@ -26,14 +28,15 @@ from typing import Any
 import numpy as np
 import torch
 
+from rehyb_torch.control.loop import Transition, run_episode
 from rehyb_torch.fes.calibration import RecruitmentCurveMap, staircase_levels
 from rehyb_torch.fes.elbow import elbow_inverse_dynamics
 
 __all__ = [
     "DEFAULT_PULSE_WIDTH_US",
+    "TherapySession",
     "feedback_delay",
     "measurement_noise",
-    "run_calibration",
     "run_session",
     "session_metrics",
     "window_rmse",
@@ -45,51 +48,128 @@ __all__ = [
 # do not.
 DEFAULT_PULSE_WIDTH_US = 300.0
 
+_CTRL_KEYS = ("fallback", "rejected", "eta", "tau_des", "step_s", "stim_filt")
 
-def run_calibration(
-    env: Any,
-    seed: int,
-    levels: list[float] | None = None,
-    hold_s: float = 1.5,
-    avg_s: float = 0.5,
-    q_safe: float = 1.35,
-    qd_rest: float = 0.15,
-    posture_term: bool = False,
-) -> tuple[RecruitmentCurveMap, dict[str, np.ndarray], Any, dict]:
-    """Reset ``env`` with ``seed`` and run the staircase; returns (fitted map, samples, obs, info).
 
-    A level enters the fit only if the arm settled there (mean |qd| < ``qd_rest`` over the
-    averaging window) below ``q_safe``; the first level past ``q_safe`` ends the staircase.
+class TherapySession:
+    """A therapy session as one :class:`rehyb_torch.control.Policy`: calibration, then a controller.
+
+    **Calibration** (``act`` returns the staircase level; ``observe`` reads the finished step): each
+    level of ``levels`` (default :func:`staircase_levels`) is held ``n_hold = round(hold_s / dt)``
+    steps; over its last ``n_avg = round(avg_s / dt)`` steps the torque ``tau = H(q) qdd + C qd +
+    g(q)`` (paper eq. (11), :func:`elbow_inverse_dynamics` of ``dynamics``) is estimated from each
+    new observation ``(q, qd)`` and the acceleration ``info["qdd"]`` measured there. A level enters
+    the fit only if the arm settled (mean ``|qd| < qd_rest``) below ``q_safe``; the first level past
+    ``q_safe`` ends the staircase. Then :class:`RecruitmentCurveMap` is fitted to the samples
+    (``calibration``, ``samples``), ``make_controller(calibration)`` builds the controller and its
+    activation filter starts at the stimulation applied last (``obs[6]``); ``therapy_start`` [s]
+    and ``calibration_steps`` record where the therapy begins. A session too short for the
+    staircase raises ``ValueError``.
+
+    **Therapy**: ``act(obs, info) = controller.step(obs, info["qdd"])`` (after ``corrupt(k, obs,
+    qdd) -> (obs, qdd)``, a sensor-fault hook, if given; ``k`` the therapy tick). Per tick the
+    controller's info is logged in ``log`` (``fallback``, ``rejected``, ``eta``, ``tau_des``,
+    ``step_s`` the wall time of ``controller.step`` [s], ``stim_filt``) and, every ``eval_every``
+    ticks of a map controller whose measurement was not rejected, its map at the visited state and
+    effective stimulation in ``map_log`` (``k``, ``t``, ``q``, ``qd``, ``stim``, ``model``,
+    ``fixed`` = the calibration map there).
     """
-    u = env.unwrapped
-    dyn = u.dynamics
-    levels = staircase_levels() if levels is None else list(levels)
-    n_hold = max(1, int(round(hold_s / u.dt)))
-    n_avg = max(1, min(n_hold, int(round(avg_s / u.dt))))
-    obs, info = env.reset(seed=seed)
-    S, Q, T = [], [], []
-    for level in levels:
-        taus, qs, qds = [], [], []
-        for k in range(n_hold):
-            obs, _, _, truncated, info = env.step(np.array([level]))
-            if k >= n_hold - n_avg:
-                tau = elbow_inverse_dynamics(dyn, obs[0], obs[1], info["qdd"])
-                taus.append(float(tau))
-                qs.append(float(obs[0]))
-                qds.append(abs(float(obs[1])))
-            if truncated:
-                raise ValueError("session_duration is too short for the calibration staircase")
-        q_mean = float(np.mean(qs))
-        if q_mean > q_safe:
-            break  # past the safe posture: not a stable equilibrium, stop the staircase
-        if float(np.mean(qds)) > qd_rest:
-            continue  # not settled yet: no equilibrium sample at this level
-        S.append(level)
-        Q.append(q_mean)
-        T.append(float(np.mean(taus)))
-    cal = RecruitmentCurveMap().fit(torch.tensor(S), torch.tensor(Q), torch.tensor(T), posture_term=posture_term)
-    samples = {"stim": np.array(S), "q": np.array(Q), "tau": np.array(T)}
-    return cal, samples, obs, info
+
+    def __init__(self, dynamics: Any, make_controller: Callable[[RecruitmentCurveMap], Any], dt: float,
+                 levels: list[float] | None = None, hold_s: float = 1.5, avg_s: float = 0.5, q_safe: float = 1.35,
+                 qd_rest: float = 0.15, posture_term: bool = False, eval_every: int = 1,
+                 corrupt: Callable[[int, np.ndarray, float], tuple[np.ndarray, float]] | None = None) -> None:
+        if not (math.isfinite(dt) and dt > 0):
+            raise ValueError(f"dt must be a positive control period [s], got {dt}")
+        if not (isinstance(eval_every, int) and eval_every >= 1):
+            raise ValueError(f"eval_every must be an int >= 1, got {eval_every!r}")
+        self.dynamics, self.make_controller, self.dt = dynamics, make_controller, float(dt)
+        self.levels = staircase_levels() if levels is None else list(levels)
+        self.n_hold = max(1, int(round(hold_s / dt)))
+        self.n_avg = max(1, min(self.n_hold, int(round(avg_s / dt))))
+        self.q_safe, self.qd_rest, self.posture_term = q_safe, qd_rest, posture_term
+        self.eval_every, self.corrupt = eval_every, corrupt
+        self.reset()
+
+    def reset(self, seed: int | None = None) -> None:
+        """Start a new session: calibration from the first level, no controller."""
+        self.controller: Any = None
+        self.calibration: RecruitmentCurveMap | None = None
+        self.samples: dict[str, np.ndarray] = {}
+        self.therapy_start = math.nan
+        self.calibration_steps = 0
+        self.therapy_ticks = 0
+        self.log: dict[str, list] = {k: [] for k in _CTRL_KEYS}
+        self.map_log: dict[str, list] = {k: [] for k in ("k", "t", "q", "qd", "stim", "model", "fixed")}
+        self._level, self._tick = 0, 0
+        self._S: list[float] = []
+        self._Q: list[float] = []
+        self._T: list[float] = []
+        self._taus: list[float] = []
+        self._qs: list[float] = []
+        self._qds: list[float] = []
+
+    def act(self, obs: np.ndarray, info: Any) -> np.ndarray:
+        if self.controller is None:
+            return np.array([self.levels[self._level]])
+        ctrl, k = self.controller, self.therapy_ticks
+        qdd = float(info["qdd"])
+        if self.corrupt is not None:
+            obs, qdd = self.corrupt(k, obs.copy(), qdd)
+        tic = time.perf_counter()
+        stim, cinfo = ctrl.step(obs, qdd)
+        lg = self.log
+        lg["step_s"].append(time.perf_counter() - tic)
+        if hasattr(ctrl, "map_torque") and k % self.eval_every == 0 and not cinfo["measurement_rejected"]:
+            # the controller's model at the visited state and effective stimulation (against the truth: run_session)
+            qv, qdv, sv, tv = (torch.tensor(float(v), dtype=torch.float64).reshape(1)
+                               for v in (obs[0], obs[1], ctrl.stim_filt, obs[5]))
+            for key, v in (("k", k), ("t", float(obs[5])), ("q", float(obs[0])), ("qd", float(obs[1])),
+                           ("stim", float(ctrl.stim_filt)), ("model", float(ctrl.map_torque(qv, qdv, sv, tv)[0])),
+                           ("fixed", float(self.calibration(qv, qdv, sv)[0]))):  # type: ignore[misc]
+                self.map_log[key].append(v)
+        lg["fallback"].append(bool(cinfo["fallback"]))
+        lg["rejected"].append(bool(cinfo["measurement_rejected"]))
+        lg["eta"].append(float(cinfo["eta"]))
+        lg["tau_des"].append(float(cinfo["tau_des"]))
+        lg["stim_filt"].append(float(ctrl.stim_filt) if hasattr(ctrl, "stim_filt") else float("nan"))
+        self.therapy_ticks += 1
+        return np.array([stim])
+
+    def observe(self, tr: Transition) -> None:
+        if self.controller is not None:
+            return  # the controller learns inside its step (from the observation and info["qdd"])
+        if self._tick >= self.n_hold - self.n_avg:
+            obs = tr.next_obs
+            self._taus.append(float(elbow_inverse_dynamics(self.dynamics, obs[0], obs[1], tr.info["qdd"])))
+            self._qs.append(float(obs[0]))
+            self._qds.append(abs(float(obs[1])))
+        if tr.truncated:
+            raise ValueError("session_duration is too short for the calibration staircase")
+        self._tick += 1
+        if self._tick < self.n_hold:
+            return
+        q_mean = float(np.mean(self._qs))
+        done = q_mean > self.q_safe  # past the safe posture: not a stable equilibrium, stop the staircase
+        if not done and not float(np.mean(self._qds)) > self.qd_rest:  # settled: an equilibrium sample
+            self._S.append(self.levels[self._level])
+            self._Q.append(q_mean)
+            self._T.append(float(np.mean(self._taus)))
+        self._level, self._tick = self._level + 1, 0
+        self._taus, self._qs, self._qds = [], [], []
+        if done or self._level == len(self.levels):
+            self._start_therapy(tr)
+
+    def _start_therapy(self, tr: Transition) -> None:
+        S, Q, T = self._S, self._Q, self._T
+        self.calibration = RecruitmentCurveMap().fit(torch.tensor(S), torch.tensor(Q), torch.tensor(T),
+                                                     posture_term=self.posture_term)
+        self.samples = {"stim": np.array(S), "q": np.array(Q), "tau": np.array(T)}
+        self.controller = self.make_controller(self.calibration)
+        obs = tr.next_obs
+        self.controller.reset_filter(stim_filt=float(obs[6]), stim_prev=float(obs[6]))
+        self.therapy_start = float(obs[5])
+        self.calibration_steps = tr.step + 1
 
 
 def run_session(
@@ -102,61 +182,54 @@ def run_session(
     corrupt: Callable[[int, np.ndarray, float], tuple[np.ndarray, float]] | None = None,
     callback: Callable[[int, np.ndarray, Any, Any], None] | None = None,
 ) -> dict[str, Any]:
-    """Calibrate, then run a controller through the therapy session; returns a log of arrays.
+    """Calibrate, then run a controller through the therapy session (one :class:`TherapySession`
+    episode of :func:`rehyb_torch.control.run_episode`); returns a log of arrays, one entry per
+    therapy tick.
 
-    ``corrupt(k, obs, qdd) -> (obs, qdd)`` may inject sensor faults (tests);
-    ``callback(k, obs, controller, env)`` runs before every therapy tick (snapshots). ``progress``
-    is an optional tqdm-like object with ``update(n)``. Timings of ``controller.step`` are recorded [s].
+    ``calibration_kwargs`` go to :class:`TherapySession` (``levels``, ``hold_s``, ``avg_s``,
+    ``q_safe``, ``qd_rest``, ``posture_term``); ``corrupt(k, obs, qdd) -> (obs, qdd)`` may inject
+    sensor faults; ``callback(k, obs, controller, env)`` runs before every therapy tick ``k`` with
+    the env's observation (snapshots). ``progress`` is an optional tqdm-like object with
+    ``update(n)``, advanced once per session step (calibration included). The map against the
+    truth: ``map_true`` is the env's hidden map ``true_map(q, qd, stim, mu)`` at the fitness ``mu``
+    of that tick (before its step; ``muscle_state()`` is read after every step).
     """
     u = env.unwrapped
-    cal, samples, obs, info = run_calibration(env, seed, **(calibration_kwargs or {}))
-    ctrl = make_controller(cal)
-    ctrl.reset_filter(stim_filt=float(obs[6]), stim_prev=float(obs[6]))
-    has_map = hasattr(ctrl, "map_torque")
-    t0 = float(obs[5])
-    logs: dict[str, list] = {k: [] for k in (
-        "t", "q", "qd", "q_ref", "err", "stim", "fallback", "eta", "tau_des", "step_s", "rejected",
-        "mu", "map_t", "map_true", "map_model", "map_fixed", "stim_filt", "qdd")}
-    truncated = False
-    while not truncated:
-        qdd = float(info["qdd"])
-        if corrupt is not None:
-            obs, qdd = corrupt(len(logs["t"]), obs.copy(), qdd)
-        if callback is not None:
-            callback(len(logs["t"]), obs, ctrl, env)
-        tic = time.perf_counter()
-        stim, cinfo = ctrl.step(obs, qdd)
-        logs["step_s"].append(time.perf_counter() - tic)
-        k = len(logs["t"])
-        if has_map and k % eval_every == 0 and not cinfo["measurement_rejected"]:
-            # model vs hidden true steady-state map at the visited state and effective stimulation
-            qv, qdv, sv, tv = (torch.tensor(float(v), dtype=torch.float64).reshape(1)
-                               for v in (obs[0], obs[1], ctrl.stim_filt, obs[5]))
-            logs["map_t"].append(float(obs[5]))
-            logs["map_true"].append(float(u.true_map(float(obs[0]), float(obs[1]), float(ctrl.stim_filt))))
-            logs["map_model"].append(float(ctrl.map_torque(qv, qdv, sv, tv)[0]))
-            logs["map_fixed"].append(float(cal(qv, qdv, sv)[0]))
-        obs, _, _, truncated, info = env.step(np.array([stim]))
-        logs["t"].append(float(obs[5]))
-        logs["q"].append(float(obs[0]))
-        logs["qd"].append(float(obs[1]))
-        logs["q_ref"].append(float(info["q_ref"]))
-        logs["err"].append(float(info["tracking_error"]))
-        logs["stim"].append(float(info["stimulation"]))
-        logs["fallback"].append(bool(cinfo["fallback"]))
-        logs["rejected"].append(bool(cinfo["measurement_rejected"]))
-        logs["eta"].append(float(cinfo["eta"]))
-        logs["tau_des"].append(float(cinfo["tau_des"]))
-        logs["mu"].append(float(u.muscle_state()["mu"]))
-        logs["stim_filt"].append(float(ctrl.stim_filt) if hasattr(ctrl, "stim_filt") else float("nan"))
-        logs["qdd"].append(float(info["qdd"]))
+    session = TherapySession(u.dynamics, make_controller, u.dt, eval_every=eval_every, corrupt=corrupt,
+                             **(calibration_kwargs or {}))
+    mu: list[float] = []  # hidden fitness after every step (evaluation oracle, never given to the controller)
+
+    def on_step(tr: Transition) -> None:
+        mu.append(float(u.muscle_state()["mu"]))
         if progress is not None:
             progress.update(1)
-    out: dict[str, Any] = {k: np.asarray(v) for k, v in logs.items()}
-    out["calibration"] = samples
-    out["calibration_map"] = cal
-    out["controller"] = ctrl
-    out["therapy_start"] = t0
+        if callback is not None and session.controller is not None and not (tr.terminated or tr.truncated):
+            callback(session.therapy_ticks, tr.next_obs, session.controller, env)
+
+    res = run_episode(env, session, seed=seed, callback=on_step, keep_trace=True)
+    n_cal = session.calibration_steps
+    ther = res.transitions[n_cal:]  # type: ignore[index]
+    out: dict[str, Any] = {
+        "t": np.asarray([float(tr.next_obs[5]) for tr in ther]),
+        "q": np.asarray([float(tr.next_obs[0]) for tr in ther]),
+        "qd": np.asarray([float(tr.next_obs[1]) for tr in ther]),
+        "q_ref": np.asarray([float(tr.info["q_ref"]) for tr in ther]),
+        "err": np.asarray([float(tr.info["tracking_error"]) for tr in ther]),
+        "stim": np.asarray([float(tr.info["stimulation"]) for tr in ther]),
+        "qdd": np.asarray([float(tr.info["qdd"]) for tr in ther]),
+        "mu": np.asarray(mu[n_cal:]),
+    }
+    out.update({k: np.asarray(v) for k, v in session.log.items()})
+    ml = session.map_log
+    out["map_t"] = np.asarray(ml["t"])
+    out["map_model"] = np.asarray(ml["model"])
+    out["map_fixed"] = np.asarray(ml["fixed"])
+    out["map_true"] = np.asarray([float(u.true_map(q, qd, s, mu[n_cal + k - 1]))
+                                  for k, q, qd, s in zip(ml["k"], ml["q"], ml["qd"], ml["stim"])])
+    out["calibration"] = session.samples
+    out["calibration_map"] = session.calibration
+    out["controller"] = session.controller
+    out["therapy_start"] = session.therapy_start
     out["session_end"] = float(out["t"][-1])
     params = getattr(u, "muscle_params", None)
     out["stim_freq_hz"] = float(getattr(params, "freq", 40.0))
