@@ -53,12 +53,15 @@ if __name__ == "__main__":
 
 import torch
 
+from rehyb_torch.control import run_episode
 from rehyb_torch.lagrangian import (
     LagrangianGP,
+    RK4Env,
     TwoLinkPrior,
+    ZeroTorque,
     make_paper_dataset,
     paper_true_arm,
-    simulate,
+    state_trajectory,
 )
 from rehyb_torch.lagrangian.baselines import IndependentJointGP, NominalModel
 
@@ -96,21 +99,17 @@ def free_runs(model: LagrangianGP, t_end: float, dt: float) -> list[dict]:
     and ``inside_xi`` (M_hat > 0 along the simulated part, Corollary 2's domain).
     """
     out = []
+
+    def accel(q: torch.Tensor, v: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        if float(torch.cat([q, v]).abs().max()) > 20.0:
+            raise ValueError("left |x| <= 20")
+        return model.forward_dynamics(q[None], v[None], u[None])[0]
+
     for a0 in (0.1, 0.5, 1.0):
-
-        def f(t: float, x: torch.Tensor) -> torch.Tensor:
-            if float(x.abs().max()) > 20.0:
-                raise ValueError("left |x| <= 20")
-            q, v = x[None, :2], x[None, 2:]
-            return torch.cat([v, model.forward_dynamics(q, v, torch.zeros_like(v))], -1)[0]
-
-        reason = ""
         x0 = torch.tensor([a0, a0, 0.0, 0.0], dtype=DT)
-        try:
-            t, X = simulate(f, x0, t_end, dt)
-        except ValueError as err:
-            reason = str(err)
-            t, X = simulate(f, x0, t_end, dt, truncate_on_failure=True)
+        res = run_episode(RK4Env(accel, x0, dt, t_end), ZeroTorque(2, DT), seed=None, keep_trace=True)
+        reason = res.final_info["failure_reason"] or ""
+        t, X = state_trajectory(res, dt)
         with torch.no_grad():
             E = model.energy(X[:, :2], X[:, 2:])
             lmin = torch.linalg.eigvalsh(model.inertia(X[:, :2]))[:, 0]

@@ -38,7 +38,8 @@ A_D = math.pi / 2
 def _load() -> None:
     """Heavy imports, after argparse (``--help`` answers without loading torch / matplotlib)."""
     global plt, np, torch, tqdm, DT, LagrangianGP, TwoLinkPrior, ZeroPrior, make_paper_dataset, paper_true_arm
-    global simulate, sinusoid_reference, DeLaNBaseline, IndependentJointGP, NominalModel
+    global sinusoid_reference, DeLaNBaseline, IndependentJointGP, NominalModel
+    global PDFeedforwardPolicy, RK4Env, ZeroTorque, run_episode, state_trajectory
     import matplotlib
 
     matplotlib.use("Agg")
@@ -47,14 +48,18 @@ def _load() -> None:
     import torch
     from tqdm import tqdm
 
+    from rehyb_torch.control import run_episode
     from rehyb_torch.lagrangian import (
         LagrangianGP,
+        PDFeedforwardPolicy,
+        RK4Env,
         TwoLinkPrior,
         ZeroPrior,
+        ZeroTorque,
         make_paper_dataset,
         paper_true_arm,
-        simulate,
         sinusoid_reference,
+        state_trajectory,
     )
     from rehyb_torch.lagrangian.baselines import DeLaNBaseline, IndependentJointGP, NominalModel
 
@@ -172,27 +177,30 @@ def eigen_metrics(model, grid_n: int) -> tuple[dict[str, float], dict[str, np.nd
     return m, raw
 
 
+def _run(env: RK4Env, policy: object, desc: str) -> object:
+    """One episode on the one closed-loop driver, with a progress bar per control step."""
+    with tqdm(total=env.n_steps, desc=desc, leave=False) as bar:
+        return run_episode(env, policy, seed=None, keep_trace=True, callback=lambda tr: bar.update(1))
+
+
 def tracking(model, t_end: float, dt: float, desc: str) -> dict[str, np.ndarray]:
     """Fig. 1: PD (Kp = Kd = 10 I) + model feedforward tau_hat(q_d, qd_d, qdd_d) on the true arm
-    (``model=None``: plain PD), from the equilibrium. Returns time series."""
+    (``model=None``: plain PD), from the equilibrium; a sampled-data controller (torque held over
+    each RK4 step ``dt``). Returns time series."""
     arm = paper_true_arm()
     kp = kd = 10.0
-    n_half = int(round(t_end / dt)) * 2 + 1
-    th = torch.arange(n_half, dtype=DT) * (dt / 2)  # RK4 stage times t, t + dt/2, t + dt
-    qr, qdr, qddr = sinusoid_reference(th, A_D)
+    tk = torch.arange(int(round(t_end / dt)) + 1, dtype=DT) * dt  # control instants t_k = k dt
+    qr, qdr, qddr = sinusoid_reference(tk, A_D)
     if model is None:
-        ff = torch.zeros_like(qr)
+        ff = None
     else:
         with torch.no_grad():
             ff = model.predict_torque(qr, qdr, qddr)
-
-    def f(t: float, x: torch.Tensor) -> torch.Tensor:
-        k = int(round(t / (dt / 2)))
-        q, qd = x[:2], x[2:]
-        u = kp * (qr[k] - q) + kd * (qdr[k] - qd) + ff[k]
-        return torch.cat([qd, arm.forward_dynamics(q, qd, u)])
-
-    t, X = simulate(f, torch.zeros(4, dtype=DT), t_end, dt, progress=True, desc=desc)
+    env = RK4Env(arm.forward_dynamics, torch.zeros(4, dtype=DT), dt, t_end)
+    res = _run(env, PDFeedforwardPolicy(kp, kd, qr, qdr, ff, dt), desc)
+    if res.terminated:
+        raise ValueError(res.final_info["failure_reason"])
+    t, X = state_trajectory(res, dt)
     qr_, qdr_, _ = sinusoid_reference(t, A_D)
     e = (qr_ - X[:, :2]).norm(dim=-1)
     ed = (qdr_ - X[:, 2:]).norm(dim=-1)
@@ -204,16 +212,16 @@ def free_runs(model: LagrangianGP, t_end: float, dt: float) -> dict[float, dict[
     """Fig. 3: unforced L-GP dynamics (43) from q(0) = a0 1, qd(0) = 0; energy (44) along them."""
     arm = paper_true_arm()
     out: dict[float, dict[str, np.ndarray] | str] = {}
+
+    def accel(q: torch.Tensor, v: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        if float(torch.cat([q, v]).abs().max()) > 20.0:
+            raise ValueError("state left |x| <= 20 (unstable L-GP dynamics)")
+        return model.forward_dynamics(q[None], v[None], u[None])[0]
+
     for a0 in (0.1, 0.5, 1.0):
-
-        def f(t: float, x: torch.Tensor) -> torch.Tensor:
-            if float(x.abs().max()) > 20.0:
-                raise ValueError("state left |x| <= 20 (unstable L-GP dynamics)")
-            q, v = x[None, :2], x[None, 2:]
-            return torch.cat([v, model.forward_dynamics(q, v, torch.zeros_like(v))], -1)[0]
-
         x0 = torch.tensor([a0, a0, 0.0, 0.0], dtype=DT)
-        t, X = simulate(f, x0, t_end, dt, progress=True, desc=f"free a0={a0}", truncate_on_failure=True)
+        res = _run(RK4Env(accel, x0, dt, t_end), ZeroTorque(2, DT), f"free a0={a0}")
+        t, X = state_trajectory(res, dt)
         if X.shape[0] < 3:
             out[a0] = f"stopped at t = {float(t[-1]):.3f} s (M_hat singular / blow-up)"
             continue

@@ -6,12 +6,15 @@ See ``docs/lagrangian.md``. Main entry point: :class:`LagrangianGP`.
 from rehyb_torch.lagrangian.baselines import DeLaNBaseline, IndependentJointGP, NominalModel
 from rehyb_torch.lagrangian.experiment import (
     LINK_READINGS,
+    PDFeedforwardPolicy,
+    RK4Env,
     TwoLinkArm,
+    ZeroTorque,
     make_paper_dataset,
     paper_true_arm,
     rk4,
-    simulate,
     sinusoid_reference,
+    state_trajectory,
     two_link_params,
 )
 from rehyb_torch.lagrangian.model import HYPER_NAMES, LagrangianGP
@@ -42,7 +45,10 @@ __all__ = [
     "paper_true_arm",
     "TwoLinkArm",
     "rk4",
-    "simulate",
+    "RK4Env",
+    "PDFeedforwardPolicy",
+    "ZeroTorque",
+    "state_trajectory",
     "sinusoid_reference",
     "NominalModel",
     "IndependentJointGP",

@@ -1,5 +1,10 @@
 """Paper 4 Sec. VI setup: ground-truth two-link arm, training data, fixed-step simulation.
 
+Simulation: :class:`RK4Env` (one RK4 step per control interval, torque held) driven by the
+library's one closed-loop driver :func:`rehyb_torch.control.run_episode`, with the Fig. 1
+controllers (:class:`PDFeedforwardPolicy`) or no torque (:class:`ZeroTorque`, the free runs of
+Fig. 3); :func:`state_trajectory` turns an episode into ``t [K + 1]``, ``x [K + 1, 2 n]``.
+
 Ground truth: a planar two-link arm with unit masses and unit lengths, g = 10 m/s^2 along +x
 (q = 0 is the stable equilibrium), as an MJCF model (:func:`rehyb_torch.dynamics.planar_two_link_mjcf`)
 through :func:`rehyb_torch.dynamics.load_dynamics` (:class:`TwoLinkArm`: the Pinocchio fast path
@@ -23,7 +28,7 @@ link geometry are available (:func:`two_link_params`):
 from __future__ import annotations
 
 import math
-from typing import Callable
+from typing import Any, Callable
 
 import torch
 from torch import Tensor
@@ -37,7 +42,10 @@ __all__ = [
     "paper_true_arm",
     "make_paper_dataset",
     "rk4",
-    "simulate",
+    "PDFeedforwardPolicy",
+    "RK4Env",
+    "ZeroTorque",
+    "state_trajectory",
     "sinusoid_reference",
 ]
 
@@ -177,42 +185,108 @@ def rk4(f: Callable[[float, Tensor], Tensor], x: Tensor, t: float, dt: float) ->
     return x + dt / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
 
 
-def simulate(
-    f: Callable[[float, Tensor], Tensor],
-    x0: Tensor,
-    t_end: float,
-    dt: float,
-    progress: bool = False,
-    desc: str = "sim",
-    truncate_on_failure: bool = False,
-) -> tuple[Tensor, Tensor]:
-    """Fixed-step RK4 integration from ``x0 [n]``: returns ``t [K+1]``, ``x [K+1, n]``.
+class RK4Env:
+    """A torque-driven mechanical system as an env for :func:`rehyb_torch.control.run_episode`.
 
-    If the right-hand side raises ValueError or the state becomes non-finite, the error is re-raised,
-    or with ``truncate_on_failure=True`` the trajectory up to the last good step is returned.
+    State and observation ``x = [q, qd]`` (torch ``[2 n]``), ``xdot = [qd, accel(q, qd, u)]``,
+    advanced by one classical RK4 step (:func:`rk4`) per control interval ``dt`` with the torque
+    ``u [n]`` held over it (zero-order hold). Reward 0. ``terminated`` (``info["failure"]``, the
+    message in ``info["failure_reason"]``) when ``accel`` raises ``ValueError`` (e.g. a singular
+    inertia or a state bound of the caller) or the state turns non-finite; the state then stays at
+    the last good one. ``truncated`` after ``round(t_end / dt)`` steps. ``info`` of every step holds
+    the finished transition: ``q_prev``, ``qd_prev`` (the state it started from), ``u`` (the torque
+    held over it), ``qdd = (qd_{k+1} - qd_k) / dt`` (the mean acceleration over it) and ``time``
+    (of the new observation).
+
+    Args:
+        accel: ``(q [n], qd [n], u [n]) -> qdd [n]`` (e.g. ``TwoLinkArm.forward_dynamics``).
+        x0: start state ``[2 n]``.
+        dt: control interval and RK4 step [s]; t_end: episode length [s].
     """
-    if dt <= 0 or t_end <= 0:
-        raise ValueError(f"dt and t_end must be positive, got dt={dt}, t_end={t_end}")
-    steps = int(round(t_end / dt))
-    xs = [x0]
-    x = x0
-    it = range(steps)
-    if progress:
-        from tqdm import tqdm
 
-        it = tqdm(it, desc=desc, leave=False)
-    for k in it:
+    def __init__(self, accel: Callable[[Tensor, Tensor, Tensor], Tensor], x0: Tensor, dt: float, t_end: float) -> None:
+        if not (math.isfinite(dt) and math.isfinite(t_end) and dt > 0 and t_end > 0):
+            raise ValueError(f"dt and t_end must be positive, got dt={dt}, t_end={t_end}")
+        if not isinstance(x0, Tensor) or x0.dim() != 1 or x0.shape[0] % 2 or not bool(torch.isfinite(x0).all()):
+            raise ValueError(f"x0 must be a finite torch.Tensor [2 n] = [q, qd], got {getattr(x0, 'shape', type(x0).__name__)}")
+        self.accel, self.x0, self.dt, self.t_end = accel, x0, float(dt), float(t_end)
+        self.n = x0.shape[0] // 2
+        self.n_steps = int(round(t_end / dt))
+        self.unwrapped = self
+        self.x, self._k = x0, 0
+
+    def _info(self, x: Tensor, u: Tensor, qdd: Tensor, reason: str | None) -> dict[str, Any]:
+        return {"time": self._k * self.dt, "q_prev": x[:self.n], "qd_prev": x[self.n:], "u": u, "qdd": qdd,
+                "failure": reason is not None, "failure_reason": reason}
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[Tensor, dict[str, Any]]:
+        self.x, self._k = self.x0, 0
+        z = torch.zeros(self.n, dtype=self.x0.dtype, device=self.x0.device)
+        return self.x, self._info(self.x, z, z, None)
+
+    def step(self, action: Any) -> tuple[Tensor, float, bool, bool, dict[str, Any]]:
+        u = torch.as_tensor(action, dtype=self.x.dtype, device=self.x.device)
+        if u.shape != (self.n,):
+            raise ValueError(f"action must be joint torques of shape ({self.n},), got {tuple(u.shape)}")
+        x, n, t = self.x, self.n, self._k * self.dt
+        reason = None
         try:
-            x = rk4(f, x, k * dt, dt)
-            if not torch.isfinite(x).all():
-                raise ValueError(f"simulation diverged at t = {k * dt:.3f}")
-        except ValueError:
-            if not truncate_on_failure:
-                raise
-            break
-        xs.append(x)
-    t = torch.arange(len(xs), dtype=x0.dtype, device=x0.device) * dt
-    return t, torch.stack(xs)
+            x1 = rk4(lambda _t, xx: torch.cat([xx[n:], self.accel(xx[:n], xx[n:], u)]), x, t, self.dt)
+            if not torch.isfinite(x1).all():
+                raise ValueError(f"simulation diverged at t = {t:.3f}")
+        except ValueError as err:
+            x1, reason = x, str(err)
+        self._k += 1
+        self.x = x1
+        info = self._info(x, u, (x1[n:] - x[n:]) / self.dt, reason)
+        return x1, 0.0, reason is not None, reason is None and self._k >= self.n_steps, info
+
+
+class PDFeedforwardPolicy:
+    """PD on a tabulated reference plus a tabulated feedforward (Fig. 1's controllers), sampled at
+    ``t_k = k dt`` and held over the step: ``u_k = K_p (q_ref,k - q_k) + K_d (qd_ref,k - qd_k) + ff_k``
+    with scalar gains; ``q_ref, qd_ref, ff`` are ``[K + 1, n]`` tables over ``t_k`` (``ff = None``:
+    plain PD). ``act(obs = [q, qd], info)`` reads ``k = round(info["time"] / dt)``."""
+
+    def __init__(self, kp: float, kd: float, q_ref: Tensor, qd_ref: Tensor, ff: Tensor | None, dt: float) -> None:
+        if q_ref.shape != qd_ref.shape or q_ref.dim() != 2 or (ff is not None and ff.shape != q_ref.shape):
+            raise ValueError(f"q_ref, qd_ref (and ff) must be [K + 1, n] tables of one shape, got {tuple(q_ref.shape)}, "
+                             f"{tuple(qd_ref.shape)}, {None if ff is None else tuple(ff.shape)}")
+        self.kp, self.kd, self.dt = float(kp), float(kd), float(dt)
+        self.q_ref, self.qd_ref = q_ref, qd_ref
+        self.ff = torch.zeros_like(q_ref) if ff is None else ff
+
+    def reset(self, seed: int | None = None) -> None:
+        """Stateless: nothing to reset."""
+
+    def act(self, obs: Tensor, info: Any) -> Tensor:
+        k, n = int(round(float(info["time"]) / self.dt)), self.q_ref.shape[1]
+        return self.kp * (self.q_ref[k] - obs[:n]) + self.kd * (self.qd_ref[k] - obs[n:]) + self.ff[k]
+
+
+class ZeroTorque:
+    """The unforced system's policy: ``u = 0`` ``[n]`` (free runs of eq. (43))."""
+
+    def __init__(self, n: int, dtype: torch.dtype = torch.float64) -> None:
+        self.u = torch.zeros(n, dtype=dtype)
+
+    def reset(self, seed: int | None = None) -> None:
+        """Stateless: nothing to reset."""
+
+    def act(self, obs: Tensor, info: Any) -> Tensor:
+        return self.u.clone()
+
+
+def state_trajectory(result: Any, dt: float) -> tuple[Tensor, Tensor]:
+    """Time ``t [K + 1]`` and states ``x [K + 1, 2 n]`` of an :class:`RK4Env` episode run with
+    ``keep_trace=True``: the start state and every state reached; an episode that terminated ends at
+    its last good state."""
+    trs = result.transitions
+    if not trs:
+        raise ValueError("result must come from run_episode(..., keep_trace=True) with at least one step")
+    xs = [tr.obs for tr in trs] + ([] if result.terminated else [trs[-1].next_obs])
+    X = torch.stack(xs)
+    return torch.arange(X.shape[0], dtype=X.dtype, device=X.device) * dt, X
 
 
 def sinusoid_reference(t: float | Tensor, amplitude: float = math.pi / 2, n: int = 2, dtype: torch.dtype = torch.float64):

@@ -13,13 +13,16 @@ import pytest
 import torch
 from torch.func import jacrev
 
+from rehyb_torch.control import run_episode
 from rehyb_torch.lagrangian import (
     LagrangianGP,
+    RK4Env,
     TwoLinkPrior,
     ZeroPrior,
+    ZeroTorque,
     make_paper_dataset,
     paper_true_arm,
-    simulate,
+    state_trajectory,
 )
 from rehyb_torch.lagrangian.baselines import IndependentJointGP, NominalModel
 
@@ -180,12 +183,13 @@ def test_passivity_identity_and_energy_conservation(which: str, small_model, pap
     if which == "paper":
         return
 
-    def f(t: float, x: torch.Tensor) -> torch.Tensor:
-        qq, vv = x[None, :2], x[None, 2:]
-        return torch.cat([vv, m.forward_dynamics(qq, vv, torch.zeros_like(vv))], -1)[0]
+    def accel(qq: torch.Tensor, vv: torch.Tensor, uu: torch.Tensor) -> torch.Tensor:
+        return m.forward_dynamics(qq[None], vv[None], uu[None])[0]
 
     x0 = torch.tensor([0.5, 0.5, 0.0, 0.0])
-    _, X = simulate(f, x0, 1.5, 5e-3)
+    res = run_episode(RK4Env(accel, x0, 5e-3, 1.5), ZeroTorque(2, x0.dtype), seed=None, keep_trace=True)
+    assert res.truncated and not res.terminated and res.length == 300
+    _, X = state_trajectory(res, 5e-3)
     E = m.energy(X[:, :2], X[:, 2:])
     drift = float((E - E[0]).abs().max() / E[0].abs())
     assert drift < 1e-6, drift
