@@ -405,40 +405,53 @@ def crash_policy(env: Any) -> Callable[[np.ndarray], np.ndarray]:
     return lambda obs: high.copy()
 
 
+class _ObsPolicy:
+    """``act(obs)`` (or a callable ``obs -> action``) with an optional ``reset()`` as a
+    :class:`rehyb_torch.control.Policy`."""
+
+    def __init__(self, controller: Any) -> None:
+        self.controller = controller
+        self._act = getattr(controller, "act", None) or controller
+
+    def reset(self, seed: int | None = None) -> None:
+        if callable(getattr(self.controller, "reset", None)):
+            self.controller.reset()
+
+    def act(self, obs: np.ndarray, info: Mapping[str, Any]) -> np.ndarray:
+        return self._act(obs)
+
+
 def evaluate_controller(controller: Any, participants: Sequence[Any], seeds: Sequence[int], env_id: str = DEFAULT_ENV,
                         env_kwargs: Mapping[str, Any] | None = None) -> dict[str, Any]:
     """Run ``controller`` (``act(obs)`` or a callable; optional ``reset()``) once per participant and
-    seed on the plain env. Returns ``runs`` (participant, seed, return, sae [m or rad], max_force,
-    failure, ticks) and the aggregates ``completed_fraction``, ``sae_mean`` (completed runs),
-    ``max_force_mean`` (all runs), ``return_mean``, ``n_runs``.
+    seed on the plain env (:func:`rehyb_torch.control.evaluate_policy`). Returns ``runs``
+    (participant, seed, return, sae [m or rad], max_force, failure, ticks) and the aggregates
+    ``completed_fraction``, ``sae_mean`` (completed runs), ``max_force_mean`` (all runs),
+    ``return_mean``, ``n_runs``.
 
     SAE is ``sum_k ||q_k - q_ref,k||`` over the control ticks of the run (as in the study)."""
     import rehyb_envs
+    from rehyb_torch.control import evaluate_policy
 
-    act = getattr(controller, "act", None) or controller
+    policy = _ObsPolicy(controller)
     kw = dict({"repetitions": 1} if env_kwargs is None else env_kwargs)
     runs = []
-    env = None
     for pi, part in enumerate(participants):
         env = rehyb_envs.make(env_id, **{**kw, "participant": part})
         d = int(env.unwrapped.dof)
-        for s in seeds:
-            obs, _ = env.reset(seed=int(s))
-            if callable(getattr(controller, "reset", None)):
-                controller.reset()
-            ret, sae, fmax, k, failure = 0.0, 0.0, 0.0, 0, False
-            while True:
-                o = np.asarray(obs, dtype=np.float64)
-                sae += float(np.linalg.norm(o[:d] - o[2 * d:3 * d]))
-                obs, r, term, trunc, info = env.step(act(obs))
-                fmax = max(fmax, float(np.linalg.norm(info["u"])))
-                ret += float(r)
-                k += 1
-                if term or trunc:
-                    failure = bool(info.get("failure", term))
-                    break
+        acc: list[list[float]] = []
+
+        def record(tr: Any) -> None:
+            if tr.step == 0:
+                acc.append([0.0, 0.0])
+            o = np.asarray(tr.obs, dtype=np.float64)
+            acc[-1][0] += float(np.linalg.norm(o[:d] - o[2 * d:3 * d]))
+            acc[-1][1] = max(acc[-1][1], float(np.linalg.norm(tr.info["u"])))
+
+        for s, res, (sae_k, fmax) in zip(seeds, evaluate_policy(env, policy, seeds=seeds, callback=record), acc):
             runs.append({"participant": getattr(part, "participant_id", str(pi)), "index": pi, "seed": int(s),
-                         "return": ret, "sae": sae, "max_force": fmax, "failure": failure, "ticks": k})
+                         "return": res.episode_return, "sae": sae_k, "max_force": fmax,
+                         "failure": bool(res.final_info.get("failure", res.terminated)), "ticks": res.length})
         env.close()
     done = [r for r in runs if not r["failure"]]
     return {"runs": runs, "n_runs": len(runs), "completed_fraction": len(done) / max(len(runs), 1),

@@ -1,5 +1,6 @@
-"""Simulated user study of paper 1 Sec. V on ``rehyb/Manipulandum-v0``: controllers, run loop,
-tuned-PD search, RL baselines (stable-baselines3) and the study driver.
+"""Simulated user study of paper 1 Sec. V on ``rehyb/Manipulandum-v0``: controllers (policies of
+the one closed-loop driver :func:`rehyb_torch.control.run_episode`), one scored run, tuned-PD
+search, RL baselines (stable-baselines3) and the study driver.
 
 Controllers (all share the CTC term eq. (14), gains of Table I, diagonal K_p = k_p I, K_d = k_d I):
     low_gain   CTC + PD(k_p = 1, k_d = 0.1)
@@ -52,12 +53,12 @@ __all__ = [
     "PDController",
     "PolicyController",
     "StudyConfig",
+    "evaluate_run",
     "explain",
     "gp_input_scale",
     "gp_kwargs",
     "learner_kwargs",
     "make_study_env",
-    "run_episode",
     "run_study",
     "train_baselines",
     "tune_pd",
@@ -86,20 +87,23 @@ def make_study_env(participant: Any, cfg: StudyConfig, repetitions: int | None =
                            repetitions=reps, **kw)
 
 
-def _env_state(env: gym.Env) -> tuple[np.ndarray, np.ndarray]:
-    """Measured joint position and velocity ``[d], [d]`` of the device."""
-    u = env.unwrapped
-    return np.array(u.data.qpos, dtype=float), np.array(u.data.qvel, dtype=float)
-
-
 def _force_limit(env: gym.Env) -> np.ndarray:
     """Per-axis actuator force limit [N] (the env's action is the force itself)."""
     return np.asarray(env.unwrapped.u_max, dtype=float).copy()
 
 
+def _split(obs: Any) -> tuple[np.ndarray, ...]:
+    """``q, qd, q_ref, qd_ref, qdd_ref`` ``[d]`` of the env observation ``[5 d + 1]`` (float64)."""
+    o = np.asarray(obs, dtype=np.float64)
+    d = (o.shape[0] - 1) // 5
+    return tuple(o[i * d:(i + 1) * d] for i in range(5))
+
+
 # --------------------------------------------------------------------------- controllers
 class PDController:
-    """CTC + PD, eqs. (14)-(15): ``u = H qdd_ref + C qd_ref + g - k_p e - k_d e_dot``, ``e = q - q_ref``.
+    """CTC + PD, eqs. (14)-(15): ``u = H qdd_ref + C qd_ref + g - k_p e - k_d e_dot``, ``e = q - q_ref``,
+    as a :class:`rehyb_torch.control.Policy` (``act(obs, info)`` on the env observation ``[q, qd,
+    q_ref, qd_ref, qdd_ref, t]``).
 
     Evaluated in numpy from the env's rigid-body model (``env.unwrapped.dynamics``, the Pinocchio
     fast path of :func:`rehyb_torch.dynamics.load_dynamics`: ``numpy_terms`` gives ``H``, ``C qd_ref``
@@ -116,28 +120,29 @@ class PDController:
         self.dyn = dynamics
         self.kp, self.kd = float(kp), float(kd)
 
-    def begin_run(self) -> None:
-        pass
+    def reset(self, seed: int | None = None) -> None:
+        """Stateless: nothing to reset."""
 
-    def act(self, q: np.ndarray, qd: np.ndarray, ref: Mapping[str, np.ndarray], t: float, obs: Any) -> np.ndarray:
-        e, ed = q - ref["q_ref"], qd - ref["qd_ref"]
-        H, Cv, g = self.dyn.numpy_terms(q, qd, ref["qd_ref"])  # eq. (14): H qdd_ref + C qd_ref + g
-        return H @ ref["qdd_ref"] + Cv + g - self.kp * e - self.kd * ed
+    def _ctc_pd(self, q: np.ndarray, qd: np.ndarray, q_ref: np.ndarray, qd_ref: np.ndarray, qdd_ref: np.ndarray) -> np.ndarray:
+        e, ed = q - q_ref, qd - qd_ref
+        H, Cv, g = self.dyn.numpy_terms(q, qd, qd_ref)  # eq. (14): H qdd_ref + C qd_ref + g
+        return H @ qdd_ref + Cv + g - self.kp * e - self.kd * ed
 
-    def observe(self, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray, t: float, u: np.ndarray) -> None:
-        pass
+    def act(self, obs: Any, info: Mapping[str, Any]) -> np.ndarray:
+        return self._ctc_pd(*_split(obs))
 
 
 class GPController(PDController):
     """CTC + low-gain PD + LoG-GP feedforward, eq. (13), learned online (eqs. (10)-(12)).
 
-    Per tick: the training pair of the previous tick (its ``q, qd``, acceleration feature and
-    ``t``, labelled with the measured mean acceleration of the interval and the applied,
-    saturated ``u``) is added, then the feedforward is predicted at the current ``[q, qd, a, t]``
-    with the same acceleration signal (predict-then-update; see
-    ``rehyb_torch.control.online_learning``). ``update_predict_s`` collects the per-tick wall time
-    of the LoG-GP update + prediction; ``ff_pairs`` the feedforward predicted at each tick next to
-    the label measured for that tick afterwards (the prequential feedforward error).
+    ``observe(transition)`` adds the finished step's training pair (its start state ``q_prev,
+    qd_prev``, acceleration feature and time, labelled with the measured mean acceleration ``qdd``
+    of the interval and the applied, saturated ``u``); the next ``act`` predicts the feedforward at
+    the current ``[q, qd, a, t]`` with the same acceleration signal (predict-then-update; see
+    ``rehyb_torch.control.online_learning``). The last step of a run (terminated or truncated) is
+    not learned: no command of that run follows it. ``update_predict_s`` collects the per-tick
+    wall time of the LoG-GP update + prediction; ``ff_pairs`` the feedforward predicted at each
+    tick next to the label measured for that tick afterwards (the prequential feedforward error).
     """
 
     learns = True
@@ -156,91 +161,77 @@ class GPController(PDController):
         self.persist = persist
         self.update_predict_s: list[float] = []
         self.ff_pairs: list[tuple[np.ndarray, np.ndarray]] = []
-        self._prev: tuple | None = None
         self._ff: np.ndarray | None = None
-        self._qdd_ref: np.ndarray | None = None
+        self._update_s = 0.0
         self.rejected = 0
         self.max_ff = 0.0
 
-    def begin_run(self) -> None:
-        self._prev = None
+    def reset(self, seed: int | None = None) -> None:
+        """Start a run: the learner keeps its model (``persist``) or starts empty."""
         self._ff = None
+        self._update_s = 0.0
         self.max_ff = 0.0
         if not self.persist:
             self.learner = self._make()
         self.learner.reset_run()
 
-    def act(self, q: np.ndarray, qd: np.ndarray, ref: Mapping[str, np.ndarray], t: float, obs: Any) -> np.ndarray:
-        u = super().act(q, qd, ref, t, obs)
+    def act(self, obs: Any, info: Mapping[str, Any]) -> np.ndarray:
+        q, qd, q_ref, qd_ref, qdd_ref = _split(obs)
+        u = self._ctc_pd(q, qd, q_ref, qd_ref, qdd_ref)
         t0 = time.perf_counter()
-        y = None
-        if self._prev is not None:
-            try:
-                y = self.learner.observe(*self._prev)
-            except ValueError:
-                # a rejected measurement is not learned (the model is unchanged); keep controlling
-                self.rejected += 1
-        ff = self.learner.feedforward(q, qd, t, ref["qdd_ref"]).numpy()
-        self.update_predict_s.append(time.perf_counter() - t0)
-        if y is not None and self._ff is not None:
-            self.ff_pairs.append((self._ff, y.numpy()))
-        self._prev = None
+        ff = self.learner.feedforward(q, qd, float(info["time"]), qdd_ref).numpy()
+        self.update_predict_s.append(self._update_s + time.perf_counter() - t0)
+        self._update_s = 0.0
         self._ff = ff
-        self._qdd_ref = ref["qdd_ref"]
         self.max_ff = max(self.max_ff, float(np.linalg.norm(ff)))
         return u + ff
 
-    def observe(self, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray, t: float, u: np.ndarray) -> None:
-        self._prev = (q, qd, qdd, t, u, self._qdd_ref)
+    def observe(self, tr: Any) -> None:
+        if tr.terminated or tr.truncated:
+            return
+        t0 = time.perf_counter()
+        y = None
+        try:
+            y = self.learner.observe(tr.info["q_prev"], tr.info["qd_prev"], tr.qdd, tr.time, tr.action, _split(tr.obs)[4])
+        except ValueError:
+            # a rejected measurement is not learned (the model is unchanged); keep controlling
+            self.rejected += 1
+        self._update_s = time.perf_counter() - t0
+        if y is not None and self._ff is not None:
+            self.ff_pairs.append((self._ff, y.numpy()))
 
 
-# --------------------------------------------------------------------------- run loop
-def _refs(info: Mapping[str, Any]) -> dict[str, np.ndarray]:
-    return {k: np.asarray(info[k], float) for k in ("q_ref", "qd_ref", "qdd_ref")}
-
-
-def run_episode(env: gym.Env, controller: Any, seed: int, keep_trace: bool = False) -> dict[str, Any]:
-    """One experiment run: reset with ``seed``, control until the env ends the run.
+# --------------------------------------------------------------------------- one run
+def evaluate_run(env: gym.Env, controller: Any, seed: int, keep_trace: bool = False) -> dict[str, Any]:
+    """One experiment run on the one closed-loop driver (:func:`rehyb_torch.control.run_episode`):
+    reset with ``seed``, control until the env ends the run.
 
     Returns ``sae`` [m], ``max_force`` [N] (norm of the applied, saturated force), ``failure``
     (workspace limit), ``ticks``, ``duration_s``, ``return`` (sum of env rewards) and optionally
-    ``trace`` (``pos``, ``pos_ref`` ``[T, d]``).
+    ``trace`` (``pos``, ``pos_ref``, ``force`` ``[T, d]``: the state, reference and applied force of
+    every step).
     """
-    obs, info = env.reset(seed=int(seed))
-    controller.begin_run()
-    dt = 1.0 / float(getattr(env.unwrapped, "control_rate", 200.0))
-    lim = _force_limit(env)
-    q, qd = _env_state(env)
-    ref = _refs(info)
+    from rehyb_torch.control import run_episode
+
     pos, pos_ref, forces = [], [], []
-    ret, failure, k, max_human = 0.0, False, 0, 0.0
-    while True:
-        t = k * dt
-        u = controller.act(q, qd, ref, t, obs)
-        if not np.all(np.isfinite(u)):
-            raise RuntimeError(f"controller {type(controller).__name__} produced a non-finite force {u}")
-        u = np.clip(u, -lim, lim)
-        pos.append(q.copy())
-        pos_ref.append(ref["q_ref"].copy())
-        forces.append(u.copy())
-        obs, r, term, trunc, info = env.step(u)
-        ret += float(r)
-        if "human_force" in info:
-            max_human = max(max_human, float(np.linalg.norm(info["human_force"])))
-        q1, qd1 = _env_state(env)
-        qdd = np.asarray(info["qdd"], float) if "qdd" in info else (qd1 - qd) / dt
-        controller.observe(q, qd, qdd, t, u)
-        q, qd = q1, qd1
-        k += 1
-        if term or trunc:
-            failure = bool(info.get("failure", term))
-            break
-        ref = _refs(info)
+    max_human = 0.0
+
+    def record(tr: Any) -> None:
+        nonlocal max_human
+        pos.append(tr.info["q_prev"])
+        pos_ref.append(_split(tr.obs)[2].copy())
+        forces.append(np.array(tr.action, dtype=float))
+        if "human_force" in tr.info:
+            max_human = max(max_human, float(np.linalg.norm(tr.info["human_force"])))
+
+    res = run_episode(env, controller, seed=int(seed), callback=record)
+    dt = 1.0 / float(getattr(env.unwrapped, "control_rate", 200.0))
+    k = res.length
     P, R, U = np.asarray(pos), np.asarray(pos_ref), np.asarray(forces)
     planned = int(round(float(env.unwrapped.reference.duration) / dt))
-    out = {"sae": sae(P, R), "max_force": max_force_norm(U), "failure": failure, "ticks": k, "ticks_planned": planned,
-           "duration_s": k * dt, "return": ret, "max_human_force": max_human,
-           "max_feedforward": float(getattr(controller, "max_ff", float("nan")))}
+    out = {"sae": sae(P, R), "max_force": max_force_norm(U), "failure": bool(res.final_info.get("failure", res.terminated)),
+           "ticks": k, "ticks_planned": planned, "duration_s": k * dt, "return": res.episode_return,
+           "max_human_force": max_human, "max_feedforward": float(getattr(controller, "max_ff", float("nan")))}
     if keep_trace:
         out["trace"] = {"pos": P, "pos_ref": R, "force": U}
     return out
@@ -262,7 +253,7 @@ def tune_pd(env: gym.Env, dynamics: Any, cfg: StudyConfig, seed: int, progress: 
     """
     table = []
     for kp in tqdm(cfg.tune_kp_grid, desc="tuned-PD search (surrogate)", leave=False, disable=not progress):
-        r = run_episode(env, PDController(dynamics, kp, kp / 10.0), seed)
+        r = evaluate_run(env, PDController(dynamics, kp, kp / 10.0), seed)
         table.append({"kp": float(kp), "kd": float(kp) / 10.0, "sae": r["sae"], "max_force": r["max_force"], "failure": r["failure"]})
     ok = [t for t in table if not t["failure"]]
     if not ok:
@@ -280,8 +271,8 @@ def tune_pd(env: gym.Env, dynamics: Any, cfg: StudyConfig, seed: int, progress: 
 
 # --------------------------------------------------------------------------- RL baselines
 class PolicyController:
-    """A saved stable-baselines3 baseline (``rehyb_envs.rl.load_policy``) in the study's controller
-    interface: the loaded policy maps the env observation to the physical force (plain RL: the full
+    """A saved stable-baselines3 baseline (``rehyb_envs.rl.load_policy``) as a
+    :class:`rehyb_torch.control.Policy`: the loaded policy maps the env observation to the physical force (plain RL: the full
     force box; residual RL: CTC + low-gain PD plus its bounded residual, built by the policy itself)."""
 
     learns = False
@@ -289,14 +280,11 @@ class PolicyController:
     def __init__(self, policy: Any) -> None:
         self.policy = policy
 
-    def begin_run(self) -> None:
+    def reset(self, seed: int | None = None) -> None:
         self.policy.reset()
 
-    def act(self, q: np.ndarray, qd: np.ndarray, ref: Mapping[str, np.ndarray], t: float, obs: Any) -> np.ndarray:
+    def act(self, obs: Any, info: Mapping[str, Any]) -> np.ndarray:
         return self.policy.act(np.asarray(obs, dtype=np.float64))
-
-    def observe(self, *args: Any) -> None:
-        pass
 
 
 RL_BASELINES = {"ppo": ("ppo", False), "sac": ("sac", False), "ppo_residual": ("ppo", True), "sac_residual": ("sac", True)}
@@ -488,7 +476,7 @@ def run_adaptation(participant: Any, cfg: StudyConfig, make_controller: Callable
     dt = 1.0 / cfg.control_rate
     out: dict[str, Any] = {"t_change": t_c, "kind": cfg.adapt_kind, "magnitude": cfg.adapt_magnitude}
     for name in cfg.adapt_controllers:
-        r = run_episode(env, make_controller(name, seed), seed, keep_trace=True)
+        r = evaluate_run(env, make_controller(name, seed), seed, keep_trace=True)
         tr = r.pop("trace")
         err = np.linalg.norm(tr["pos"] - tr["pos_ref"], axis=1)
         entry: dict[str, Any] = {"failure": r["failure"], "sae": r["sae"], "max_force": r["max_force"], "_err": err}
@@ -669,7 +657,7 @@ def run_session(task: SessionTask) -> dict[str, Any]:
     traces: dict[str, Any] = {}
     for spec in task.specs:
         keep = task.keep_traces and spec.phase == "test" and spec.controller not in traces
-        r = run_episode(env, ctrls[spec.controller], spec.seed, keep_trace=keep)
+        r = evaluate_run(env, ctrls[spec.controller], spec.seed, keep_trace=keep)
         if keep:
             traces[spec.controller] = r.pop("trace")
         rows.append({"participant": pid, "surrogate": task.is_surrogate, "controller": spec.controller, "phase": spec.phase,

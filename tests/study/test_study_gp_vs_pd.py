@@ -12,11 +12,11 @@ from rehyb_envs.study.experiment import (
     GPController,
     PDController,
     StudyConfig,
+    evaluate_run,
     gp_input_scale,
     gp_kwargs,
     learner_kwargs,
     make_study_env,
-    run_episode,
     table_i_gains,
 )
 
@@ -42,7 +42,7 @@ def test_numpy_ctcpd_matches_torch_ctcpd(setup):
         for _ in range(3):
             q, qd, qr, qdr, qddr = (0.1 * torch.randn(2, generator=g, dtype=torch.float64) for _ in range(5))
             u_ref = ref(q, qd, qr, qdr, qddr).detach().numpy()
-            u = mine.act(q.numpy(), qd.numpy(), {"q_ref": qr.numpy(), "qd_ref": qdr.numpy(), "qdd_ref": qddr.numpy()}, 0.0, None)
+            u = mine.act(np.concatenate([v.numpy() for v in (q, qd, qr, qdr, qddr)] + [[0.0]]), {})
             np.testing.assert_allclose(u, u_ref, rtol=1e-9, atol=1e-9)
 
 
@@ -66,7 +66,7 @@ def test_numpy_ctcpd_matches_torch_ctcpd_on_a_configuration_dependent_model():
     for _ in range(3):
         q, qd, qr, qdr, qddr = (0.5 * torch.randn(2, generator=g, dtype=torch.float64) for _ in range(5))
         u_ref = ref(q, qd, qr, qdr, qddr).detach().numpy()
-        u = mine.act(q.numpy(), qd.numpy(), {"q_ref": qr.numpy(), "qd_ref": qdr.numpy(), "qdd_ref": qddr.numpy()}, 0.0, None)
+        u = mine.act(np.concatenate([v.numpy() for v in (q, qd, qr, qdr, qddr)] + [[0.0]]), {})
         np.testing.assert_allclose(u, u_ref, rtol=1e-9, atol=1e-9)
 
 def test_gp_tracks_better_than_same_low_gain_pd_on_legacy_participants(setup):
@@ -82,12 +82,12 @@ def test_gp_tracks_better_than_same_low_gain_pd_on_legacy_participants(setup):
     lows = []
     for p in make_participants(5, seed=cfg.development_seed, model="legacy"):
         env = make_study_env(p, cfg)
-        r = run_episode(env, PDController(dyn, kp, kd), seed=11, keep_trace=True)
+        r = evaluate_run(env, PDController(dyn, kp, kd), seed=11, keep_trace=True)
         lows.append((r["sae"] / r["ticks"], p.participant_id, env, r))
     _, pid, env, low = max(lows, key=lambda x: x[0])
     gp = GPController(dyn, kp, kd, input_scale=gp_input_scale(cfg), seed=0, n_bar=cfg.gp_n_bar, gp_kwargs=gp_kwargs(cfg, "gp"),
                       learner_kwargs=learner_kwargs(cfg, 150.0))
-    res = run_episode(env, gp, seed=11, keep_trace=True)
+    res = evaluate_run(env, gp, seed=11, keep_trace=True)
     assert gp.learner.num_updates.item() == res["ticks"] - 1 and gp.rejected == 0
     err_gp = np.linalg.norm(res["trace"]["pos"] - res["trace"]["pos_ref"], axis=1)
     err_low = np.linalg.norm(low["trace"]["pos"] - low["trace"]["pos_ref"], axis=1)
@@ -110,7 +110,7 @@ def test_gp_feedforward_predicts_the_intermittent_participant_force(setup):
     env = make_study_env(make_participants(2, seed=cfg.development_seed)[1], cfg)
     gp = GPController(dyn, kp, kd, input_scale=gp_input_scale(cfg), seed=0, n_bar=cfg.gp_n_bar, gp_kwargs=gp_kwargs(cfg, "gp"),
                       learner_kwargs=learner_kwargs(cfg, 150.0))
-    run_episode(env, gp, seed=5)
+    evaluate_run(env, gp, seed=5)
     ff = np.array([a for a, _ in gp.ff_pairs[200:]])
     y = np.array([b for _, b in gp.ff_pairs[200:]])
     err = np.sqrt(((ff - y) ** 2).sum(1).mean())
