@@ -324,9 +324,10 @@ def _monitor_curve(folder: Path) -> dict[str, list[float]]:
 
 # --------------------------------------------------------------------------- loading
 class LoadedPolicy:
-    """A saved baseline as a controller: ``act(obs)`` maps the plain env's observation ``[5 d + 1]``
-    to the physical action ``[d]`` (deterministic), through the same tracking features, frozen
-    VecNormalize statistics and residual / affine action map as in training."""
+    """A saved baseline as a controller (and a :class:`rehyb_torch.control.Policy`): ``act(obs)``
+    maps the plain env's observation ``[5 d + 1]`` to the physical action ``[d]`` (deterministic),
+    through the same tracking features, frozen VecNormalize statistics and residual / affine action
+    map as in training."""
 
     def __init__(self, model: Any, meta: Mapping[str, Any], vecnormalize: Any | None, base: Any | None,
                  low: np.ndarray, high: np.ndarray, dof: int) -> None:
@@ -334,7 +335,7 @@ class LoadedPolicy:
         self.low, self.high, self.dof = low, high, dof
         self.scale = np.broadcast_to(np.asarray(meta["residual_scale"], dtype=np.float64), (dof,)).copy()
 
-    def reset(self) -> None:
+    def reset(self, seed: int | None = None) -> None:
         """Nothing to reset (MLP policies are stateless); present for evaluation loops."""
 
     def policy_action(self, obs: np.ndarray) -> np.ndarray:
@@ -350,8 +351,8 @@ class LoadedPolicy:
         a, _ = self.model.predict(x, deterministic=True)
         return np.clip(np.asarray(a, dtype=np.float64).reshape(self.dof), -1.0, 1.0)
 
-    def act(self, obs: np.ndarray) -> np.ndarray:
-        """Physical action ``[d]`` (N / N m) for the env observation ``obs [5 d + 1]``."""
+    def act(self, obs: np.ndarray, info: Mapping[str, Any] | None = None) -> np.ndarray:
+        """Physical action ``[d]`` (N / N m) for the env observation ``obs [5 d + 1]`` (``info`` unused)."""
         a = self.policy_action(obs)
         if self.meta["residual"]:
             ub = np.asarray(self.base.act(np.asarray(obs, dtype=np.float64)), dtype=np.float64)

@@ -39,7 +39,7 @@ def _load() -> None:
     """Heavy imports, after argparse (``--help`` answers without loading torch / matplotlib)."""
     global plt, np, torch, tqdm, DT, LagrangianGP, TwoLinkPrior, ZeroPrior, make_paper_dataset, paper_true_arm
     global sinusoid_reference, DeLaNBaseline, IndependentJointGP, NominalModel
-    global PDFeedforwardPolicy, RK4Env, ZeroTorque, run_episode, state_trajectory
+    global RK4Env, ZeroTorque, run_episode, state_trajectory
     import matplotlib
 
     matplotlib.use("Agg")
@@ -51,7 +51,6 @@ def _load() -> None:
     from rehyb_torch.control import run_episode
     from rehyb_torch.lagrangian import (
         LagrangianGP,
-        PDFeedforwardPolicy,
         RK4Env,
         TwoLinkPrior,
         ZeroPrior,
@@ -175,6 +174,29 @@ def eigen_metrics(model, grid_n: int) -> tuple[dict[str, float], dict[str, np.nd
     raw = {"q1": G[:, 0].numpy(), "q2": G[:, 1].numpy(), "lmin": ev[:, 0].numpy(), "lmax": ev[:, 1].numpy(),
            "lmin_true": ev_t[:, 0].numpy(), "lmax_true": ev_t[:, 1].numpy()}
     return m, raw
+
+
+class PDFeedforwardPolicy:
+    """PD on a tabulated reference plus a tabulated feedforward (Fig. 1's controllers; a
+    ``rehyb_torch.control.Policy``), sampled at
+    ``t_k = k dt`` and held over the step: ``u_k = K_p (q_ref,k - q_k) + K_d (qd_ref,k - qd_k) + ff_k``
+    with scalar gains; ``q_ref, qd_ref, ff`` are ``[K + 1, n]`` tables over ``t_k`` (``ff = None``:
+    plain PD). ``act(obs = [q, qd], info)`` reads ``k = round(info["time"] / dt)``."""
+
+    def __init__(self, kp: float, kd: float, q_ref: torch.Tensor, qd_ref: torch.Tensor, ff: torch.Tensor | None, dt: float) -> None:
+        if q_ref.shape != qd_ref.shape or q_ref.dim() != 2 or (ff is not None and ff.shape != q_ref.shape):
+            raise ValueError(f"q_ref, qd_ref (and ff) must be [K + 1, n] tables of one shape, got {tuple(q_ref.shape)}, "
+                             f"{tuple(qd_ref.shape)}, {None if ff is None else tuple(ff.shape)}")
+        self.kp, self.kd, self.dt = float(kp), float(kd), float(dt)
+        self.q_ref, self.qd_ref = q_ref, qd_ref
+        self.ff = torch.zeros_like(q_ref) if ff is None else ff
+
+    def reset(self, seed: int | None = None) -> None:
+        """Stateless: nothing to reset."""
+
+    def act(self, obs: torch.Tensor, info: dict) -> torch.Tensor:
+        k, n = int(round(float(info["time"]) / self.dt)), self.q_ref.shape[1]
+        return self.kp * (self.q_ref[k] - obs[:n]) + self.kd * (self.qd_ref[k] - obs[n:]) + self.ff[k]
 
 
 def _run(env: RK4Env, policy: object, desc: str) -> object:

@@ -51,7 +51,6 @@ __all__ = [
     "RL_BASELINES",
     "GPController",
     "PDController",
-    "PolicyController",
     "StudyConfig",
     "evaluate_run",
     "explain",
@@ -110,8 +109,6 @@ class PDController:
     and ``g`` per tick); tests check it equals ``rehyb_torch.control.CTCPD`` on the torch model.
     """
 
-    learns = False
-
     def __init__(self, dynamics: Any, kp: float, kd: float) -> None:
         if not callable(getattr(dynamics, "numpy_terms", None)):
             raise TypeError("dynamics must provide numpy_terms(q, qd, v) -> (H, C v, g), as rehyb_torch.dynamics.load_dynamics does")
@@ -144,8 +141,6 @@ class GPController(PDController):
     wall time of the LoG-GP update + prediction; ``ff_pairs`` the feedforward predicted at each
     tick next to the label measured for that tick afterwards (the prequential feedforward error).
     """
-
-    learns = True
 
     def __init__(self, dynamics: Any, kp: float, kd: float, input_scale: torch.Tensor, seed: int,
                  n_bar: int = 50, persist: bool = True, gp_kwargs: Mapping[str, Any] | None = None,
@@ -270,23 +265,6 @@ def tune_pd(env: gym.Env, dynamics: Any, cfg: StudyConfig, seed: int, progress: 
 
 
 # --------------------------------------------------------------------------- RL baselines
-class PolicyController:
-    """A saved stable-baselines3 baseline (``rehyb_envs.rl.load_policy``) as a
-    :class:`rehyb_torch.control.Policy`: the loaded policy maps the env observation to the physical force (plain RL: the full
-    force box; residual RL: CTC + low-gain PD plus its bounded residual, built by the policy itself)."""
-
-    learns = False
-
-    def __init__(self, policy: Any) -> None:
-        self.policy = policy
-
-    def reset(self, seed: int | None = None) -> None:
-        self.policy.reset()
-
-    def act(self, obs: Any, info: Mapping[str, Any]) -> np.ndarray:
-        return self.policy.act(np.asarray(obs, dtype=np.float64))
-
-
 RL_BASELINES = {"ppo": ("ppo", False), "sac": ("sac", False), "ppo_residual": ("ppo", True), "sac_residual": ("sac", True)}
 """Study name -> (algorithm, residual) of the SB3 baselines of ``rehyb_envs.rl``."""
 
@@ -642,7 +620,7 @@ def session_controller(task: SessionTask, name: str, seed: int) -> Any:
                             persist=cfg.gp_persist, gp_kwargs=gp_kwargs(cfg, name),
                             learner_kwargs=learner_kwargs(cfg, float(np.max(task.u_max))))
     if name in task.policies:
-        return PolicyController(_load_policy(task.policies[name]))
+        return _load_policy(task.policies[name])  # a LoadedPolicy is a Policy (stateless, shared per process)
     raise ValueError(f"unknown controller {name!r}")
 
 

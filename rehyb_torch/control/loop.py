@@ -92,22 +92,16 @@ class EpisodeResult:
     transitions: list[Transition] | None = field(default=None, repr=False)
 
     def trace(self, name: str) -> np.ndarray:
-        """A field of every transition stacked along a new first axis (``[T, ...]``): a
-        :class:`Transition` field name (``"obs"``, ``"action"``, ``"qdd"``, ...) or else an ``info`` key."""
-        if self.transitions is None:
-            raise ValueError("trace needs the transitions: run_episode(..., keep_trace=True)")
+        """``[T, ...]``: a :class:`Transition` field (``"obs"``, ``"action"``, ``"qdd"``, ...) or else an
+        ``info`` key, of every step, stacked."""
         if not self.transitions:
-            raise ValueError("trace of an episode without steps")
-        if name in Transition.__dataclass_fields__:
-            vals = [getattr(tr, name) for tr in self.transitions]
-        elif name in self.transitions[0].info:
-            vals = [tr.info[name] for tr in self.transitions]
-        else:
+            raise ValueError("trace needs the transitions of at least one step: run_episode(..., keep_trace=True)")
+        is_field = name in Transition.__dataclass_fields__
+        if not (is_field or name in self.transitions[0].info):
             raise ValueError(f"name must be a Transition field {list(Transition.__dataclass_fields__)} "
                              f"or an info key {sorted(self.transitions[0].info)}, got {name!r}")
-        if vals and isinstance(vals[0], torch.Tensor):
-            return torch.stack(vals).numpy()
-        return np.stack([np.asarray(v) for v in vals])
+        vals = [getattr(tr, name) if is_field else tr.info[name] for tr in self.transitions]
+        return torch.stack(vals).numpy() if isinstance(vals[0], torch.Tensor) else np.stack([np.asarray(v) for v in vals])
 
 
 def _check_finite(action: Any, policy: Any, k: int) -> None:
@@ -155,9 +149,7 @@ def run_episode(env: Any, policy: Any, *, seed: int | None, max_steps: int | Non
     if not (callable(getattr(policy, "act", None)) and callable(getattr(policy, "reset", None))):
         raise ValueError(f"policy must have reset(seed) and act(obs, info) (rehyb_torch.control.Policy), "
                          f"got {type(policy).__name__}")
-    observe = getattr(policy, "observe", None)
-    if observe is not None and not callable(observe):
-        observe = None
+    observe = getattr(policy, "observe", None) if callable(getattr(policy, "observe", None)) else None
     obs, info = env.reset(seed=seed) if options is None else env.reset(seed=seed, options=dict(options))
     policy.reset(seed)
     trace: list[Transition] | None = [] if keep_trace else None
@@ -197,11 +189,7 @@ def evaluate_policy(env: Any, policy: Any, n_episodes: int | None = None, seeds:
         if isinstance(n_episodes, bool) or not isinstance(n_episodes, (int, np.integer)) or n_episodes < 1:
             raise ValueError(f"n_episodes must be an int >= 1 when seeds is not given, got {n_episodes!r}")
         seeds = range(int(n_episodes))
-    else:
-        seeds = [int(s) for s in seeds]
-        if n_episodes is not None and n_episodes != len(seeds):
-            raise ValueError(f"n_episodes ({n_episodes}) must equal len(seeds) ({len(seeds)}) when both are given")
-        if not seeds:
-            raise ValueError("seeds must not be empty")
+    elif n_episodes is not None and n_episodes != len(seeds):
+        raise ValueError(f"n_episodes ({n_episodes}) must equal len(seeds) ({len(seeds)}) when both are given")
     return [run_episode(env, policy, seed=int(s), max_steps=max_steps, callback=callback, keep_trace=keep_trace)
             for s in seeds]

@@ -52,27 +52,18 @@ _CTRL_KEYS = ("fallback", "rejected", "eta", "tau_des", "step_s", "stim_filt")
 
 
 class TherapySession:
-    """A therapy session as one :class:`rehyb_torch.control.Policy`: calibration, then a controller.
+    """A therapy session (module docstring, steps 1-3) as one :class:`rehyb_torch.control.Policy`.
 
-    **Calibration** (``act`` returns the staircase level; ``observe`` reads the finished step): each
-    level of ``levels`` (default :func:`staircase_levels`) is held ``n_hold = round(hold_s / dt)``
-    steps; over its last ``n_avg = round(avg_s / dt)`` steps the torque ``tau = H(q) qdd + C qd +
-    g(q)`` (paper eq. (11), :func:`elbow_inverse_dynamics` of ``dynamics``) is estimated from each
-    new observation ``(q, qd)`` and the acceleration ``info["qdd"]`` measured there. A level enters
-    the fit only if the arm settled (mean ``|qd| < qd_rest``) below ``q_safe``; the first level past
-    ``q_safe`` ends the staircase. Then :class:`RecruitmentCurveMap` is fitted to the samples
-    (``calibration``, ``samples``), ``make_controller(calibration)`` builds the controller and its
-    activation filter starts at the stimulation applied last (``obs[6]``); ``therapy_start`` [s]
-    and ``calibration_steps`` record where the therapy begins. A session too short for the
-    staircase raises ``ValueError``.
-
-    **Therapy**: ``act(obs, info) = controller.step(obs, info["qdd"])`` (after ``corrupt(k, obs,
-    qdd) -> (obs, qdd)``, a sensor-fault hook, if given; ``k`` the therapy tick). Per tick the
-    controller's info is logged in ``log`` (``fallback``, ``rejected``, ``eta``, ``tau_des``,
-    ``step_s`` the wall time of ``controller.step`` [s], ``stim_filt``) and, every ``eval_every``
-    ticks of a map controller whose measurement was not rejected, its map at the visited state and
-    effective stimulation in ``map_log`` (``k``, ``t``, ``q``, ``qd``, ``stim``, ``model``,
-    ``fixed`` = the calibration map there).
+    Calibration: ``act`` holds each level ``n_hold = round(hold_s / dt)`` steps; ``observe`` takes
+    ``tau`` (paper eq. (11)) from each new observation and its ``info["qdd"]`` over the last ``n_avg
+    = round(avg_s / dt)``; then ``calibration`` (the fitted map), ``samples``, the ``controller``
+    (its activation filter at the last applied stimulation ``obs[6]``), ``therapy_start`` [s] and
+    ``calibration_steps``. A session too short for the staircase raises ``ValueError``.
+    Therapy: ``act = controller.step(obs, info["qdd"])`` after the sensor-fault hook ``corrupt(k,
+    obs, qdd)`` (``k`` the therapy tick); ``log`` holds per tick ``fallback``, ``rejected``, ``eta``,
+    ``tau_des``, ``step_s`` (wall time of the step [s]), ``stim_filt``; ``map_log`` every
+    ``eval_every`` ticks of a map controller (measurement not rejected) the visited ``k, t, q, qd,
+    stim`` with the controller's map (``model``) and the calibration's (``fixed``) there.
     """
 
     def __init__(self, dynamics: Any, make_controller: Callable[[RecruitmentCurveMap], Any], dt: float,
@@ -102,12 +93,8 @@ class TherapySession:
         self.log: dict[str, list] = {k: [] for k in _CTRL_KEYS}
         self.map_log: dict[str, list] = {k: [] for k in ("k", "t", "q", "qd", "stim", "model", "fixed")}
         self._level, self._tick = 0, 0
-        self._S: list[float] = []
-        self._Q: list[float] = []
-        self._T: list[float] = []
-        self._taus: list[float] = []
-        self._qs: list[float] = []
-        self._qds: list[float] = []
+        self._S, self._Q, self._T = [], [], []  # staircase samples: level, settled angle, torque
+        self._taus, self._qs, self._qds = [], [], []  # the current level's averaging window
 
     def act(self, obs: np.ndarray, info: Any) -> np.ndarray:
         if self.controller is None:
@@ -128,11 +115,10 @@ class TherapySession:
                            ("stim", float(ctrl.stim_filt)), ("model", float(ctrl.map_torque(qv, qdv, sv, tv)[0])),
                            ("fixed", float(self.calibration(qv, qdv, sv)[0]))):  # type: ignore[misc]
                 self.map_log[key].append(v)
-        lg["fallback"].append(bool(cinfo["fallback"]))
-        lg["rejected"].append(bool(cinfo["measurement_rejected"]))
-        lg["eta"].append(float(cinfo["eta"]))
-        lg["tau_des"].append(float(cinfo["tau_des"]))
-        lg["stim_filt"].append(float(ctrl.stim_filt) if hasattr(ctrl, "stim_filt") else float("nan"))
+        for key, v in (("fallback", bool(cinfo["fallback"])), ("rejected", bool(cinfo["measurement_rejected"])),
+                       ("eta", float(cinfo["eta"])), ("tau_des", float(cinfo["tau_des"])),
+                       ("stim_filt", float(ctrl.stim_filt) if hasattr(ctrl, "stim_filt") else float("nan"))):
+            lg[key].append(v)
         self.therapy_ticks += 1
         return np.array([stim])
 
@@ -209,30 +195,18 @@ def run_session(
     res = run_episode(env, session, seed=seed, callback=on_step, keep_trace=True)
     n_cal = session.calibration_steps
     ther = res.transitions[n_cal:]  # type: ignore[index]
-    out: dict[str, Any] = {
-        "t": np.asarray([float(tr.next_obs[5]) for tr in ther]),
-        "q": np.asarray([float(tr.next_obs[0]) for tr in ther]),
-        "qd": np.asarray([float(tr.next_obs[1]) for tr in ther]),
-        "q_ref": np.asarray([float(tr.info["q_ref"]) for tr in ther]),
-        "err": np.asarray([float(tr.info["tracking_error"]) for tr in ther]),
-        "stim": np.asarray([float(tr.info["stimulation"]) for tr in ther]),
-        "qdd": np.asarray([float(tr.info["qdd"]) for tr in ther]),
-        "mu": np.asarray(mu[n_cal:]),
-    }
+    out: dict[str, Any] = {k: np.asarray([float(tr.next_obs[i]) for tr in ther]) for k, i in (("t", 5), ("q", 0), ("qd", 1))}
+    for k, key in (("q_ref", "q_ref"), ("err", "tracking_error"), ("stim", "stimulation"), ("qdd", "qdd")):
+        out[k] = np.asarray([float(tr.info[key]) for tr in ther])
+    out["mu"] = np.asarray(mu[n_cal:])
     out.update({k: np.asarray(v) for k, v in session.log.items()})
     ml = session.map_log
-    out["map_t"] = np.asarray(ml["t"])
-    out["map_model"] = np.asarray(ml["model"])
-    out["map_fixed"] = np.asarray(ml["fixed"])
-    out["map_true"] = np.asarray([float(u.true_map(q, qd, s, mu[n_cal + k - 1]))
+    out.update(map_t=np.asarray(ml["t"]), map_model=np.asarray(ml["model"]), map_fixed=np.asarray(ml["fixed"]))
+    out["map_true"] = np.asarray([float(u.true_map(q, qd, s, mu[n_cal + k - 1]))  # fitness before tick k's step
                                   for k, q, qd, s in zip(ml["k"], ml["q"], ml["qd"], ml["stim"])])
-    out["calibration"] = session.samples
-    out["calibration_map"] = session.calibration
-    out["controller"] = session.controller
-    out["therapy_start"] = session.therapy_start
-    out["session_end"] = float(out["t"][-1])
-    params = getattr(u, "muscle_params", None)
-    out["stim_freq_hz"] = float(getattr(params, "freq", 40.0))
+    out.update(calibration=session.samples, calibration_map=session.calibration, controller=session.controller,
+               therapy_start=session.therapy_start, session_end=float(out["t"][-1]),
+               stim_freq_hz=float(getattr(getattr(u, "muscle_params", None), "freq", 40.0)))
     return out
 
 

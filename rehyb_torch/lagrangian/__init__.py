@@ -6,7 +6,6 @@ See ``docs/lagrangian.md``. Main entry point: :class:`LagrangianGP`.
 from rehyb_torch.lagrangian.baselines import DeLaNBaseline, IndependentJointGP, NominalModel
 from rehyb_torch.lagrangian.experiment import (
     LINK_READINGS,
-    PDFeedforwardPolicy,
     RK4Env,
     TwoLinkArm,
     ZeroTorque,
@@ -46,7 +45,6 @@ __all__ = [
     "TwoLinkArm",
     "rk4",
     "RK4Env",
-    "PDFeedforwardPolicy",
     "ZeroTorque",
     "state_trajectory",
     "sinusoid_reference",

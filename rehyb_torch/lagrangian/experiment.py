@@ -2,8 +2,8 @@
 
 Simulation: :class:`RK4Env` (one RK4 step per control interval, torque held) driven by the
 library's one closed-loop driver :func:`rehyb_torch.control.run_episode`, with the Fig. 1
-controllers (:class:`PDFeedforwardPolicy`) or no torque (:class:`ZeroTorque`, the free runs of
-Fig. 3); :func:`state_trajectory` turns an episode into ``t [K + 1]``, ``x [K + 1, 2 n]``.
+controllers (``train/lgp.py``) or no torque (:class:`ZeroTorque`, the free runs of Fig. 3);
+:func:`state_trajectory` turns an episode into ``t [K + 1]``, ``x [K + 1, 2 n]``.
 
 Ground truth: a planar two-link arm with unit masses and unit lengths, g = 10 m/s^2 along +x
 (q = 0 is the stable equilibrium), as an MJCF model (:func:`rehyb_torch.dynamics.planar_two_link_mjcf`)
@@ -42,7 +42,6 @@ __all__ = [
     "paper_true_arm",
     "make_paper_dataset",
     "rk4",
-    "PDFeedforwardPolicy",
     "RK4Env",
     "ZeroTorque",
     "state_trajectory",
@@ -240,28 +239,6 @@ class RK4Env:
         self.x = x1
         info = self._info(x, u, (x1[n:] - x[n:]) / self.dt, reason)
         return x1, 0.0, reason is not None, reason is None and self._k >= self.n_steps, info
-
-
-class PDFeedforwardPolicy:
-    """PD on a tabulated reference plus a tabulated feedforward (Fig. 1's controllers), sampled at
-    ``t_k = k dt`` and held over the step: ``u_k = K_p (q_ref,k - q_k) + K_d (qd_ref,k - qd_k) + ff_k``
-    with scalar gains; ``q_ref, qd_ref, ff`` are ``[K + 1, n]`` tables over ``t_k`` (``ff = None``:
-    plain PD). ``act(obs = [q, qd], info)`` reads ``k = round(info["time"] / dt)``."""
-
-    def __init__(self, kp: float, kd: float, q_ref: Tensor, qd_ref: Tensor, ff: Tensor | None, dt: float) -> None:
-        if q_ref.shape != qd_ref.shape or q_ref.dim() != 2 or (ff is not None and ff.shape != q_ref.shape):
-            raise ValueError(f"q_ref, qd_ref (and ff) must be [K + 1, n] tables of one shape, got {tuple(q_ref.shape)}, "
-                             f"{tuple(qd_ref.shape)}, {None if ff is None else tuple(ff.shape)}")
-        self.kp, self.kd, self.dt = float(kp), float(kd), float(dt)
-        self.q_ref, self.qd_ref = q_ref, qd_ref
-        self.ff = torch.zeros_like(q_ref) if ff is None else ff
-
-    def reset(self, seed: int | None = None) -> None:
-        """Stateless: nothing to reset."""
-
-    def act(self, obs: Tensor, info: Any) -> Tensor:
-        k, n = int(round(float(info["time"]) / self.dt)), self.q_ref.shape[1]
-        return self.kp * (self.q_ref[k] - obs[:n]) + self.kd * (self.qd_ref[k] - obs[n:]) + self.ff[k]
 
 
 class ZeroTorque:

@@ -229,13 +229,11 @@ class PlantEnv:
         return np.concatenate([d.qpos, d.qvel, q_ref, qd_ref, qdd_ref, [t]])
 
     def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict[str, Any]]:
-        p = self.plant
+        p, z = self.plant, np.zeros(self.plant.n)
         p._mj.mj_resetData(p.model, p.data)
         p.data.qpos[:], p.data.qvel[:] = p.q0, p.qd0
         self._k = 0
-        q, qd = p.state()
-        return self._obs(0.0), {"q_prev": q, "qd_prev": qd, "u": np.zeros(p.n), "qdd": np.zeros(p.n), "time": 0.0,
-                                "failure": False}
+        return self._obs(0.0), {"q_prev": p.q0.copy(), "qd_prev": p.qd0.copy(), "u": z, "qdd": z, "time": 0.0, "failure": False}
 
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         u = np.asarray(action, dtype=np.float64)
@@ -251,18 +249,16 @@ class PlantEnv:
 
 
 class FeedbackLinearisingPolicy:
-    """Control law (19) with a networked LoG-GP (or none) as a :class:`rehyb_torch.control.Policy`.
+    """Control law (19) with a networked LoG-GP (or none, ``mu = 0``) as a :class:`rehyb_torch.control.Policy`.
 
-    ``act``: the measured state ``x = [q, qd] + N(0, state_noise^2)`` (Table I's sigma_x; drawn from
-    the policy's own generator, so the run is seeded by ``seed`` alone), ``model.tick(t)``, the local
-    prediction ``mu(x)`` (eq. (13)) and ``u = M(q) (qdd_ref - mu + nu)`` (eq. (19)) with the known
-    input gain ``M(q)`` of ``dynamics`` at the true angle (Assumption 3). ``observe``: every
-    ``every`` steps the training pair ``(x, y = qdd - M^{-1} u + eps)``, ``eps ~ N(0, noise_y^2)``
-    (Assumption 2), from the transition's ``qdd`` and applied ``u``, paired with the ``x`` this
-    policy measured for that step (kept from ``act``: the measurement noise is the policy's).
-    ``check_agreement_every = k > 0`` compares the local prediction (13) with the full-tree
-    prediction (8) every ``k`` steps (``agree_num / agree_den``). ``pred_s``: wall time of every
-    prediction [s].
+    ``act``: ``x = [q, qd] + N(0, state_noise^2)`` (Table I's sigma_x, from the policy's generator
+    seeded by ``seed``), ``model.tick(t)``, ``mu(x)`` (eq. (13)), ``u = M(q) (qdd_ref - mu + nu)``
+    with ``M(q)`` of ``dynamics`` at the true angle (Assumption 3). ``observe``: every ``every``
+    steps ``(x, y = qdd - M^{-1} u + eps)``, ``eps ~ N(0, noise_y^2)`` (Assumption 2), from the
+    transition's ``qdd`` and applied ``u`` with the ``x`` measured for that step (the measurement
+    noise is the policy's, so it keeps its ``x``). ``check_agreement_every = k > 0``: local (13)
+    against full-tree (8) prediction every ``k`` steps (``agree_num / agree_den``); ``pred_s``: wall
+    time of each prediction [s].
     """
 
     def __init__(self, model: NetworkedLoGGP | None, dynamics: Any, n: int, k_c: float = 400.0, lam: float = 1.0,
@@ -273,18 +269,14 @@ class FeedbackLinearisingPolicy:
                              f"(rehyb_torch.dynamics.load_dynamics), got {type(dynamics).__name__}")
         if every < 1:
             raise ValueError(f"every must be >= 1 control steps, got {every}")
-        self.model, self.dynamics, self.n = model, dynamics, n
-        self.k_c, self.lam, self.every = k_c, lam, every
-        self.noise_y, self.state_noise, self.seed = noise_y, state_noise, seed
-        self.check_agreement_every = check_agreement_every
+        self.model, self.dynamics, self.n, self.k_c, self.lam, self.every = model, dynamics, n, k_c, lam, every
+        self.noise_y, self.state_noise, self.seed, self.check_agreement_every = noise_y, state_noise, seed, check_agreement_every
         self.reset()
 
     def reset(self, seed: int | None = None) -> None:
         """Restart the measurement-noise generator (from the constructor's ``seed``) and the counters."""
         self.gen = torch.Generator().manual_seed(self.seed)
-        self._k = 0
-        self._x: torch.Tensor | None = None
-        self._M: np.ndarray | None = None
+        self._k, self._x, self._M = 0, None, None  # step count; measured x and M(q) of the current step
         self.agree_num = self.agree_den = 0
         self.pred_s: list[float] = []
 
