@@ -97,7 +97,9 @@ def main(argv: list[str] | None = None) -> None:
         if c not in CONTROLLERS:
             raise SystemExit(f"--controllers: unknown {c!r}; choose from {CONTROLLERS}")
     os.makedirs(args.out, exist_ok=True)
-    torch.set_num_threads(1)
+    from rehyb_torch.threads import experiment_threads
+
+    experiment_threads(1)  # per-tick scalar work: one thread for the glue and the library
     muscle = sample_muscle_params(args.patient_seed) if args.patient_seed is not None else None
     env = FESElbowEnv(muscle=muscle, patient_seed=args.patient_seed, session_duration=duration)
 

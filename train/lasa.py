@@ -58,7 +58,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--t-test-shapes", default=",".join(DEFAULT_T_TEST), help="shapes timed on the grid")
     p.add_argument("--no-plots", action="store_true")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--threads", type=int, default=1, help="torch threads (0: torch default); 1 is fastest for the small batched ops here")
+    p.add_argument("--threads", type=int, default=1, help="threads for the library's hot paths (the script's own code runs on one; 0: leave torch's pools as they are)")
     p.add_argument("--workers", type=int, default=1,
                    help="evaluate the shapes in N local processes (default 1: serial); every shape carries its own "
                         "seed, so results are identical for any N (t_train / t_test contend when N > 1)")
@@ -237,12 +237,12 @@ def shape_result(task: dict) -> dict:
     """One shape of the sweep (picklable task, so shapes can run in worker processes or on Ray):
     ``evaluate_shape(task["name"], **task["kwargs"])`` with its own seed, then its per-shape
     extras, its rows of results.csv / perturbed.csv and its Fig. 1-style plot as PNG bytes."""
-    import torch
 
     from rehyb_torch.stable.evaluation import evaluate_shape
+    from rehyb_torch.threads import experiment_threads
 
     if task["threads"] > 0:
-        torch.set_num_threads(task["threads"])
+        experiment_threads(task["threads"])
     name = task["name"]
     rows: list[dict] = []
     prows: list[dict] = []
@@ -304,13 +304,13 @@ def shape_result(task: dict) -> dict:
 
 def main(argv: list[str] | None = None) -> dict:
     args = parse_args(argv)
-    import torch
     from tqdm import tqdm
 
     from rehyb_torch.stable.data import lasa_names
+    from rehyb_torch.threads import experiment_threads
 
     if args.threads > 0:
-        torch.set_num_threads(args.threads)
+        experiment_threads(args.threads)
     if args.out is None:
         args.out = f"results/lasa_{args.protocol}"
     names = lasa_names() if args.shapes == "all" else [s.strip() for s in args.shapes.split(",") if s.strip()]

@@ -74,7 +74,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--dt", type=float, default=5e-3, help="RK4 step [s]")
     p.add_argument("--grid", type=int, default=41, help="grid points per axis on [-pi/2, pi/2]^2 (Fig. 2)")
     p.add_argument("--fit-steps", type=int, default=60, help="L-BFGS iterations for the LML fits")
-    p.add_argument("--threads", type=int, default=1, help="torch intra-op threads (1 is fastest for these sizes)")
+    p.add_argument("--threads", type=int, default=1, help="threads for the library's hot paths (the script's own code runs on one)")
     p.add_argument("--delan-steps", type=int, default=300, help="Adam steps of the DeLaN-style baseline (0: skip it)")
     p.add_argument("--pd-samples", type=int, default=200, help="posterior data draws for Theorem 1's PD probability")
     return p.parse_args(argv)
@@ -344,7 +344,9 @@ def fig3(path: Path, model: LagrangianGP, runs: dict, n: int = 61) -> None:
 def main(argv: list[str] | None = None) -> dict:
     args = parse_args(argv)
     _load()
-    torch.set_num_threads(args.threads)
+    from rehyb_torch.threads import experiment_threads
+
+    experiment_threads(args.threads)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     fig_seed = args.seeds[0] if args.fig_seed is None else args.fig_seed

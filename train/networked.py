@@ -48,7 +48,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--interval-mode", choices=["periodic", "lemma2"], default="periodic",
                    help="Delta_T: Lemma 2 bound rounded up to divide T_p = 6 s (Theorem 2 exactly), or the bound itself")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--threads", type=int, default=1, help="torch intra-op threads (default 1)")
+    p.add_argument("--threads", type=int, default=1, help="threads for the library's hot paths (the script's own code runs on one)")
     p.add_argument("--workers", type=int, default=1,
                    help="run the settings in N local processes (default 1: serial, in this process); every setting "
                         "carries its own seed, so results are identical for any N (timings contend when N > 1)")
@@ -62,7 +62,6 @@ def main(argv: list[str] | None = None) -> dict:
     args = parse_args(argv)
     import matplotlib
     import numpy as np
-    import torch
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -74,8 +73,9 @@ def main(argv: list[str] | None = None) -> dict:
         run_setting_task,
     )
     from rehyb_torch.sweep import run_tasks
+    from rehyb_torch.threads import experiment_threads
 
-    torch.set_num_threads(args.threads)
+    experiment_threads(args.threads)
     horizon = 120.0 if args.full else float(args.horizon)
     names = [s.strip() for s in args.settings.split(",") if s.strip()]
     for n in names:

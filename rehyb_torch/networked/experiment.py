@@ -33,6 +33,7 @@ import torch
 from rehyb_torch.networked.bounds import TrackingErrorBound
 from rehyb_torch.networked.scheme import NetworkConfig, NetworkedLoGGP
 from rehyb_torch.networked.tree import GPHyper
+from rehyb_torch.threads import experiment_threads
 
 __all__ = [
     "PAPER_T_S",
@@ -494,12 +495,13 @@ class SettingTask:
 
 
 def run_setting_task(task: SettingTask, progress: Callable[[int], None] | None = None) -> RunResult:
-    """:func:`run_setting` for ``task`` with ``torch`` limited to ``task.threads`` intra-op threads;
+    """:func:`run_setting` for ``task`` under ``experiment_threads(task.threads)`` (the loop's own
+    code on one thread, the library's hot paths on up to ``task.threads``);
     returns the :class:`RunResult` (time series ``[T]`` and summary, ``summary["wall_s"]`` added),
     without the model."""
     if task.threads < 1:
         raise ValueError(f"task.threads must be >= 1, got {task.threads!r}")
-    torch.set_num_threads(task.threads)
+    experiment_threads(task.threads)
     t0 = time.perf_counter()
     res, _ = run_setting(task.setup, task.name, task.horizon, m_bar=task.m_bar, n_s=task.n_s, n_bar=task.n_bar,
                          lipschitz_mu=task.lipschitz_mu, seed=task.seed, interval_mode=task.interval_mode,
