@@ -33,17 +33,18 @@ def test_every_item_has_sizes_for_every_scale(bench) -> None:
 def test_harness_on_one_tiny_path_idle_and_loaded(bench) -> None:
     lines: list[str] = []
     r = bench.run_experiments(["exact_gp_predict"], (1, 2), reps=1, scale="tiny", log=lines.append, timeout=300)
-    keys = {"1", "2", "1_loaded", "2_loaded"}
+    keys = {"1", "2", "1_loaded", "2_loaded", "1_repeat"}  # 1_repeat: the idle noise floor
     assert set(r["experiments"]) == {"exact_gp_predict"}
     t = r["experiments"]["exact_gp_predict"]
     assert set(t) == keys and all(math.isfinite(v) and v > 0 for v in t.values())
     ratios = r["ratios"]["exact_gp_predict"]
-    assert set(ratios) == {"idle", "loaded"} and all(math.isfinite(v) and v > 0 for v in ratios.values())
-    assert len(r["blocks"]) == 4 and {b["condition"] for b in r["blocks"]} == keys
+    assert set(ratios) == {"idle", "loaded", "noise_idle"} and all(math.isfinite(v) and v > 0 for v in ratios.values())
+    assert ratios["noise_idle"] >= 1.0  # max of the two 1-thread runs over the other
+    assert len(r["blocks"]) == 5 and {b["condition"] for b in r["blocks"]} == keys
     # every child saw the thread count it was given; the hot path never exceeded it
     chosen = r["hot_path_threads"]["exact_gp_predict"]
-    assert chosen["1"] == 1 and chosen["1_loaded"] == 1 and 1 <= chosen["2"] <= 2
-    assert len(lines) == 4
+    assert chosen["1"] == 1 and chosen["1_repeat"] == 1 and chosen["1_loaded"] == 1 and 1 <= chosen["2"] <= 2
+    assert len(lines) == 5
     table: list[str] = []
     bench.print_table(r["experiments"], (1, 2), log=table.append)
     assert len(table) == 2 and table[1].startswith("exact_gp_predict")
