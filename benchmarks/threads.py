@@ -300,17 +300,25 @@ def _w_residual(s: dict[str, int]) -> Callable[[], object]:
 
 
 def _w_sb3(s: dict[str, int]) -> Callable[[], object]:
+    """An SB3 MLP policy as the study runs it: through :class:`rehyb_envs.rl.LoadedPolicy` (tracking
+    features, then ``predict``), one observation per call."""
     import numpy as np
     from gymnasium import spaces
     from stable_baselines3.common.policies import ActorCriticPolicy
 
-    obs_space = spaces.Box(-np.inf, np.inf, (12,), np.float32)
-    pol = ActorCriticPolicy(obs_space, spaces.Box(-1.0, 1.0, (2,), np.float32), lambda _: 3e-4)
-    obs = np.random.default_rng(0).normal(size=(s["sb3"], 12)).astype(np.float32)
+    from rehyb_envs.rl import LoadedPolicy
+    from rehyb_envs.wrappers import tracking_features
+
+    dof = 2
+    n_feat = int(np.asarray(tracking_features(np.zeros(5 * dof + 1), dof)).shape[-1])
+    obs_space = spaces.Box(-np.inf, np.inf, (n_feat,), np.float32)
+    pol = ActorCriticPolicy(obs_space, spaces.Box(-1.0, 1.0, (dof,), np.float32), lambda _: 3e-4)
+    lp = LoadedPolicy(pol, {"residual_scale": 1.0, "residual": False}, None, None, -np.ones(dof), np.ones(dof), dof)
+    obs = np.random.default_rng(0).normal(size=(s["sb3"], 5 * dof + 1))
 
     def run() -> None:
         for o in obs:
-            pol.predict(o, deterministic=True)
+            lp.act(o)
     return run
 
 

@@ -339,8 +339,10 @@ class LoadedPolicy:
         """Nothing to reset (MLP policies are stateless); present for evaluation loops."""
 
     def policy_action(self, obs: np.ndarray) -> np.ndarray:
-        """The policy's normalised action ``[-1, 1]^d`` for a physical observation."""
+        """The policy's normalised action ``[-1, 1]^d`` for a physical observation (one small MLP
+        forward per tick, so on one thread: a second one only forks and spins)."""
         from rehyb_envs.wrappers import tracking_features
+        from rehyb_torch.threads import hot_path
 
         o = np.asarray(obs, dtype=np.float64)
         if o.shape != (5 * self.dof + 1,) or not np.isfinite(o).all():
@@ -348,7 +350,8 @@ class LoadedPolicy:
         x = tracking_features(o, self.dof)[None]
         if self.vecnormalize is not None:
             x = self.vecnormalize.normalize_obs(x)
-        a, _ = self.model.predict(x, deterministic=True)
+        with hot_path(0, blas=False):
+            a, _ = self.model.predict(x, deterministic=True)
         return np.clip(np.asarray(a, dtype=np.float64).reshape(self.dof), -1.0, 1.0)
 
     def act(self, obs: np.ndarray, info: Mapping[str, Any] | None = None) -> np.ndarray:

@@ -32,6 +32,7 @@ import torch
 from tqdm.auto import tqdm
 
 from rehyb_torch.sweep import run_tasks
+from rehyb_torch.threads import experiment_threads
 
 from .config import StudyConfig
 from .metrics import (
@@ -627,7 +628,7 @@ def session_controller(task: SessionTask, name: str, seed: int) -> Any:
 def run_session(task: SessionTask) -> dict[str, Any]:
     """One participant's session: the scheduled training and test runs (one env instance, one
     controller instance per controller for the whole session), then the adaptation protocol."""
-    torch.set_num_threads(1)
+    experiment_threads(1)  # per-tick work: torch and numpy's BLAS on one thread
     cfg, pid = task.cfg, task.pid
     env = make_study_env(task.participant, cfg)
     ctrls = {c: session_controller(task, c, seed=cfg.seed + 31 * task.index) for c in cfg.controllers}
@@ -674,7 +675,7 @@ def run_study(cfg: StudyConfig, out: Path, progress: bool = True) -> dict[str, A
     )
 
     t_start = time.perf_counter()
-    torch.set_num_threads(1)  # small MLPs and 2 shared cores: more threads only contend
+    experiment_threads(1)  # small MLPs and per-tick work: torch and numpy's BLAS on one thread
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     gains = table_i_gains()

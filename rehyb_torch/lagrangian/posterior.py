@@ -36,6 +36,18 @@ __all__ = ["PosteriorMixin", "Method"]
 Method = Literal["analytic", "autograd"]
 
 
+
+def _query_flops(model: Any, q: Any) -> float:
+    """Work estimate of a torque query for :func:`rehyb_torch.threads.scoped`: about 4e3 flop per
+    (query point, training point) of the analytic kernel rows, so single queries stay on one
+    thread (a second one only forks) and batches of about 1,000 queries on 25 pairs get two."""
+    try:
+        n_q = max(int(q.numel()) // max(int(model.dof), 1), 1)
+        n_d = max(int(model.num_data), 1)
+    except (AttributeError, TypeError):
+        return 0.0
+    return 4e3 * n_q * n_d
+
 class PosteriorMixin(NoiseMixin):
     """Conditioning on the data and the posterior M_hat, V_hat, g_hat, C_hat, tau_hat. Uses the host's
     (:class:`LagrangianGP`) parameters, buffers, hyperparameter properties and caches."""
@@ -332,7 +344,7 @@ class PosteriorMixin(NoiseMixin):
         g = self.prior.gravity(q) + self._fast_path().potential(q, True)[1]
         return M, c, g
 
-    @scoped()
+    @scoped(lambda self, q, *args, **kwargs: _query_flops(self, q))
     def predict_torque(
         self,
         q: Tensor,

@@ -100,7 +100,7 @@ class StabilisedModel(TransactionalLoad, nn.Module):
         return v_x - self.rho * torch.log1p(v_x)
 
     @torch.no_grad()
-    @scoped()
+    @scoped(0)  # a few [n, d] states per call: one thread (a second one only forks and spins)
     def control(self, x: Tensor) -> tuple[Tensor, ControlInfo]:
         """Optimal virtual control ``u*(x)`` of eqs. (19)/(24).
 
@@ -243,7 +243,7 @@ class StabilisedModel(TransactionalLoad, nn.Module):
         return self.nominal(x.to(self.candidates.dtype)) + u
 
     @torch.no_grad()
-    @scoped()
+    @scoped(0)  # up to max_steps small steps: one thread
     def simulate(self, x0: Tensor, target_radius: float = 10.0, max_steps: int = 1000) -> tuple[list[Tensor], Tensor]:
         """Roll out eq. (2) from ``x0 [n, d]`` until ``||x|| <= target_radius`` or ``max_steps``.
 

@@ -214,7 +214,7 @@ class GPSSM(TransactionalLoad, nn.Module):
         return (self(X) - Y).abs().amax(0)
 
     @torch.no_grad()
-    @scoped()
+    @scoped(0)  # a chain of single-state steps: one thread
     def rollout_error(self, X: Tensor, Y: Tensor) -> float:
         """Largest distance between the nominal rollout from any training state ``X[m]`` and its
         chain ``X[m] -> Y[m] -> Y[next(m)] -> ...`` (``next(m) = n`` where ``X[n] == Y[m]``), over
