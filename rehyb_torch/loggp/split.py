@@ -1,0 +1,191 @@
+"""Splitting full leaves of the LoG-GP (paper 1 Sec. III-B steps 3)-4)).
+
+A full leaf (``n_bar`` samples) is cut at the data mean along the dimension of largest spread,
+its samples redistributed by draws from the new ramp of eq. (6), and both children factorised --
+atomically (nothing changes unless everything succeeded).  A full leaf whose inputs all equal
+the new one keeps its ``n_bar`` most recent samples instead.  Mixed into
+:class:`rehyb_torch.loggp.LoGGP`.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from typing import Any
+
+import numpy as np
+import torch
+
+__all__ = ["SplitMixin"]
+
+
+class _SplitFailed(Exception):
+    """Internal: a split could not be completed (the tree was left unchanged)."""
+
+
+class SplitMixin:
+    """Leaf splits (steps 3)-4)) and the one-point sliding window of :class:`LoGGP`."""
+
+    # ------------------------------------------------------------------------------------------
+    # splitting, steps 3)-4)
+    # ------------------------------------------------------------------------------------------
+
+    def _split(self, leaf: int) -> bool:
+        """Split a full leaf along the dimension of largest spread at the data mean (step 3)).
+
+        Atomic: the cut, the Bernoulli redistribution (eq. (6)) and both children's factors are
+        computed into temporaries first; only when everything succeeded is the tree changed.
+        Returns False (tree, counters and random stream exactly as before) when the cap
+        ``max_leaves`` is reached; raises :class:`_SplitFailed` (tree unchanged) when a child's
+        kernel matrix cannot be factorised.
+        """
+        a, be = self._a, self._be
+        if self.max_leaves is not None and self.num_leaves >= self.max_leaves:
+            return False
+        s = self._ns[leaf]
+        n = self._cnt[s]
+        Xs = be.copy(a["X"][s, :n])
+        Ys = be.copy(a["Y"][s, :n])
+        with np.errstate(over="ignore", invalid="ignore"):
+            ext = be.colmax(Xs) - be.colmin(Xs)
+            inv_l = a["inv_ls"][s].mean(0)
+            if self.split_metric == "lengthscale":
+                # spread in units of the leaf's (output-averaged) length scales
+                j = int((ext * inv_l).argmax())
+            else:
+                j = int(ext.argmax())
+        e = float(ext[j])
+        col = Xs[:, j]
+        lo_j, hi_j = float(col.min()), float(col.max())
+        if not math.isfinite(e):  # extent overflows (values ~1e308 apart): cut at the midpoint
+            sv = 0.5 * lo_j + 0.5 * hi_j
+            e = float(np.finfo(np.float64).max)
+        elif e == 0.0:
+            sv = lo_j
+        else:
+            # mean of the column without overflow (scaled by the extent)
+            sv = min(max(lo_j + e * float(((col - lo_j) / e).mean()), lo_j), hi_j)
+        # overlap width; a zero extent (duplicate inputs) gets overlap_ratio * l_j, so eq. (6)
+        # stays a continuous ramp (p = 1/2 exactly at the common value: a fair random halving)
+        o = self.overlap_ratio * e
+        if o == 0.0 and self.overlap_ratio > 0.0:
+            o = self.overlap_ratio / float(inv_l[j])
+        if not math.isfinite(o):
+            o = float(np.finfo(np.float64).max)
+        # eq. (6), vectorised: a uniform is drawn only inside the ramp, in sample order
+        cv = np.asarray(col if be.is_numpy else col.cpu().numpy(), dtype=np.float64)
+        if o > 0.0:
+            with np.errstate(over="ignore", invalid="ignore"):
+                pr = 0.5 + (cv - sv) / o
+            right = pr >= 1.0
+            inside = (pr > 0.0) & ~right
+        else:
+            right = cv > sv
+            inside = cv == sv
+            pr = np.full(n, 0.5)
+        k = int(inside.sum())
+        snap = self._rng_snapshot(k)
+        if k:
+            right[inside] = self._uniforms(k) < pr[inside]
+        li, ri = np.flatnonzero(~right).tolist(), np.flatnonzero(right).tolist()
+        parts = []
+        # the parent's noise-free K_f, if cached (RPROP: the leaf being split is usually the one
+        # just stepped), gives the children's kernel matrices as sub-blocks (same hyperparameters)
+        kf = self._kf
+        cached = kf[0] == s and kf[1] == n and all(self._kf_ok)
+        for idx in (li, ri):
+            ii = np.asarray(idx, dtype=np.int64) if be.is_numpy else torch.as_tensor(idx, dtype=torch.int64, device=Xs.device)
+            Xc, Yc = Xs[ii], Ys[ii]
+            Kb = None
+            if cached and len(idx):
+                Kb = self._kf_cache[:, ii][:, :, ii]
+            f = self._factor_rows(s, Xc, Yc, Kb)  # both children inherit the parent's hyperparameters
+            if f is None:
+                self._rng_restore(snap)
+                raise _SplitFailed("the kernel matrix of a child leaf is not positive definite")
+            parts.append((Xc, Yc, f))
+        # ---- commit (nothing below can fail) --------------------------------------------------
+        self._st["ver"] += 1
+        s2 = self._new_slot()
+        a, be = self._a, self._be
+        self._st["touched"] += [s, s2]
+        nn_ = int(a["meta"][0])
+        lnode, rnode = nn_, nn_ + 1
+        a["meta"][0] = nn_ + 2
+        a["split_dim"][leaf] = j
+        a["split_val"][leaf] = sv
+        a["overlap"][leaf] = o
+        self._sd[leaf], self._sv[leaf], self._ov[leaf] = j, sv, o
+        a["child"][leaf, 0] = lnode
+        a["child"][leaf, 1] = rnode
+        a["node_slot"][leaf] = -1
+        a["parent"][lnode] = leaf
+        a["parent"][rnode] = leaf
+        a["child"][lnode] = -1
+        a["child"][rnode] = -1
+        self._cl[leaf], self._cr[leaf], self._ns[leaf] = lnode, rnode, -1
+        for lst, v in ((self._cl, -1), (self._cr, -1), (self._sd, 0), (self._sv, 0.0), (self._ov, 0.0), (self._ns, -1), (self._nl, 1), (self._par, leaf)):
+            lst.extend((v, v))
+        # hyperparameters and RPROP state inherited from the parent
+        for name in ("log_ls", "log_sf", "log_sn", "rp_step", "rp_prev", "inv_ls", "sf2", "sn2", "nhil2"):
+            a[name][s2] = a[name][s]
+        if self._kf[0] in (s, s2):
+            self._kf[0] = -1
+        for slot, node, (Xc, Yc, f) in ((s, lnode, parts[0]), (s2, rnode, parts[1])):
+            m = Xc.shape[0]
+            if m:
+                a["X"][slot, :m] = Xc
+                a["Y"][slot, :m] = Yc
+                for i, (Lc, zi) in enumerate(f):
+                    be.commit_factor(slot, i, m, Lc)
+                    a["z"][slot, i, :m] = zi
+            a["count"][slot] = m
+            self._cnt[slot] = m
+            a["slot_node"][slot] = node
+            a["node_slot"][node] = slot
+            self._ns[node] = slot
+        # leaf counts on the path, then rebalance (monotone inputs would otherwise grow a chain)
+        nd = leaf
+        while nd >= 0:
+            self._nl[nd] += 1
+            nd = self._par[nd]
+        if self.balance:
+            self._rebalance(leaf)
+        return True
+
+    def _point_leaf(self, s: int, x: Any) -> bool:
+        """True if every input stored in slot ``s`` equals ``x`` (a full leaf at one point).
+
+        Splitting such a leaf cannot separate its data: the cut would halve identical inputs at
+        random and every new duplicate would add leaves whose weights tie exactly at that point
+        (so a top-K aggregation would jump there, against the continuity of eq. (6)).
+        """
+        n = self._cnt[s]
+        X = self._a["X"][s, :n]
+        return bool((X == x).all())
+
+    def _replace_oldest(self, s: int, x: Any, y: Any) -> None:
+        """Sliding window at a full one-point leaf: drop its oldest sample, append ``(x, y)`` and
+        refactorise the leaf (O(n_bar^3 / 3), no split, no hyperparameter step).  The dropped
+        sample is counted in :attr:`num_discarded`; if the factor fails the sample is refused and
+        the leaf is exactly as before."""
+        a = self._a
+        n = self._cnt[s]
+        old = (self._be.copy(a["X"][s, :n]), self._be.copy(a["Y"][s, :n]))
+        a["X"][s, : n - 1] = old[0][1:]
+        a["Y"][s, : n - 1] = old[1][1:]
+        a["X"][s, n - 1] = x
+        a["Y"][s, n - 1] = y
+        if not self._refactor(s):
+            a["X"][s, :n], a["Y"][s, :n] = old
+            if not self._refactor(s):  # pragma: no cover - the old data factorised before
+                raise RuntimeError("LoGGP: could not restore a leaf after a refused replacement")
+            a["meta"][4] += 1
+            warnings.warn("LoGGP: sample refused, the one-point leaf could not be refactorised; the model is unchanged", RuntimeWarning, stacklevel=4)
+            return
+        a["meta"][3] += 1
+        st = self._st
+        if st["touched"] or a["meta"][5] or self._release:  # growth in progress: copy this slot too
+            st["touched"].append(s)
+            self._grow_step(st["touched"])
+            st["touched"] = []
