@@ -151,14 +151,14 @@ class AggregateMixin:
         return self._predict_batch(xa, sub, agg)
 
     def _leaf_entries(self, xa: Any, sub: set[int] | None) -> tuple[np.ndarray, ...]:
-        with self._blas:  # many small dtrsm calls: a multithreaded BLAS only spins
-            return self._leaf_entries_impl(xa, sub)
-
-    def _leaf_entries_impl(self, xa: Any, sub: set[int] | None) -> tuple[np.ndarray, ...]:
         """Route all queries and evaluate every (query, active leaf) pair.
 
         Returns ``(P, Nd, W, mu_e [E, p], var_e [E, p], f_e [E, p])`` with one row per pair.
         """
+        with self._blas:  # many small dtrsm calls: a multithreaded BLAS only spins
+            return self._leaf_entries_impl(xa, sub)
+
+    def _leaf_entries_impl(self, xa: Any, sub: set[int] | None) -> tuple[np.ndarray, ...]:
         a, be = self._a, self._be
         p = self.output_dim
         xq = xa if be.is_numpy else xa.cpu().numpy()
@@ -233,19 +233,25 @@ class AggregateMixin:
     # ------------------------------------------------------------------------------------------
     def beta(self, lower: Any, upper: Any, delta: float = 0.01, tau: float = 1e-4) -> float:
         """beta(delta, rho) of paper 3 eq. (11) with rho = tau on the box [lower, upper]."""
-        lo = np.asarray(self._to_array(lower, "lower") if not isinstance(lower, Tensor) else lower.detach().cpu().numpy(), dtype=np.float64)
-        hi = np.asarray(self._to_array(upper, "upper") if not isinstance(upper, Tensor) else upper.detach().cpu().numpy(), dtype=np.float64)
+        lo, hi = self._box(lower, upper)
         d = self.input_dim
-        if lo.shape != (d,) or hi.shape != (d,):
-            raise ValueError(f"lower and upper must have shape [{d}], got {lo.shape} and {hi.shape}")
-        if not (np.isfinite(lo).all() and np.isfinite(hi).all()) or not (hi > lo).all():
-            raise ValueError("lower and upper must be finite with upper > lower elementwise")
         if not (0.0 < delta < 1.0):
             raise ValueError(f"delta must be in (0, 1), got {delta}")
         if not tau > 0:
             raise ValueError(f"tau must be > 0, got {tau}")
         r = float((hi - lo).max())  # max ||x - x'||_inf over the box
         return float(gp_bounds.beta(d, r, float(tau), delta, n_leaves=self.num_leaves))
+
+    def _box(self, lower: Any, upper: Any) -> tuple[np.ndarray, np.ndarray]:
+        """Corners ``[d]`` (float64) of the compact domain Omega, checked finite with upper > lower."""
+        lo, hi = (np.asarray(v.detach().cpu().numpy() if isinstance(v, Tensor) else self._to_array(v, name), dtype=np.float64)
+                  for v, name in ((lower, "lower"), (upper, "upper")))
+        d = self.input_dim
+        if lo.shape != (d,) or hi.shape != (d,):
+            raise ValueError(f"lower and upper must have shape [{d}], got {lo.shape} and {hi.shape}")
+        if not (np.isfinite(lo).all() and np.isfinite(hi).all()) or not (hi > lo).all():
+            raise ValueError("lower and upper must be finite with upper > lower elementwise")
+        return lo, hi
 
     def _leaf_lipschitz(self, s: int, tau: float) -> tuple[np.ndarray, np.ndarray]:
         """Per-output Lipschitz constant of mu_l and modulus of continuity of sigma_l at tau.
@@ -303,14 +309,13 @@ class AggregateMixin:
         delta_beta = delta if lipschitz_f is not None else delta / 2.0  # Thm 3.2 takes the other half
         beta = self.beta(lower, upper, delta_beta, tau)
         sb = math.sqrt(max(beta, 0.0))
-        lo_, hi_ = (np.asarray(v.detach().cpu().numpy() if isinstance(v, Tensor) else self._to_array(v, nm), dtype=np.float64)
-                    for v, nm in ((lower, "lower"), (upper, "upper")))
+        lo_, hi_ = self._box(lower, upper)
         diameter = float(np.linalg.norm(hi_ - lo_))  # r of Thm 3.2
         xa, single = self._check_x(x, "x")
         sub = self._leaf_set(leaves)
         M, p = xa.shape[0], self.output_dim
         P, Nd, W, _mu_e, var_e, f_e = self._leaf_entries(xa, sub)
-        nodeslot = self._t["node_slot"]
+        nodeslot = self._a["node_slot"]
         cache: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
         Lmu_e = np.zeros((P.size, p))
         ws_e = np.zeros((P.size, p))

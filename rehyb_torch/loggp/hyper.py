@@ -68,25 +68,37 @@ class HyperMixin:
         the leaf's log posterior keeps its old hyperparameters and factor (and halves its RPROP
         steps).  A step that changes no hyperparameter (sign changes of every component, or the
         box) refactorises nothing.  Returns True if a step was accepted for all of them.
+
+        The step rule runs on the ``d + 2`` log-hyperparameters as Python floats (no small-array
+        overhead); the O(n^3) work per output is one ``potri`` (in eq. (7)), one kernel matrix
+        and one ``potrf``.
         """
         n = self._cnt[s]
         if n < 2:
             return False
         self._st["ver"] += 1
-        a = self._a
-        Xs = a["X"][s, :n]
+        Xs = self._a["X"][s, :n]
         Xc = Xs - Xs.mean(0)
-        kf, kok = self._kf, self._kf_ok
-        hit = kf[0] == s and kf[1] == n
-        if not hit:
-            kf[0], kf[1] = s, n
-            for i in range(self.output_dim):
-                kok[i] = False
+        self._kf_bind(s, n)
         ok = True
         for i in range(self.output_dim) if outputs is None else outputs:
-            Kf = self._kf_cache[i, :n, :n] if (hit and kok[i]) else None
-            ok = self._hyper_step_one(s, i, n, Xc, Kf) and ok
+            r = self._hyper_propose(s, i, self._kf_get(s, n, i), Xc)
+            ok = (r if isinstance(r, bool) else self._hyper_apply(s, i, n, Xc, *r)) and ok
         return ok
+
+    def _kf_bind(self, s: int, n: int) -> None:
+        """Point the noise-free kernel-matrix cache ``[p, n, n]`` at slot ``s`` with ``n``
+        samples; if it held another leaf (or size), every output's row becomes invalid."""
+        kf = self._kf
+        if not (kf[0] == s and kf[1] == n):
+            kf[0], kf[1] = s, n
+            for k in range(self.output_dim):
+                self._kf_ok[k] = False
+
+    def _kf_get(self, s: int, n: int, i: int) -> Any:
+        """Cached noise-free kernel matrix ``[n, n]`` of output ``i`` of slot ``s``, or None."""
+        kf = self._kf
+        return self._kf_cache[i, :n, :n] if (kf[0] == s and kf[1] == n and self._kf_ok[i]) else None
 
     def _log_posterior(self, i: int, n: int, theta: list[float], z: Any, half_logdet: float) -> float:
         """Objective of the step for output ``i``: LML (3) ``-z^T z / 2 - sum log L_aa - n/2 log 2 pi``
@@ -96,19 +108,6 @@ class HyperMixin:
         if tau is not None:
             v -= 0.5 * sum((t - t0) ** 2 for t, t0 in zip(theta, self._th0[i])) / tau**2
         return v
-
-    def _hyper_step_one(self, s: int, i: int, n: int, Xc: Any, Kf: Any) -> bool:
-        """The step of :meth:`_hyper_step` for output ``i`` of slot ``s`` (``n`` samples, centred
-        inputs ``Xc [n, d]``, cached noise-free kernel matrix ``Kf [n, n]`` or None).
-
-        The step rule runs on the ``d + 2`` log-hyperparameters as Python floats (no small-array
-        overhead); the O(n^3) work is one ``potri`` (in eq. (7)), one kernel matrix and one
-        ``potrf``.
-        """
-        r = self._hyper_propose(s, i, Kf, Xc)
-        if isinstance(r, bool):
-            return r
-        return self._hyper_apply(s, i, n, Xc, *r)
 
     def _hyper_propose(self, s: int, i: int, Kf: Any, Xc: Any) -> bool | tuple[list[float], list[float], list[float] | None, list[float] | None]:
         """Gradient (7) (+ prior) and the step rule of eq. (8) for output ``i`` of slot ``s``.
@@ -192,11 +191,7 @@ class HyperMixin:
                 return self._hyper_keep(s, i, False, st, g_eff)
         # noise-free K of this leaf at its new hyperparameters: the next rank-one add extends
         # it by the kernel row it computes anyway, so the next step needs no kernel matrix
-        kf = self._kf
-        if not (kf[0] == s and kf[1] == n):
-            kf[0], kf[1] = s, n
-            for k in range(self.output_dim):
-                self._kf_ok[k] = False
+        self._kf_bind(s, n)
         self._kf_cache[i, :n, :n] = Kf_new
         self._kf_ok[i] = True
         be.commit_factor(s, i, n, Lc)
@@ -231,8 +226,7 @@ class HyperMixin:
         if i is None:
             return -1
         n = self._cnt[s]
-        kf, kok = self._kf, self._kf_ok
-        Kf = self._kf_cache[i, :n, :n] if (kf[0] == s and kf[1] == n and kok[i]) else None
+        Kf = self._kf_get(s, n, i)
         Xs = a["X"][s, :n]
         self._st["ver"] += 1
         r = self._hyper_propose(s, i, Kf, Xs - Xs.mean(0))

@@ -12,19 +12,15 @@ Design (see ``docs/loggp.md``):
   leaf, so a shared tree with ``p`` outputs is the same model as ``p`` LoG-GPs that happen to
   share their random splits (paper 1 Sec. IV-A uses one LoG-GP per target; the tree only depends
   on the inputs, so sharing it costs nothing in accuracy and saves ``p - 1`` traversals/splits).
-* **Preallocated slots.** Leaf data live in buffers ``X [S, N_bar, d]``, ``Y [S, N_bar, p]``,
-  ``L [S, p, N_bar, N_bar]`` (lower Cholesky factor of ``K + sigma_n^2 I``) and
-  ``z [S, p, N_bar] = L^{-1} y``; the tree in integer/float arrays (split dim, split value,
-  overlap width, children, parent, node -> slot).  On a split the left child reuses the parent's
-  slot and the right child takes a new one.  Capacity grows by 25% ahead of need, a few slots
-  copied per update (bounded work per update; memory proportional to the stored samples).
-* **Rank-one growth.** A new sample extends the leaf's factor by one row
-  ``[l^T, sqrt(c - l^T l)]`` with ``l = L^{-1} k(X, x)`` and ``z`` by one entry: O(n^2), no
-  refactorisation.  Predictions only need ``v = L^{-1} k(X, x)``: ``mu = v^T z``,
-  ``sigma^2 = k(x, x) - v^T v`` (eqs. (4)-(5) of paper 1) -- ``alpha`` is never formed.
 * **Hyperparameters** are per leaf and per output, stored as logarithms
   ``theta~ = [log l_1..log l_d, log sigma_f, log sigma_n]``; children inherit the parent's values
   (and RPROP step sizes) at a split and evolve independently afterwards.
+
+Code map: :class:`LoGGP` (this module: constructor, input checks, ``update``) is composed of
+mixins by concern -- :mod:`.store` (slots, buffers, capacity growth, kernel and factor updates),
+:mod:`.tree` (routing eq. (6), leaf weights, rotations), :mod:`.split` (steps 3)-4)),
+:mod:`.hyper` (eqs. (7)-(8)), :mod:`.aggregate` (eq. (9), gPoE, eq. (13), error bound) and
+:mod:`.state` (checkpoints, pickling, leaf export/import).
 """
 
 from __future__ import annotations
@@ -312,6 +308,13 @@ class LoGGP(StateMixin, AggregateMixin, HyperMixin, SplitMixin, TreeMixin, Store
             raise ValueError(f"{name} contains NaN or inf")
         return xa, single
 
+    def _check_point(self, x: Any) -> Any:
+        """One query point ``[d]`` (``[1, d]`` accepted), validated."""
+        xa, single = self._check_x(x, "x")
+        if not single and xa.shape[0] != 1:
+            raise ValueError(f"x must have shape [{self.input_dim}], got {tuple(xa.shape)}")
+        return xa[0]
+
     def _check_xy(self, x: Any, y: Any) -> tuple[Any, Any]:
         xa, single = self._check_x(x, "x")
         ya = self._to_array(y, "y")
@@ -388,8 +391,4 @@ class LoGGP(StateMixin, AggregateMixin, HyperMixin, SplitMixin, TreeMixin, Store
             elif due:
                 self._hyper_step(s, outs)
         self._a["meta"][2] += 1
-        st = self._st
-        if st["touched"] or self._a["meta"][5] or self._release:  # growth in progress
-            st["touched"].append(s)
-            self._grow_step(st["touched"])
-            st["touched"] = []
+        self._grow_tick(s)

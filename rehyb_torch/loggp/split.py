@@ -184,8 +184,4 @@ class SplitMixin:
             warnings.warn("LoGGP: sample refused, the one-point leaf could not be refactorised; the model is unchanged", RuntimeWarning, stacklevel=4)
             return
         a["meta"][3] += 1
-        st = self._st
-        if st["touched"] or a["meta"][5] or self._release:  # growth in progress: copy this slot too
-            st["touched"].append(s)
-            self._grow_step(st["touched"])
-            st["touched"] = []
+        self._grow_tick(s)

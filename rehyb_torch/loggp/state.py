@@ -57,9 +57,7 @@ class StateMixin:
         with torch.no_grad():
             for k, t in new.items():
                 self._buffers[k] = t
-        self._gen.set_state(self.rng_state.cpu().clone())
-        self._refresh()
-        self._rebuild_lists()
+        self._reattach()
         for k in state_dict:
             if k.startswith(prefix) and k[len(prefix) :] not in self._buffers and "." not in k[len(prefix) :]:
                 unexpected_keys.append(k)
@@ -212,7 +210,7 @@ class StateMixin:
     # ------------------------------------------------------------------------------------------
     # copy / pickle: the numpy views, the generator and ctypes handles are rebuilt
     # ------------------------------------------------------------------------------------------
-    _TRANSIENT = ("_a", "_be", "_t", "_xp", "_gen", "_kf_cache", "_kf", "_kf_ok", "_th0", "_th_lo", "_th_hi", "_st", "_mig", "_release", "_cl", "_cr", "_sd", "_sv", "_ov", "_ns", "_cnt", "_par", "_nl", "_blas")
+    _TRANSIENT = ("_a", "_be", "_xp", "_gen", "_kf_cache", "_kf", "_kf_ok", "_th0", "_th_lo", "_th_hi", "_st", "_mig", "_release", "_cl", "_cr", "_sd", "_sv", "_ov", "_ns", "_cnt", "_par", "_nl", "_blas")
 
     def __getstate__(self) -> dict[str, Any]:
         self.rng_state.copy_(self._gen.get_state())
@@ -226,24 +224,26 @@ class StateMixin:
         super().__setstate__(state)
         self._blas = BlasThreadLimit(threads)
         self._gen = torch.Generator(device="cpu")
+        self._reattach()
+
+    def _reattach(self) -> None:
+        """Generator state, backend views and routing mirrors from the buffers."""
         self._gen.set_state(self.rng_state.cpu().clone())
         self._refresh()
         self._rebuild_lists()
 
     @staticmethod
     def _post_load(module: LoGGP, incompatible: Any) -> None:
-        module._gen.set_state(module.rng_state.cpu().clone())
-        module._refresh()
-        module._rebuild_lists()
+        module._reattach()
 
     # ------------------------------------------------------------------------------------------
     # public: leaf export / import (networked scheme, paper 3 Sec. III-D)
     # ------------------------------------------------------------------------------------------
     def _check_leaf(self, leaf_id: int) -> int:
         nn_ = int(self._a["meta"][0])
-        if not isinstance(leaf_id, (int, np.integer)) or not (0 <= int(leaf_id) < nn_) or int(self._t["child"][int(leaf_id), 0]) >= 0:
+        if not isinstance(leaf_id, (int, np.integer)) or not (0 <= int(leaf_id) < nn_) or int(self._a["child"][int(leaf_id), 0]) >= 0:
             raise ValueError(f"leaf_id must be the id of a leaf (see leaf_ids()), got {leaf_id!r}")
-        return int(self._t["node_slot"][int(leaf_id)])
+        return int(self._a["node_slot"][int(leaf_id)])
 
     def export_leaf(self, leaf_id: int) -> dict[str, Tensor]:
         """Copy of one leaf's data and state.

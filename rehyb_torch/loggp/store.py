@@ -1,13 +1,17 @@
 """Leaf store of the LoG-GP: preallocated slots, backend views, capacity growth, leaf math.
 
-Leaf data live in buffers ``X [S, N_bar, d]``, ``Y [S, N_bar, p]``, ``L [S, p, N_bar, N_bar]``
-(lower Cholesky factors of ``K + sigma_n^2 I``), ``z [S, p, N_bar] = L^{-1} y``, the
-log-hyperparameters and their derived caches; the node arrays of :mod:`.tree` are allocated
-with them (``2S`` nodes).  On CPU the hot path works on zero-copy numpy views of the buffers
-through :class:`~rehyb_torch.loggp._backend.NumpyBackend` (BLAS/LAPACK of :mod:`._blas`), else
-on the tensors through :class:`~rehyb_torch.loggp._backend.TorchBackend`.  The capacity grows
-by 25% a few slots per update.  The kernel of eq. (2), the rank-one extension of step 5) and
-refactorisations are here.  Mixed into :class:`rehyb_torch.loggp.LoGGP`.
+* **Preallocated slots.** Leaf data live in buffers ``X [S, N_bar, d]``, ``Y [S, N_bar, p]``,
+  ``L [S, p, N_bar, N_bar]`` (lower Cholesky factor of ``K + sigma_n^2 I``) and
+  ``z [S, p, N_bar] = L^{-1} y``; the tree in integer/float arrays (split dim, split value,
+  overlap width, children, parent, node -> slot; see :mod:`.tree`).  On a split the left child
+  reuses the parent's slot and the right child takes a new one.  Capacity grows by 25% ahead of
+  need, a few slots copied per update (bounded work per update; memory proportional to the
+  stored samples).  On CPU the work runs on zero-copy numpy views of the buffers
+  (:class:`~rehyb_torch.loggp._backend.NumpyBackend`), elsewhere on the tensors.
+* **Rank-one growth.** A new sample extends the leaf's factor by one row
+  ``[l^T, sqrt(c - l^T l)]`` with ``l = L^{-1} k(X, x)`` and ``z`` by one entry: O(n^2), no
+  refactorisation.  Predictions only need ``v = L^{-1} k(X, x)``: ``mu = v^T z``,
+  ``sigma^2 = k(x, x) - v^T v`` (eqs. (4)-(5) of paper 1) -- ``alpha`` is never formed.
 """
 
 from __future__ import annotations
@@ -26,6 +30,8 @@ from torch import Tensor
 from ._backend import NumpyBackend, TorchBackend
 
 __all__ = ["StoreMixin"]
+
+_NEG_FILLED = ("child", "parent", "node_slot", "slot_node")  # index buffers, -1 = none
 
 
 def _libc_madvise() -> Any:
@@ -107,8 +113,7 @@ class StoreMixin:
 
     def _alloc(self, S: int, dtype: torch.dtype, dev: torch.device) -> None:
         for name, (shape, dt) in {**self._slot_shapes(S), **self._node_shapes(S)}.items():
-            fill = -1 if name in ("child", "parent", "node_slot", "slot_node") else 0
-            t = torch.full(shape, fill, dtype=dt or dtype, device=dev)
+            t = torch.full(shape, -1 if name in _NEG_FILLED else 0, dtype=dt or dtype, device=dev)
             # the derived caches (1/l, sigma_f^2, sigma_n^2) are saved too, so a loaded model
             # reproduces predictions bit for bit
             self.register_buffer(name, t)
@@ -120,17 +125,11 @@ class StoreMixin:
 
     def _grow(self, new_S: int) -> None:
         """Reallocate all slot/node buffers to capacity ``new_S`` (copying the used part)."""
-        old_S = self.capacity
-        shapes = {**self._slot_shapes(new_S), **self._node_shapes(new_S)}
-        for name, (shape, dt) in shapes.items():
-            old = getattr(self, name)
-            fill = -1 if name in ("child", "parent", "node_slot", "slot_node") else 0
-            t = torch.full(shape, fill, dtype=old.dtype, device=old.device)
-            n_old = old.shape[0]
-            t[:n_old].copy_(old)
+        for name, (shape, _dt) in {**self._slot_shapes(new_S), **self._node_shapes(new_S)}.items():
+            old = self._buffers[name]
+            t = torch.full(shape, -1 if name in _NEG_FILLED else 0, dtype=old.dtype, device=old.device)
+            t[: old.shape[0]].copy_(old)
             self._buffers[name] = t
-            del old
-        del old_S
         self._refresh()
         if hasattr(self, "_cnt"):
             self._cnt.extend([0] * (new_S - len(self._cnt)))
@@ -141,15 +140,9 @@ class StoreMixin:
         use_numpy = self.X.device.type == "cpu" and self.backend_name in ("auto", "numpy")
         if self.backend_name == "numpy" and self.X.device.type != "cpu":
             raise ValueError("backend='numpy' needs the buffers on the CPU")
-        if use_numpy:
-            self._a = {n: getattr(self, n).numpy() for n in names}
-            self._be: NumpyBackend | TorchBackend = NumpyBackend(self._a)
-            # tree arrays read as numpy views (cheap scalar access)
-            self._t = self._a
-        else:
-            self._a = {n: getattr(self, n) for n in names}
-            self._be = TorchBackend(self._a)
-            self._t = self._a
+        # on CPU zero-copy numpy views of the buffers (cheap scalar access, BLAS on sub-blocks)
+        self._a = {n: getattr(self, n).numpy() if use_numpy else getattr(self, n) for n in names}
+        self._be: NumpyBackend | TorchBackend = NumpyBackend(self._a) if use_numpy else TorchBackend(self._a)
         self._xp = self._be.xp
         # single-slot cache of the noise-free kernel matrix (see _hyper_step); not saved
         self._kf_cache = self._be.zeros(self.output_dim, self.n_bar, self.n_bar)
@@ -189,32 +182,27 @@ class StoreMixin:
         return self
 
     def _sync_derived(self, s: int | slice) -> None:
-        with np.errstate(over="ignore"):  # 1/l^2 may overflow to inf for l ~ 1e-160 (handled)
-            self._sync_derived_impl(s)
-
-    def _sync_derived_impl(self, s: int | slice) -> None:
+        """Derived caches ``1/l``, ``sigma_f^2``, ``sigma_n^2``, ``-1/(2 l^2)`` of slot(s) ``s``."""
         a, xp = self._a, self._xp
         self._st["ver"] += 1
-        a["inv_ls"][s] = xp.exp(-a["log_ls"][s])
-        a["sf2"][s] = xp.exp(2.0 * a["log_sf"][s])
-        a["sn2"][s] = xp.exp(2.0 * a["log_sn"][s])
-        a["nhil2"][s] = -0.5 * a["inv_ls"][s] * a["inv_ls"][s]
+        with np.errstate(over="ignore"):  # 1/l^2 may overflow to inf for l ~ 1e-160 (handled)
+            a["inv_ls"][s] = xp.exp(-a["log_ls"][s])
+            a["sf2"][s] = xp.exp(2.0 * a["log_sf"][s])
+            a["sn2"][s] = xp.exp(2.0 * a["log_sn"][s])
+            a["nhil2"][s] = -0.5 * a["inv_ls"][s] * a["inv_ls"][s]
 
     def _init_slot(self, s: int, node: int) -> None:
+        """Slot ``s`` as the empty leaf ``node`` with the initial hyperparameters and RPROP steps."""
         a = self._a
         a["count"][s] = 0
-        a["log_ls"][s] = self._be.asarray(self.init_log_ls.cpu().numpy() if self._be.is_numpy else self.init_log_ls)
-        a["log_sf"][s] = self._be.asarray(self.init_log_sf.cpu().numpy() if self._be.is_numpy else self.init_log_sf)
-        a["log_sn"][s] = self._be.asarray(self.init_log_sn.cpu().numpy() if self._be.is_numpy else self.init_log_sn)
+        for name in ("log_ls", "log_sf", "log_sn"):
+            a[name][s] = a["init_" + name]
         a["rp_step"][s] = self.rprop_init_step
         a["rp_prev"][s] = 0.0
         a["slot_node"][s] = node
         a["node_slot"][node] = s
         a["child"][node] = -1
         self._sync_derived(s)
-        if hasattr(self, "_cnt"):
-            self._cnt[s] = 0
-            self._ns[node] = s
 
     # ------------------------------------------------------------------------------------------
     # kernel (eq. (2)) and leaf math
@@ -374,15 +362,17 @@ class StoreMixin:
             if int(a["meta"][5]):
                 self._grow_finish()
             else:
-                new_S = self.capacity + max(16, self.capacity // 4)
-                if self.max_leaves is not None:
-                    new_S = min(new_S, self.max_leaves)
-                self._grow(new_S)
+                self._grow(self._grow_target())
             a = self._a
         a["meta"][1] = S + 1
         if not int(a["meta"][5]) and self.capacity - (S + 1) < self._grow_reserve() and (self.max_leaves is None or self.capacity < self.max_leaves):
             self._grow_begin()
         return S
+
+    def _grow_target(self) -> int:
+        """Capacity after the next growth: 25% more slots (at least 16), at most ``max_leaves``."""
+        new_S = self.capacity + max(16, self.capacity // 4)
+        return new_S if self.max_leaves is None else min(new_S, self.max_leaves)
 
     def _grow_reserve(self) -> int:
         """Free slots left when a growth starts: one eighth of the capacity (at least 2)."""
@@ -403,9 +393,7 @@ class StoreMixin:
         """Start growing the capacity by 25% (at least 16 slots): the new buffers are filled
         slot by slot over the following updates (:meth:`_grow_step`) while the old ones stay
         the model's state; the switch copies only the small node arrays."""
-        new_S = self.capacity + max(16, self.capacity // 4)
-        if self.max_leaves is not None:
-            new_S = min(new_S, self.max_leaves)
+        new_S = self._grow_target()
         if new_S <= self.capacity:
             return
         self._a["meta"][5] = new_S
@@ -436,7 +424,7 @@ class StoreMixin:
         f_lo = max(lo, S)
         if hi > f_lo:
             for name in new:
-                new[name][f_lo:hi] = -1 if name == "slot_node" else 0
+                new[name][f_lo:hi] = -1 if name in _NEG_FILLED else 0
 
     def _grow_step(self, touched: Iterable[int], progress: bool = True) -> None:
         """Keep the copied slots of a growth in progress up to date (``touched``: slots changed
@@ -460,8 +448,17 @@ class StoreMixin:
         if progress and self._release:
             self._release_step()
 
+    def _grow_tick(self, s: int) -> None:
+        """End of an update that changed slot ``s``: while a growth is in progress, copy the
+        slots changed since the last call and make progress (also releases replaced buffers)."""
+        st = self._st
+        if st["touched"] or self._a["meta"][5] or self._release:
+            st["touched"].append(s)
+            self._grow_step(st["touched"])
+            st["touched"] = []
+
     def _grow_finish(self) -> None:
-        """Complete a growth in progress at once (also before ``import_leaf``)."""
+        """Complete a growth in progress at once (when the free slots ran out first)."""
         a = self._a
         target, nxt = int(a["meta"][5]), int(a["meta"][6])
         if not target:
@@ -475,7 +472,7 @@ class StoreMixin:
         bufs = self._mig["bufs"]
         for name, (shape, _dt) in self._node_shapes(new_S).items():
             old = self._buffers[name]
-            t = torch.full(shape, -1 if name in ("child", "parent", "node_slot") else 0, dtype=old.dtype, device=old.device)
+            t = torch.full(shape, -1 if name in _NEG_FILLED else 0, dtype=old.dtype, device=old.device)
             t[: old.shape[0]].copy_(old)
             bufs[name] = t
         released = []

@@ -224,17 +224,11 @@ class TreeMixin:
         Args:
             x: ``[d]`` query point.
         """
-        xa, single = self._check_x(x, "x")
-        if not single and xa.shape[0] != 1:
-            raise ValueError(f"x must have shape [{self.input_dim}], got {tuple(xa.shape)}")
-        return sorted(leaf for leaf, _ in self._leaf_weights(xa[0]))
+        return sorted(leaf for leaf, _ in self._leaf_weights(self._check_point(x)))
 
     def leaf_weights(self, x: Any) -> dict[int, float]:
         """``{leaf_id: omega_l(x)}`` for the leaves with positive weight at ``x`` ``[d]``."""
-        xa, single = self._check_x(x, "x")
-        if not single and xa.shape[0] != 1:
-            raise ValueError(f"x must have shape [{self.input_dim}], got {tuple(xa.shape)}")
-        return dict(self._leaf_weights(xa[0]))
+        return dict(self._leaf_weights(self._check_point(x)))
 
     def _leaf_set(self, leaves: Iterable[int] | None) -> set[int] | None:
         if leaves is None:
@@ -248,7 +242,7 @@ class TreeMixin:
 
     def _route_batch(self, xq: np.ndarray, sub: set[int] | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """All (query, leaf, weight) triples with positive weight, vectorised over the queries."""
-        t = self._t
+        t = self._a
         if self._be.is_numpy:
             ch, sd, sv, ov = t["child"], t["split_dim"], t["split_val"], t["overlap"]
         else:
