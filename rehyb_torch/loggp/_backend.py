@@ -5,8 +5,8 @@
   preallocated slots without copying (:mod:`rehyb_torch.loggp._blas`).
 * :class:`TorchBackend` (any device): the same operations with torch ops on the buffers.
 
-Both expose the same small API, so the model code in :mod:`rehyb_torch.loggp.model` is written
-once; tests check that both give the same results.
+Both expose the same small API, so the model code (:mod:`rehyb_torch.loggp.store`, ``.tree``,
+``.split``, ``.hyper``, ``.aggregate``) is written once; tests check that both give the same results.
 """
 
 from __future__ import annotations
