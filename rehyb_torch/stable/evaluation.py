@@ -227,7 +227,7 @@ def grid_box(demos: Tensor, margin: float = 0.1) -> tuple[Tensor, Tensor]:
     return lo - pad, hi + pad
 
 
-@scoped()
+@scoped(0)  # one shape: fits of a few hundred points and many small rollout steps (measured 1.2x slower on 2 threads idle)
 def evaluate_shape(
     name: str,
     methods: tuple[str, ...] = METHODS,
