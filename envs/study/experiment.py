@@ -32,7 +32,6 @@ import torch
 from tqdm.auto import tqdm
 
 from rehyb_torch.sweep import run_tasks
-from rehyb_torch.threads import experiment_threads
 
 from .config import StudyConfig
 from .metrics import (
@@ -628,7 +627,7 @@ def session_controller(task: SessionTask, name: str, seed: int) -> Any:
 def run_session(task: SessionTask) -> dict[str, Any]:
     """One participant's session: the scheduled training and test runs (one env instance, one
     controller instance per controller for the whole session), then the adaptation protocol."""
-    experiment_threads(1)  # per-tick work: torch and numpy's BLAS on one thread
+    torch.set_num_threads(1)  # per-tick work: one torch thread
     cfg, pid = task.cfg, task.pid
     env = make_study_env(task.participant, cfg)
     ctrls = {c: session_controller(task, c, seed=cfg.seed + 31 * task.index) for c in cfg.controllers}
@@ -675,7 +674,7 @@ def run_study(cfg: StudyConfig, out: Path, progress: bool = True) -> dict[str, A
     )
 
     t_start = time.perf_counter()
-    experiment_threads(1)  # small MLPs and per-tick work: torch and numpy's BLAS on one thread
+    torch.set_num_threads(1)  # small MLPs and 2 shared cores: more threads only contend
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     gains = table_i_gains()
