@@ -1018,6 +1018,28 @@ def checkpoints(args: argparse.Namespace) -> Iterator[Row]:
 
 
 # ===================================================================================== latency cliffs
+def _probe_point(m: Any, x0: Any) -> tuple[list[float], list[float], int, float, dict[float, float]]:
+    """20 single predictions at ``x0`` [ms], interleaved with 10 over all leaves (so both see the
+    same load), the number of leaves aggregated there, the mean there and its largest change
+    within +-eps for eps = 1e-9 and 1e-12 (eq. (6) continuity)."""
+    K = m.max_active_leaves
+    ts, ts_all = [], []
+    for i in range(20):
+        t0 = time.perf_counter()
+        m.predict(x0)
+        ts.append((time.perf_counter() - t0) * 1e3)
+        if i % 2 == 0:
+            m.max_active_leaves = None
+            t0 = time.perf_counter()
+            m.predict(x0)
+            ts_all.append((time.perf_counter() - t0) * 1e3)
+            m.max_active_leaves = K
+    used = len(m._pred_weights(x0.numpy()))
+    mu = float(m.predict(x0)[0])
+    jumps = {eps: max(abs(float(m.predict(x0 + eps)[0]) - mu), abs(float(m.predict(x0 - eps)[0]) - mu)) for eps in (1e-9, 1e-12)}
+    return ts, ts_all, used, mu, jumps
+
+
 @scenario
 def latency_cliffs(args: argparse.Namespace) -> Iterator[Row]:
     """Dense point (1e5 samples) latency and continuity, split-boundary continuity, monotone time input."""
@@ -1032,20 +1054,7 @@ def latency_cliffs(args: argparse.Namespace) -> Iterator[Row]:
         md.update(x0.expand(args.dense_n, 2), Yd)
         build_s = time.perf_counter() - t0
         K = md.max_active_leaves
-        ts, ts_all = [], []
-        for i in range(20):  # interleaved with the all-leaves aggregation, so both see the same load
-            t0 = time.perf_counter()
-            md.predict(x0)
-            ts.append((time.perf_counter() - t0) * 1e3)
-            if i % 2 == 0:
-                md.max_active_leaves = None
-                t0 = time.perf_counter()
-                md.predict(x0)
-                ts_all.append((time.perf_counter() - t0) * 1e3)
-                md.max_active_leaves = K
-        used = len(md._pred_weights(x0.numpy()))
-        mu_c = float(md.predict(x0)[0])
-        jumps = {eps: max(abs(float(md.predict(x0 + eps)[0]) - mu_c), abs(float(md.predict(x0 - eps)[0]) - mu_c)) for eps in (1e-9, 1e-12)}
+        ts, ts_all, used, mu_c, jumps = _probe_point(md, x0)
         med, med_all = float(np.median(ts)), float(np.median(ts_all))
         # bounded: at most K leaf GPs evaluated; if more than K leaves overlap x0, cheaper than all of them
         n_active = len(md.active_leaves(x0))
@@ -1066,20 +1075,8 @@ def latency_cliffs(args: argparse.Namespace) -> Iterator[Row]:
         mb.update(Xb, Yd)
         build_b = time.perf_counter() - t0
         Kb = mb.max_active_leaves
-        tb, tb_all = [], []
-        for i in range(20):
-            t0 = time.perf_counter()
-            mb.predict(x0)
-            tb.append((time.perf_counter() - t0) * 1e3)
-            if i % 2 == 0:
-                mb.max_active_leaves = None
-                t0 = time.perf_counter()
-                mb.predict(x0)
-                tb_all.append((time.perf_counter() - t0) * 1e3)
-                mb.max_active_leaves = Kb
-        used_b, act_b = len(mb._pred_weights(x0.numpy())), len(mb.active_leaves(x0))
-        mu_b = float(mb.predict(x0)[0])
-        jb = {eps: max(abs(float(mb.predict(x0 + eps)[0]) - mu_b), abs(float(mb.predict(x0 - eps)[0]) - mu_b)) for eps in (1e-9, 1e-12)}
+        tb, tb_all, used_b, _mu_b, jb = _probe_point(mb, x0)
+        act_b = len(mb.active_leaves(x0))
         yield {"name": "dense_ball_1e5_latency", "passed": used_b <= Kb and act_b > Kb and float(np.median(tb)) < float(np.median(tb_all)),
                "samples": mb.num_samples, "leaves": mb.num_leaves, "active_leaves": act_b, "leaves_aggregated": used_b, "K": Kb,
                "max_predict_ms": round(max(tb), 3), "median_predict_ms": round(float(np.median(tb)), 3),
