@@ -175,8 +175,7 @@ class SplitMixin:
         n = self._cnt[s]
         a["Y"][s, : n - 1] = self._be.copy(a["Y"][s, 1:n])
         a["Y"][s, n - 1] = y
-        Yt = a["Y"][s, :n].T
-        a["z"][s, :, :n] = self._be.solve_all(s, n, Yt.copy() if self._be.is_numpy else Yt.clone())
+        a["z"][s, :, :n] = self._be.solve_all(s, n, self._be.copy(a["Y"][s, :n].T))  # a C-contiguous [p, n] copy
         a["meta"][3] += 1
         self._st["ver"] += 1
         self._grow_tick(s)
