@@ -17,6 +17,7 @@ If the capsules are unavailable, :data:`AVAILABLE` is False and callers fall bac
 from __future__ import annotations
 
 import ctypes
+import threading
 
 import numpy as np
 
@@ -61,20 +62,24 @@ _U = ctypes.c_char_p(b"U")
 _T = ctypes.c_char_p(b"T")
 _N = ctypes.c_char_p(b"N")
 _L = ctypes.c_char_p(b"L")
-_n = ctypes.c_int(0)
-_m = ctypes.c_int(0)
-_lda = ctypes.c_int(0)
-_ldb = ctypes.c_int(0)
 _one = ctypes.c_int(1)
+_pone = ctypes.byref(_one)
 _alpha_d = ctypes.c_double(1.0)
 _alpha_s = ctypes.c_float(1.0)
-_pn = ctypes.byref(_n)
-_pm = ctypes.byref(_m)
-_plda = ctypes.byref(_lda)
-_pldb = ctypes.byref(_ldb)
-_pone = ctypes.byref(_one)
-_info = ctypes.c_int(0)
-_pinfo = ctypes.byref(_info)
+_palpha_d = ctypes.byref(_alpha_d)
+_palpha_s = ctypes.byref(_alpha_s)
+
+
+class _Scratch(threading.local):
+    """The integer arguments of one call (BLAS/LAPACK take them by reference), one set per
+    thread: concurrent calls from several threads never share them."""
+
+    def __init__(self) -> None:
+        self.n, self.m, self.lda, self.ldb, self.info = (ctypes.c_int(0) for _ in range(5))
+        self.pn, self.pm, self.plda, self.pldb, self.pinfo = (ctypes.byref(v) for v in (self.n, self.m, self.lda, self.ldb, self.info))
+
+
+_tls = _Scratch()
 
 
 def trsv_lower(l_ptr: int, lda: int, n: int, b: np.ndarray, double: bool = True) -> None:
@@ -82,23 +87,26 @@ def trsv_lower(l_ptr: int, lda: int, n: int, b: np.ndarray, double: bool = True)
 
     ``l_ptr`` is the address of ``L[0, 0]`` of a row-major slot with row stride ``lda``.
     """
-    _n.value = n
-    _lda.value = lda
-    (_FN["dtrsv"] if double else _FN["strsv"])(_U, _T, _N, _pn, l_ptr, _plda, b.ctypes.data, _pone)  # type: ignore[operator]
+    a = _tls
+    a.n.value = n
+    a.lda.value = lda
+    (_FN["dtrsv"] if double else _FN["strsv"])(_U, _T, _N, a.pn, l_ptr, a.plda, b.ctypes.data, _pone)  # type: ignore[operator]
 
 
 def trsv_lower_ptr(l_ptr: int, lda: int, n: int, b_ptr: int, double: bool = True) -> None:
     """As :func:`trsv_lower` with the right-hand side given by its address (contiguous)."""
-    _n.value = n
-    _lda.value = lda
-    (_FN["dtrsv"] if double else _FN["strsv"])(_U, _T, _N, _pn, l_ptr, _plda, b_ptr, _pone)  # type: ignore[operator]
+    a = _tls
+    a.n.value = n
+    a.lda.value = lda
+    (_FN["dtrsv"] if double else _FN["strsv"])(_U, _T, _N, a.pn, l_ptr, a.plda, b_ptr, _pone)  # type: ignore[operator]
 
 
 def trsv_lower_t(l_ptr: int, lda: int, n: int, b: np.ndarray, double: bool = True) -> None:
     """Solve ``L[:n, :n]^T v = b`` in place on the contiguous vector ``b`` ``[n]``."""
-    _n.value = n
-    _lda.value = lda
-    (_FN["dtrsv"] if double else _FN["strsv"])(_U, _N, _N, _pn, l_ptr, _plda, b.ctypes.data, _pone)  # type: ignore[operator]
+    a = _tls
+    a.n.value = n
+    a.lda.value = lda
+    (_FN["dtrsv"] if double else _FN["strsv"])(_U, _N, _N, a.pn, l_ptr, a.plda, b.ctypes.data, _pone)  # type: ignore[operator]
 
 
 def trsm_lower(l_ptr: int, lda: int, n: int, b: np.ndarray, double: bool = True) -> None:
@@ -109,13 +117,13 @@ def trsm_lower(l_ptr: int, lda: int, n: int, b: np.ndarray, double: bool = True)
     m = b.shape[0]
     if m == 0 or n == 0:
         return
-    _n.value = n
-    _m.value = m
-    _lda.value = lda
-    _ldb.value = n
-    alpha = ctypes.byref(_alpha_d if double else _alpha_s)
+    a = _tls
+    a.n.value = n
+    a.m.value = m
+    a.lda.value = lda
+    a.ldb.value = n
     (_FN["dtrsm"] if double else _FN["strsm"])(  # type: ignore[operator]
-        _L, _U, _T, _N, _pn, _pm, alpha, l_ptr, _plda, b.ctypes.data, _pldb
+        _L, _U, _T, _N, a.pn, a.pm, _palpha_d if double else _palpha_s, l_ptr, a.plda, b.ctypes.data, a.pldb
     )
 
 
@@ -126,19 +134,21 @@ def potrf_lower(a_ptr: int, lda: int, n: int, double: bool = True) -> int:
     ``uplo='U'`` writes ``L`` (row-major lower) over the lower triangle; the strict upper
     triangle (row-major) is left as it was.  Returns LAPACK's ``info`` (0: success).
     """
-    _n.value = n
-    _lda.value = lda
-    _info.value = 0
-    (_FN["dpotrf"] if double else _FN["spotrf"])(_U, _pn, a_ptr, _plda, _pinfo)  # type: ignore[operator]
-    return int(_info.value)
+    a = _tls
+    a.n.value = n
+    a.lda.value = lda
+    a.info.value = 0
+    (_FN["dpotrf"] if double else _FN["spotrf"])(_U, a.pn, a_ptr, a.plda, a.pinfo)  # type: ignore[operator]
+    return int(a.info.value)
 
 
 def potri_lower(a_ptr: int, lda: int, n: int, double: bool = True) -> int:
     """``(L L^T)^{-1}`` in place from a row-major lower factor (``?potri``, ``uplo='U'`` on the
     column-major reading): the lower triangle (row-major) is overwritten by that of the
     inverse, the strict upper triangle is untouched.  Returns ``info``."""
-    _n.value = n
-    _lda.value = lda
-    _info.value = 0
-    (_FN["dpotri"] if double else _FN["spotri"])(_U, _pn, a_ptr, _plda, _pinfo)  # type: ignore[operator]
-    return int(_info.value)
+    a = _tls
+    a.n.value = n
+    a.lda.value = lda
+    a.info.value = 0
+    (_FN["dpotri"] if double else _FN["spotri"])(_U, a.pn, a_ptr, a.plda, a.pinfo)  # type: ignore[operator]
+    return int(a.info.value)
