@@ -280,7 +280,7 @@ class PosteriorMixin(NoiseMixin):
             zeros = torch.zeros(n, dtype=qf.dtype, device=qf.device)
             Mf = lambda qq: hessian(lambda v: self._T_hat_single(qq, v))(zeros)  # noqa: E731
             out = vmap(jacrev(Mf))(qf).permute(0, 3, 1, 2)
-        return out.reshape(*lead, n, n, n)
+        return out.reshape(*lead, n, n, n).to(qf.dtype)
 
     def kinetic_energy(self, q: Tensor, qd: Tensor, method: Method = "analytic") -> Tensor:
         """T_hat(q, qd) (eq. (25) for k = 1): ``[..., N] x 2 -> [...]``."""

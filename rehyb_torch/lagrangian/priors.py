@@ -62,12 +62,14 @@ class LagrangianPrior(nn.Module):
         """``dM_0[..., c, a, b] = dM_0ab/dq_c``: ``[..., N] -> [..., N, N, N]``."""
         qf, lead = self._flat(q)
         J = vmap(jacfwd(lambda x: self.inertia(x)))(qf)  # [B, a, b, c]
-        return J.permute(0, 3, 1, 2).reshape(*lead, self.dof, self.dof, self.dof)
+        # forward-mode AD of ops on 0-dim tensors and Python floats can come out in float64
+        # for a float32 q: the derivative keeps q's dtype
+        return J.permute(0, 3, 1, 2).reshape(*lead, self.dof, self.dof, self.dof).to(qf.dtype)
 
     def gravity(self, q: Tensor) -> Tensor:
         """g_0 = grad m_G: ``[..., N] -> [..., N]``."""
         qf, lead = self._flat(q)
-        return vmap(jacrev(lambda x: self.potential(x)))(qf).reshape(*lead, self.dof)
+        return vmap(jacrev(lambda x: self.potential(x)))(qf).reshape(*lead, self.dof).to(qf.dtype)
 
     def coriolis(self, q: Tensor, qd: Tensor) -> Tensor:
         """C_0(q, qd) (Christoffel form): ``[..., N] x 2 -> [..., N, N]``."""

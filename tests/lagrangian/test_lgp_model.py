@@ -352,6 +352,27 @@ def test_float32_model_runs_and_agrees() -> None:
     torch.testing.assert_close(out[0], out[1], rtol=2e-3, atol=2e-3)
 
 
+def test_float32_two_link_prior_moves_every_term() -> None:
+    """``.to(float32)`` of an L-GP on the two-link prior: inertia, its q-derivative, Coriolis
+    (both methods) and gravity come out in float32 and agree with the float64 model."""
+    d = _rich_data(4, 4)
+    m64 = LagrangianGP(2, TwoLinkPrior.paper_nominal(), kinetic_lengthscale=1.5, gravity_lengthscale=1.5, jitter=1e-6)
+    m64.set_data(d["q"], d["qd"], d["qdd"], d["tau"])
+    m32 = copy.deepcopy(m64).to(torch.float32)
+    q, qd, _ = _pts(3, 23)
+    for name, f64, f32 in (
+        ("inertia", m64.inertia(q), m32.inertia(q.float())),
+        ("inertia_grad", m64.inertia_grad(q), m32.inertia_grad(q.float())),
+        ("prior.inertia_grad", m64.prior.inertia_grad(q), m32.prior.inertia_grad(q.float())),
+        ("coriolis", m64.coriolis(q, qd), m32.coriolis(q.float(), qd.float())),
+        ("coriolis autograd", m64.coriolis(q, qd, method="autograd").detach(), m32.coriolis(q.float(), qd.float(), method="autograd").detach()),
+        ("gravity", m64.gravity(q), m32.gravity(q.float())),
+        ("prior.gravity", m64.prior.gravity(q), m32.prior.gravity(q.float())),
+    ):
+        assert f32.dtype == torch.float32, name
+        torch.testing.assert_close(f32.double(), f64, rtol=1e-3, atol=1e-4, msg=name)
+
+
 def test_delan_baseline_structure() -> None:
     """DeLaN-style baseline: untrained = nominal (+ eps qdd), M PD, V(0) = 0 = grad V(0), fit lowers the loss."""
     from rehyb_torch.lagrangian.baselines import DeLaNBaseline
