@@ -896,7 +896,7 @@ def _learner_kind() -> _Model:
         return L
 
     def nan_buffer(sd: dict[str, Any], src: torch.nn.Module) -> dict[str, Any]:
-        sd["input_scale"].fill_(math.nan)
+        sd["input_transform.scale"].fill_(math.nan)
         return sd
 
     return _Model("residual_learner", make, lambda m: m.feedforward([0.2, -0.1], [0.1, 0.0], 0.5, [0.0, 0.1]),
@@ -916,7 +916,7 @@ def _fes_kind() -> _Model:
         return m
 
     def nan_buffer(sd: dict[str, Any], src: torch.nn.Module) -> dict[str, Any]:
-        sd["input_scale"].fill_(math.nan)
+        sd["input_transform.scale"].fill_(math.nan)
         return sd
 
     return _Model("fes_map", make, lambda m: m.predict(torch.tensor([0.5, 1.0], dtype=F64), 0.0, 35.0, 1.0)[0],
@@ -1206,7 +1206,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     out: dict[str, Any] = {"bench": "faults", "scenarios": len(rows)}
     for c in COUNTS:
         out[c] = int(sum(int(r.get(c, 0)) for r in rows))
-    out["max_predict_ms_dense_point"] = max(pick("dense_point_1e5_latency", "max_predict_ms"), pick("dense_ball_1e5_latency", "max_predict_ms"))
+    dense = [v for v in (pick("dense_point_1e5_latency", "max_predict_ms"), pick("dense_ball_1e5_latency", "max_predict_ms")) if v is not None]
+    out["max_predict_ms_dense_point"] = max(dense) if dense else None  # None: --only left the scenarios out
     out["tree_depth_monotone_40k"] = pick("monotone_time_40k", "tree_depth")
     out["update_us_median_monotone_40k"] = pick("monotone_time_40k", "update_us_median")
     out["loadavg"] = [round(v, 2) for v in os.getloadavg()]

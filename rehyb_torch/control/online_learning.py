@@ -68,6 +68,7 @@ import torch
 from torch import Tensor, nn
 
 from rehyb_torch.gp._state import TransactionalLoad
+from rehyb_torch.gp.transforms import AffineInput
 
 __all__ = [
     "InverseDynamics",
@@ -163,8 +164,11 @@ class OnlineResidualLearner(TransactionalLoad, nn.Module):
         dof: number of joints ``d``.
         model: regression model with ``update(x [d_x], y [d])`` and ``predict(x [d_x]) -> (mean
             [d], var [d])`` (the LoG-GP contract); ``None`` builds :func:`make_loggp`.
-        input_scale: ``[3 d + 1]`` positive scales; the GP sees ``(x - input_offset) / input_scale``.
-        input_offset: ``[3 d + 1]`` offsets (default zeros).
+        input_transform: the scaling of ``x`` before it reaches the GP, an
+            :class:`~rehyb_torch.gp.transforms.AffineInput` of dimension ``3 d + 1`` (the GP sees
+            ``(x - offset) / scale``); default: built from ``input_scale`` / ``input_offset``.
+        input_scale: shorthand, ``[3 d + 1]`` positive scales of the default transform (ones).
+        input_offset: shorthand, ``[3 d + 1]`` offsets of the default transform (zeros).
         accel_feature: ``"filtered"`` (default) or ``"reference"``: the acceleration entry of
             ``x`` at training *and* query time (module docstring).
         accel_cutoff_hz: cut-off of the causal first-order low-pass of the measured acceleration
@@ -183,15 +187,18 @@ class OnlineResidualLearner(TransactionalLoad, nn.Module):
             measured acceleration (``None``: none); farther samples are rejected.
         dtype: floating dtype of buffers and GP inputs (float64 recommended).
 
-    Buffers: ``input_scale``, ``input_offset``, ``feedforward_limit``, ``accel_state`` ``[d]``,
-    ``num_updates``, ``num_rejected`` (all part of the ``state_dict``); the model is a registered
-    submodule when it is an ``nn.Module``. ``load_state_dict`` is transactional and validated
+    Buffers: ``feedforward_limit``, ``accel_state`` ``[d]``, ``num_updates``, ``num_rejected``
+    (all part of the ``state_dict``); the input transform (``input_transform.scale``,
+    ``input_transform.offset``) and the model (when it is an ``nn.Module``) are registered
+    submodules.  Checkpoints of the earlier layout (``input_scale``, ``input_offset`` as own
+    buffers) load. ``load_state_dict`` is transactional and validated
     (the learner's buffers and the model's, CRC-32 included): on any failure nothing changes.
     ``feedforward_limit`` is ``inf`` where unbounded (the only non-finite value a checkpoint may hold).
     """
 
     _state_checksum = True
     _nonfinite_ok = ("feedforward_limit",)
+    _renamed_state = {"input_scale": "input_transform.scale", "input_offset": "input_transform.offset"}
 
     def __init__(
         self,
@@ -199,6 +206,7 @@ class OnlineResidualLearner(TransactionalLoad, nn.Module):
         dof: int,
         model: Any | None = None,
         *,
+        input_transform: AffineInput | None = None,
         input_scale: Tensor | None = None,
         input_offset: Tensor | None = None,
         accel_feature: Literal["filtered", "reference"] = "filtered",
@@ -240,14 +248,13 @@ class OnlineResidualLearner(TransactionalLoad, nn.Module):
             if not callable(getattr(model, name, None)):
                 raise ValueError(f"model must provide {name}(), got {type(model).__name__}")
         self.model = model  # registered as submodule if it is an nn.Module
-        scale = torch.ones(self.input_dim, dtype=dtype) if input_scale is None else torch.as_tensor(input_scale, dtype=dtype).clone()
-        offset = torch.zeros(self.input_dim, dtype=dtype) if input_offset is None else torch.as_tensor(input_offset, dtype=dtype).clone()
-        if scale.shape != (self.input_dim,) or not bool(torch.isfinite(scale).all()) or not bool((scale > 0).all()):
-            raise ValueError(f"input_scale must be a finite positive tensor of shape [{self.input_dim}], got {tuple(scale.shape)}")
-        if offset.shape != (self.input_dim,) or not bool(torch.isfinite(offset).all()):
-            raise ValueError(f"input_offset must be a finite tensor of shape [{self.input_dim}], got {tuple(offset.shape)}")
-        self.register_buffer("input_scale", scale)
-        self.register_buffer("input_offset", offset)
+        if input_transform is None:
+            input_transform = AffineInput(self.input_dim, input_scale, input_offset, dtype=dtype)
+        elif input_scale is not None or input_offset is not None:
+            raise ValueError("give input_transform or the shorthand input_scale / input_offset, not both")
+        elif not isinstance(input_transform, AffineInput) or input_transform.dim != self.input_dim:
+            raise ValueError(f"input_transform must be an AffineInput of dimension {self.input_dim}, got {input_transform!r}")
+        self.input_transform = input_transform
         if feedforward_limit is None:
             self.register_buffer("feedforward_limit", torch.full((dof,), float("inf"), dtype=dtype))
         else:
@@ -264,14 +271,22 @@ class OnlineResidualLearner(TransactionalLoad, nn.Module):
         self.last_predict_s = 0.0
 
     @property
+    def input_scale(self) -> Tensor:
+        """``[3 d + 1]`` scales of :attr:`input_transform`."""
+        return self.input_transform.scale
+
+    @property
+    def input_offset(self) -> Tensor:
+        """``[3 d + 1]`` offsets of :attr:`input_transform`."""
+        return self.input_transform.offset
+
+    @property
     def dtype_(self) -> torch.dtype:
         """Floating dtype of the buffers and GP inputs (follows ``.to()``)."""
-        return self.input_scale.dtype
+        return self.feedforward_limit.dtype
 
     def _validate_loaded(self) -> None:
-        """A loaded learner needs positive finite scales, limits > 0 (or inf) and counts >= 0."""
-        if not bool((self.input_scale > 0).all()):
-            raise ValueError(f"loaded input_scale must be > 0, got {self.input_scale.tolist()}")
+        """A loaded learner needs limits > 0 (or inf) and counts >= 0 (the transform checks its scales)."""
         if bool(self.feedforward_limit.isnan().any()) or not bool((self.feedforward_limit > 0).all()):
             raise ValueError(f"loaded feedforward_limit must be > 0 (inf: unbounded), got {self.feedforward_limit.tolist()}")
         if bool((self.label_max < 0).any()) or int(self.num_updates) < 0 or int(self.num_rejected) < 0:
@@ -282,7 +297,7 @@ class OnlineResidualLearner(TransactionalLoad, nn.Module):
         n = self.dof if n is None else n
         if (v.is_complex() if isinstance(v, Tensor) else np.iscomplexobj(v)):
             raise ValueError(f"{name} must be real, got a complex value")
-        t = torch.as_tensor(v, dtype=self.dtype_, device=self.input_scale.device)
+        t = torch.as_tensor(v, dtype=self.dtype_, device=self.feedforward_limit.device)
         if t.shape != (n,):
             raise ValueError(f"{name} must have shape [{n}], got {tuple(t.shape)}")
         if not bool(torch.isfinite(t).all()):
@@ -290,7 +305,7 @@ class OnlineResidualLearner(TransactionalLoad, nn.Module):
         return t
 
     def _time(self, t: Any) -> Tensor:
-        tt = torch.as_tensor(t, dtype=self.dtype_, device=self.input_scale.device).reshape(-1)
+        tt = torch.as_tensor(t, dtype=self.dtype_, device=self.feedforward_limit.device).reshape(-1)
         if tt.shape != (1,) or not bool(torch.isfinite(tt).all()) or float(tt) < 0:
             raise ValueError(f"t must be a finite scalar time >= 0 [s] since the start of the run, got {t!r}")
         return tt
@@ -313,7 +328,7 @@ class OnlineResidualLearner(TransactionalLoad, nn.Module):
         ``accel`` is the acceleration entry (see :meth:`accel_input`).
         """
         x = torch.cat([self._vec("q", q), self._vec("qd", qd), self._vec("accel", accel), self._time(t)])
-        x = (x - self.input_offset) / self.input_scale
+        x = self.input_transform(x)
         if self.input_limit is not None and bool((x[:-1].abs() > self.input_limit).any()):  # t grows over a session
             raise ValueError(f"x is outside the plausible input range (|x_j| <= {self.input_limit:g} length scales): "
                              f"{x.tolist()}")
@@ -324,7 +339,7 @@ class OnlineResidualLearner(TransactionalLoad, nn.Module):
         a = self._vec("qdd", qdd)
         if self.input_limit is not None:
             sl = slice(2 * self.dof, 3 * self.dof)
-            if bool((((a - self.input_offset[sl]) / self.input_scale[sl]).abs() > self.input_limit).any()):
+            if bool((self.input_transform(a, sl).abs() > self.input_limit).any()):
                 raise ValueError(f"qdd (measured acceleration) {a.tolist()} is outside the plausible input range "
                                  f"(|qdd_j - offset_j| / scale_j <= {self.input_limit:g} length scales)")
         return a
@@ -378,11 +393,11 @@ class OnlineResidualLearner(TransactionalLoad, nn.Module):
         x = self.features(q, qd, self.accel_input(qdd_ref), t)
         if int(self.num_updates) == 0:
             self.last_predict_s = 0.0
-            return torch.zeros(self.dof, dtype=self.dtype_, device=self.input_scale.device)
+            return torch.zeros(self.dof, dtype=self.dtype_, device=self.feedforward_limit.device)
         t0 = time.perf_counter()
         mean, _ = self.model.predict(x)
         self.last_predict_s = time.perf_counter() - t0
-        mean = torch.as_tensor(mean, dtype=self.dtype_, device=self.input_scale.device).reshape(self.dof)
+        mean = torch.as_tensor(mean, dtype=self.dtype_, device=self.feedforward_limit.device).reshape(self.dof)
         if not bool(torch.isfinite(mean).all()):
             raise RuntimeError(f"model prediction is not finite: {mean.tolist()}")
         lim = torch.minimum(self.feedforward_limit, self.label_max) if self.clamp_to_observed else self.feedforward_limit

@@ -39,6 +39,7 @@ from torch import Tensor, nn
 
 from rehyb_torch.fes.calibration import RecruitmentCurveMap
 from rehyb_torch.gp._state import TransactionalLoad
+from rehyb_torch.gp.transforms import AffineInput
 from rehyb_torch.loggp import LoGGP
 from rehyb_torch.threads import scoped
 
@@ -57,7 +58,9 @@ class OnlineStimulationMap(TransactionalLoad, nn.Module):
 
     Args:
         calibration: fitted :class:`RecruitmentCurveMap` (prior mean).
-        input_scale: ``[4]`` units of (q [rad], qd [rad/s], I [mA], t [s]) per GP input unit.
+        input_scale: ``[4]`` units of (q [rad], qd [rad/s], I [mA], t [s]) per GP input unit: the
+            scales of the map's :class:`~rehyb_torch.gp.transforms.AffineInput` (submodule
+            ``input_transform``; checkpoints with the earlier own ``input_scale`` buffer load).
         lower, upper: ``[4]`` physical input box (for the error bound, paper 3 eq. (11)).
         stim_grid: number of stimulation candidates for the inversion.
         delta: error-bound confidence parameter (bound holds with probability >= 1 - delta).
@@ -77,6 +80,7 @@ class OnlineStimulationMap(TransactionalLoad, nn.Module):
     """
 
     _state_checksum = True
+    _renamed_state = {"input_scale": "input_transform.scale"}
 
     def __init__(
         self,
@@ -117,7 +121,7 @@ class OnlineStimulationMap(TransactionalLoad, nn.Module):
         if not 0.0 < delta < 1.0:
             raise ValueError(f"delta must be in (0, 1), got {delta}")
         self.calibration = calibration
-        self.register_buffer("input_scale", scale)
+        self.input_transform = AffineInput(4, scale, dtype=torch.float64)
         self.register_buffer("lower", lo / scale)
         self.register_buffer("upper", hi / scale)
         self.stim_grid = stim_grid
@@ -135,13 +139,26 @@ class OnlineStimulationMap(TransactionalLoad, nn.Module):
         self.register_buffer("plausible_lower", lo - plausible_margin * width)
         self.register_buffer("plausible_upper", hi + plausible_margin * width)
 
+    def _upgrade_state(self, state_dict: dict[str, Any], prefix: str) -> bool:
+        """Earlier layout: an own ``input_scale`` buffer and no offset (it was 0)."""
+        changed = super()._upgrade_state(state_dict, prefix)
+        key = prefix + "input_transform.offset"
+        if changed and key not in state_dict:
+            state_dict[key] = torch.zeros_like(state_dict[prefix + "input_transform.scale"])
+        return changed
+
+    @property
+    def input_scale(self) -> Tensor:
+        """``[4]`` scales of :attr:`input_transform` (q [rad], qd [rad/s], I [mA], t [s] per unit)."""
+        return self.input_transform.scale
+
     @property
     def num_samples(self) -> int:
         return int(self.gp.num_samples)
 
     def _features(self, q: Tensor, qd: Tensor, stim: Tensor, t: Tensor) -> Tensor:
         q, qd, stim, t = torch.broadcast_tensors(*(torch.as_tensor(v, dtype=torch.float64) for v in (q, qd, stim, t)))
-        return torch.stack([q, qd, stim, t], dim=-1).reshape(-1, 4) / self.input_scale
+        return self.input_transform(torch.stack([q, qd, stim, t], dim=-1).reshape(-1, 4))
 
     def is_plausible(self, q: Tensor, qd: Tensor, stim: Tensor, t: Tensor, tau: Tensor) -> bool:
         """Whether a finite sample lies in the documented plausible range (``tau_limit``, ``plausible_margin``)."""

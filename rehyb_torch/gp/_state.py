@@ -124,6 +124,11 @@ def validate_state_dict(root: nn.Module, state_dict: Any, strict: bool = True) -
                 raise ValueError(f"state_dict[{key!r}] contains NaN or inf; a checkpoint must hold finite values")
     if missing:
         raise ValueError(f"state_dict is missing {missing[:8]}{' ...' if len(missing) > 8 else ''} (strict load)")
+    _check_crcs(root, state_dict)
+
+
+def _check_crcs(root: nn.Module, state_dict: Mapping[str, Any]) -> None:
+    """Every ``state_crc`` entry of ``state_dict`` matches the tensors it covers (ValueError if not)."""
     for key, v in state_dict.items():
         if key.rsplit(".", 1)[-1] != CRC_KEY:
             continue
@@ -141,6 +146,26 @@ def validate_state_dict(root: nn.Module, state_dict: Any, strict: bool = True) -
         bad = [k for k, c in zip(keys, v.tolist()) if tensor_crc(state_dict[k]) != c]
         if bad:
             raise ValueError(f"corrupted checkpoint: CRC-32 mismatch in {bad[:8]} (state_dict[{key!r}])")
+
+
+def _upgrade_legacy(root: nn.Module, state_dict: Any) -> Any:
+    """A checkpoint of an earlier layout (see ``TransactionalLoad._upgrade_state``) in the current
+    one.  Its ``state_crc`` entries are checked as written first, then recomputed for the new
+    keys, so no corruption passes unnoticed."""
+    if not isinstance(state_dict, Mapping):
+        return state_dict
+    out = dict(state_dict)
+    changed = False
+    for name, mod in root.named_modules(remove_duplicate=False):
+        if isinstance(mod, TransactionalLoad):
+            changed = mod._upgrade_state(out, f"{name}." if name else "") or changed
+    if not changed:
+        return state_dict
+    _check_crcs(root, state_dict)
+    for key in list(out):
+        if key.rsplit(".", 1)[-1] == CRC_KEY:
+            out[key] = _crc_entry(out, key[: len(key) - len(CRC_KEY)])
+    return out
 
 
 def _snapshot(root: nn.Module) -> _Snapshot:
@@ -194,6 +219,9 @@ class TransactionalLoad:
     * ``_resizable_buffers``: ``{buffer name: dimensions whose size follows the data}``; such a
       buffer is re-allocated at the stored shape on load (e.g. ``{"X": (0,)}`` for ``[N, d]`` data).
     * ``_nonfinite_ok``: names of its own tensors that may hold NaN/inf sentinels.
+    * ``_renamed_state``: ``{old: new}`` keys (relative to the module) of entries that moved in a
+      later version; a checkpoint with the old keys is verified as written and loads renamed
+      (``_upgrade_state`` may add more such rewrites).
     * ``_state_checksum``: write a ``state_crc`` entry (CRC-32 of every tensor of the subtree)
       into ``state_dict`` and reject a checkpoint whose bytes do not match it.
 
@@ -204,9 +232,21 @@ class TransactionalLoad:
     _resizable_buffers: ClassVar[dict[str, tuple[int, ...]]] = {}
     _nonfinite_ok: ClassVar[tuple[str, ...]] = ()
     _state_checksum: ClassVar[bool] = False
+    _renamed_state: ClassVar[dict[str, str]] = {}
 
     def _validate_loaded(self) -> None:
         return None
+
+    def _upgrade_state(self, state_dict: dict[str, Any], prefix: str) -> bool:
+        """Rewrite, in place, entries of an earlier layout of this module (keys below ``prefix``)
+        into the current one; True if anything changed.  The default applies ``_renamed_state``
+        (an old key is renamed when the new one is absent); override to add more (call this)."""
+        changed = False
+        for old, new in self._renamed_state.items():
+            if prefix + old in state_dict and prefix + new not in state_dict:
+                state_dict[prefix + new] = state_dict.pop(prefix + old)
+                changed = True
+        return changed
 
     def state_dict(self, *args: Any, destination: Any = None, prefix: str = "", keep_vars: bool = False) -> Any:  # type: ignore[override]
         out = nn.Module.state_dict(self, *args, destination=destination, prefix=prefix, keep_vars=keep_vars)  # type: ignore[arg-type]
@@ -234,6 +274,7 @@ class TransactionalLoad:
         kind or shape, a NaN/inf tensor, a checksum mismatch or an inconsistent loaded state,
         ``RuntimeError`` for unexpected keys (strict, as ``nn.Module``); nothing is changed then.
         """
+        state_dict = _upgrade_legacy(self, state_dict)  # type: ignore[arg-type]
         validate_state_dict(self, state_dict, strict)  # type: ignore[arg-type]
         snap = _snapshot(self)  # type: ignore[arg-type]
         try:

@@ -249,7 +249,7 @@ class TestOnlineResidualLearner(ModelContract):
     def inconsistent(self, sd):
         # the LoG-GP submodule loads (buffers, generator, routing lists) before the learner's own
         # check rejects the negative scale: all of it must be rolled back
-        return {"scale": ({**sd, "input_scale": -sd["input_scale"]}, "input_scale"),
+        return {"scale": ({**sd, "input_transform.scale": -sd["input_transform.scale"]}, "scale"),
                 "limit": ({**sd, "feedforward_limit": torch.zeros_like(sd["feedforward_limit"])}, "feedforward_limit")}
 
 
