@@ -7,6 +7,9 @@ Measures
     library_lines          physical lines of the library's Python files (rehyb_torch/ and envs/,
                            installed as rehyb_torch and rehyb_envs);
     largest_module_lines   lines of its largest module (named in the table);
+    library_statements     Python statements of the same files (``ast.stmt`` nodes: a docstring is
+                           one, a call spread over five lines is one), a size that reformatting
+                           cannot change;
     help_seconds_max       slowest ``python SCRIPT --help`` (wall clock of a fresh interpreter) over
                            every train/*.py and benchmarks/*.py;
     issue_refs_in_package  references to the project's issue tracker (the word "issue" or a hash
@@ -22,6 +25,7 @@ Prints the tables, then ends stdout with one JSON line ``{"bench": "architecture
 from __future__ import annotations
 
 import argparse
+import ast
 import json
 import os
 import re
@@ -60,6 +64,12 @@ def _files(root: Path, top: str, suffixes: set[str]) -> list[Path]:
 def module_lines(root: Path) -> dict[str, int]:
     """Physical lines of every Python file of the library, by path relative to ``root``."""
     return {p.relative_to(root).as_posix(): len(p.read_text(encoding="utf-8").splitlines())
+            for top in LIBRARY for p in _files(root, top, {".py"})}
+
+
+def module_statements(root: Path) -> dict[str, int]:
+    """Statements (``ast.stmt`` nodes, nested ones included) of every Python file of the library."""
+    return {p.relative_to(root).as_posix(): sum(isinstance(n, ast.stmt) for n in ast.walk(ast.parse(p.read_text(encoding="utf-8"))))
             for top in LIBRARY for p in _files(root, top, {".py"})}
 
 
@@ -107,11 +117,13 @@ def main(argv: list[str] | None = None) -> dict:
     root = args.root.resolve()
     t0 = time.perf_counter()
     lines = module_lines(root)
+    stmts = module_statements(root)
     largest = max(lines, key=lines.get) if lines else None
-    print(f"library: {len(lines)} modules, {sum(lines.values())} lines ({', '.join(f'{t}/' for t in LIBRARY)})")
-    print(f"{'module':<48}{'lines':>7}")
+    print(f"library: {len(lines)} modules, {sum(lines.values())} lines, {sum(stmts.values())} statements "
+          f"({', '.join(f'{t}/' for t in LIBRARY)})")
+    print(f"{'module':<48}{'lines':>7}{'stmts':>7}")
     for m in sorted(lines, key=lines.get, reverse=True)[:args.top]:
-        print(f"{m:<48}{lines[m]:>7}")
+        print(f"{m:<48}{lines[m]:>7}{stmts[m]:>7}")
     refs = issue_refs(root)
     print(f"\nissue / outside-path references in {', '.join(f'{t}/' for t in SCANNED)} (docs/dev/ excluded): {len(refs)}")
     for rel, i, m in refs:
@@ -128,6 +140,7 @@ def main(argv: list[str] | None = None) -> dict:
         "bench": "architecture",
         "library_lines": sum(lines.values()),
         "library_modules": len(lines),
+        "library_statements": sum(stmts.values()),
         "largest_module": largest,
         "largest_module_lines": lines[largest] if largest else 0,
         "help_seconds_max": max(helps.values()) if helps else None,

@@ -28,6 +28,7 @@ def test_detector_and_counts_on_a_synthetic_tree(tmp_path):
         "docs/page.md": "Fixed in #12.\n## Heading\n",
         "docs/dev/notes.md": "issue 9 (process notes are not scanned)\n",
         "train/t.py": "label = 'loggp_issue3'\n",
+        "rehyb_torch/d.py": 'def f(a,\n      b):\n    """Doc."""\n    return g(\n        a,\n        b,\n    )\n',  # 3 statements on 7 lines
         "tests/x.py": "issue 5 (tests are not scanned)\n",
     }
     for rel, text in files.items():
@@ -35,8 +36,10 @@ def test_detector_and_counts_on_a_synthetic_tree(tmp_path):
         (tmp_path / rel).write_text(text)
     line = _run("--root", str(tmp_path), "--no-help", "--no-ruff")
     assert line["issue_refs_in_package"] == 4  # issue 7, ../shared, #12, loggp_issue3
-    assert line["library_lines"] == 2 + 1 + 2 and line["library_modules"] == 3
-    assert line["largest_module_lines"] == 2 and line["ruff_clean"] is None and line["help_seconds_max"] is None
+    assert line["library_lines"] == 2 + 1 + 2 + 7 and line["library_modules"] == 4
+    # statements: 2 (a.py) + 1 (b.py) + 2 (c.py) + def, docstring, return (d.py)
+    assert line["library_statements"] == 2 + 1 + 2 + 3
+    assert line["largest_module_lines"] == 7 and line["ruff_clean"] is None and line["help_seconds_max"] is None
 
 
 def test_repository_is_clean_and_counted():
