@@ -4,7 +4,8 @@ Measures, in one run and on one core (``torch.set_num_threads(1)``):
 
 * ``mujoco_steps_per_s``: raw ``mujoco.mj_step`` device steps per second for each env's model;
 * ``env_steps_per_s``: ``gymnasium.make(id)`` control steps per second with a zero action (the
-  full env: participant, reference, reward, info, wrappers);
+  full env: participant, reference, reward, info, wrappers), driven by
+  ``rehyb_torch.control.run_episode`` (the driver of every experiment, its cost included);
 * ``policy_env_steps_per_s``: the same with the model-based policy in the loop (CTC+PD on the
   manipulandum and the two-link arm, feedback linearisation on the exo arm);
 * ``manipulandum_realtime_factor``: simulated seconds per wall-clock second of the manipulandum
@@ -53,7 +54,7 @@ import torch
 import rehyb_envs
 from rehyb_envs.base import ASSETS
 from rehyb_envs.two_link_arm import TWO_LINK_PARAMS
-from rehyb_torch.control import CTCPD, GAINS_TABLE_I, FeedbackLinearization
+from rehyb_torch.control import CTCPD, GAINS_TABLE_I, FeedbackLinearization, ObsPolicy, run_episode
 from rehyb_torch.dynamics import ChainDynamics, PlanarTwoLink
 
 CLOCK = time.process_time
@@ -81,9 +82,10 @@ def bench_mujoco(env_id: str, n: int) -> float:
 
 
 def bench_env(env_id: str, n: int, policy: str | None) -> float:
+    """Control steps per second of ``n`` steps through :func:`rehyb_torch.control.run_episode` (a new
+    episode, seeded with the steps so far, whenever one ends)."""
     env = gym.make(env_id)
     u = env.unwrapped
-    obs, _ = env.reset(seed=0)
     ctrl = None
     if policy == "ctc":
         g = GAINS_TABLE_I["tuned"]
@@ -91,12 +93,10 @@ def bench_env(env_id: str, n: int, policy: str | None) -> float:
     elif policy == "fl":
         ctrl = FeedbackLinearization(u.dynamics, 400.0, 1.0, u_max=u.u_max)
     zero = np.zeros(env.action_space.shape, dtype=np.float32)
+    pol = ObsPolicy(ctrl if ctrl is not None else (lambda obs: zero))
     steps, t0 = 0, CLOCK()
     while steps < n:
-        obs, _, term, trunc, _ = env.step(ctrl.act(obs) if ctrl is not None else zero)
-        steps += 1
-        if term or trunc:
-            obs, _ = env.reset(seed=steps)
+        steps += run_episode(env, pol, seed=steps, max_steps=n - steps).length
     return steps / (CLOCK() - t0)
 
 
@@ -105,14 +105,11 @@ def manipulandum_rtf() -> tuple[float, float, float, bool]:
     env = gym.make("rehyb/Manipulandum-v0", control_rate=200.0)
     u = env.unwrapped
     g = GAINS_TABLE_I["tuned"]
-    ctrl = CTCPD(u.dynamics, g.kp, g.kd, u_max=u.u_max)
-    obs, _ = env.reset(seed=0)
-    done, t0, c0 = False, time.perf_counter(), time.process_time()
-    while not done:
-        obs, _, term, trunc, info = env.step(ctrl.act(obs))
-        done = term or trunc
+    pol = ObsPolicy(CTCPD(u.dynamics, g.kp, g.kd, u_max=u.u_max))
+    t0, c0 = time.perf_counter(), time.process_time()
+    res = run_episode(env, pol, seed=0)
     cpu, wall = time.process_time() - c0, time.perf_counter() - t0
-    return u.time / cpu, u.time / wall, u.time, bool(info["failure"])
+    return u.time / cpu, u.time / wall, u.time, bool(res.final_info["failure"])
 
 
 def bench_dynamics(batch: int, min_time: float) -> dict[str, float]:

@@ -47,20 +47,24 @@ SHORT = {  # short configurations for the crash check (keys are registered ids)
 }
 
 
+class _Act:
+    """A callable ``act(obs, info)`` as a ``rehyb_torch.control.Policy`` (nothing to reset)."""
+
+    def __init__(self, act) -> None:
+        self.act = act
+
+    def reset(self, seed: int | None = None) -> None:
+        pass
+
+
 def run_return(env_id: str, act, kw: dict, seed: int = 0) -> tuple[float, bool, int]:
     import rehyb_envs
+    from rehyb_torch.control import run_episode
 
     env = rehyb_envs.make(env_id, **kw)
-    obs, info = env.reset(seed=seed)
-    ret, k = 0.0, 0
-    while True:
-        obs, r, term, trunc, info = env.step(act(obs, info))
-        ret += float(r)
-        k += 1
-        if term or trunc:
-            break
+    res = run_episode(env, _Act(act), seed=seed)
     env.close()
-    return ret, bool(info.get("failure", term)), k
+    return res.episode_return, bool(res.final_info.get("failure", res.terminated)), res.length
 
 
 def sane_controller(env_id: str, kw: dict):

@@ -122,17 +122,14 @@ def stiffness_at_150ms(p: Any, n_directions: int = 8, step: float = 0.01, hold_t
 
 
 def _rollout(env: Any, policy: Any, seed: int) -> dict:
-    obs, info = env.reset(seed=seed)
-    q, e, fh = [], [], []
-    done = False
-    while not done:
-        obs, _, term, trunc, info = env.step(policy(obs))
-        done = term or trunc
-        q.append(obs[:2].copy())
-        e.append(obs[:2] - obs[4:6])
-        fh.append(-info["human_force"])
-    return {"q": np.array(q), "e": np.array(e), "f_h": np.array(fh), "failure": bool(info["failure"]),
-            "t_end": float(info["time"]), "duration": float(env.unwrapped.reference.duration)}
+    from rehyb_torch.control import ObsPolicy, run_episode
+
+    res = run_episode(env, ObsPolicy(policy), seed=seed, keep_trace=True)
+    obs = [tr.next_obs for tr in res.transitions]  # type: ignore[union-attr]
+    return {"q": np.array([o[:2] for o in obs]), "e": np.array([o[:2] - o[4:6] for o in obs]),
+            "f_h": np.array([-tr.info["human_force"] for tr in res.transitions]),  # type: ignore[union-attr]
+            "failure": bool(res.final_info["failure"]), "t_end": float(res.final_info["time"]),
+            "duration": float(env.unwrapped.reference.duration)}
 
 
 def _welch(e: np.ndarray, dt: float, nseg: int) -> tuple[np.ndarray, np.ndarray]:

@@ -409,22 +409,6 @@ def crash_policy(env: Any) -> Callable[[np.ndarray], np.ndarray]:
     return lambda obs: high.copy()
 
 
-class _ObsPolicy:
-    """``act(obs)`` (or a callable ``obs -> action``) with an optional ``reset()`` as a
-    :class:`rehyb_torch.control.Policy`."""
-
-    def __init__(self, controller: Any) -> None:
-        self.controller = controller
-        self._act = getattr(controller, "act", None) or controller
-
-    def reset(self, seed: int | None = None) -> None:
-        if callable(getattr(self.controller, "reset", None)):
-            self.controller.reset()
-
-    def act(self, obs: np.ndarray, info: Mapping[str, Any]) -> np.ndarray:
-        return self._act(obs)
-
-
 def evaluate_controller(controller: Any, participants: Sequence[Any], seeds: Sequence[int], env_id: str = DEFAULT_ENV,
                         env_kwargs: Mapping[str, Any] | None = None) -> dict[str, Any]:
     """Run ``controller`` (``act(obs)`` or a callable; optional ``reset()``) once per participant and
@@ -435,9 +419,9 @@ def evaluate_controller(controller: Any, participants: Sequence[Any], seeds: Seq
 
     SAE is ``sum_k ||q_k - q_ref,k||`` over the control ticks of the run (as in the study)."""
     import rehyb_envs
-    from rehyb_torch.control import evaluate_policy
+    from rehyb_torch.control import ObsPolicy, evaluate_policy
 
-    policy = _ObsPolicy(controller)
+    policy = ObsPolicy(controller)
     kw = dict({"repetitions": 1} if env_kwargs is None else env_kwargs)
     runs = []
     for pi, part in enumerate(participants):

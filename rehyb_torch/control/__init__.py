@@ -1,7 +1,7 @@
 """Model-based controllers: computed torque + PD + learned feedforward (paper 1 eqs. (13)-(15)),
 feedback linearisation (paper 3 eq. (19)), saturation and the gain presets of paper 1 Table I;
 the one closed-loop driver of every experiment (:func:`run_episode`, :class:`Policy`,
-:class:`Transition`; ``rehyb_torch.control.loop``).
+:class:`Transition`, :class:`ObsPolicy`; ``rehyb_torch.control.loop``).
 
 ``rehyb_torch.control.online_learning`` (the paper 1 online-learning loop) is maintained by the
 study area and imported explicitly.
@@ -16,7 +16,7 @@ from rehyb_torch.control.ctc import (
     split_observation,
 )
 from rehyb_torch.control.gains import GAINS_TABLE_I, PDGains
-from rehyb_torch.control.loop import EpisodeResult, Policy, Transition, evaluate_policy, run_episode
+from rehyb_torch.control.loop import EpisodeResult, ObsPolicy, Policy, Transition, evaluate_policy, run_episode
 
 __all__ = [
     "CTCPD",
@@ -24,6 +24,7 @@ __all__ = [
     "MAX_ABS_INPUT",
     "FeedbackLinearization",
     "GAINS_TABLE_I",
+    "ObsPolicy",
     "PDGains",
     "Policy",
     "Transition",

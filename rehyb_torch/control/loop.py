@@ -27,7 +27,7 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 import torch
 
-__all__ = ["EpisodeResult", "Policy", "Transition", "evaluate_policy", "run_episode"]
+__all__ = ["EpisodeResult", "ObsPolicy", "Policy", "Transition", "evaluate_policy", "run_episode"]
 
 
 @runtime_checkable
@@ -41,6 +41,22 @@ class Policy(Protocol):
     def reset(self, seed: int | None = None) -> None: ...
 
     def act(self, obs: Any, info: Mapping[str, Any]) -> Any: ...
+
+
+class ObsPolicy:
+    """A controller with ``act(obs)`` (or a callable ``obs -> action``) and an optional ``reset()`` as
+    a :class:`Policy` (the info is not passed on)."""
+
+    def __init__(self, controller: Any) -> None:
+        self.controller = controller
+        self._act = getattr(controller, "act", None) or controller
+
+    def reset(self, seed: int | None = None) -> None:
+        if callable(getattr(self.controller, "reset", None)):
+            self.controller.reset()
+
+    def act(self, obs: Any, info: Mapping[str, Any]) -> Any:
+        return self._act(obs)
 
 
 @dataclass(frozen=True)
