@@ -217,8 +217,49 @@ class HumanState:
         return HumanState(self.f_vol.copy(), hist, None if self.drift is None else self.drift.copy())
 
 
+class _ParticipantBase:
+    """What both participant models share: range validation, ``dof``, ``as_dict``, ``describe``,
+    ``initial_state`` and the gradual fatigue ``a(t) = a_min + (1 - a_min) exp(-t / T_fat)``
+    (dataclass fields of the subclasses: ``participant_id``, ``rest_position``, ``feedback``,
+    ``fatigue_min``, ``fatigue_time``, ...)."""
+
+    _state_type: ClassVar[type] = HumanState
+
+    def _validate(self, checks: dict[str, bool]) -> None:
+        """Raise ``ValueError`` naming the first parameter whose check fails or that is not finite,
+        or a ``feedback`` other than ``"angle"`` / ``"full"``."""
+        for name, ok in checks.items():
+            v = getattr(self, name)
+            if not (ok and math.isfinite(v)):
+                raise ValueError(f"{name} out of range or not finite: {v}")
+        if self.feedback not in ("angle", "full"):  # type: ignore[attr-defined]
+            raise ValueError(f"feedback must be 'angle' or 'full', got {self.feedback!r}")  # type: ignore[attr-defined]
+
+    @property
+    def dof(self) -> int:
+        return len(self.rest_position)  # type: ignore[attr-defined]
+
+    def as_dict(self) -> dict:
+        """All parameters as a plain dict (JSON-serialisable)."""
+        d = asdict(self)  # type: ignore[call-overload]
+        d["rest_position"] = list(self.rest_position)  # type: ignore[attr-defined]
+        return d
+
+    def describe(self) -> str:
+        """One line per parameter, for printing each participant's parameters."""
+        return "\n".join(f"{k:>22s}: {v}" for k, v in self.as_dict().items())
+
+    def initial_state(self) -> HumanState:
+        """Zero volitional force ``[d]``, zero drift (``[1]`` radial for ``"angle"``, else ``[d]``)."""
+        return self._state_type(np.zeros(self.dof), drift=np.zeros(1 if self.feedback == "angle" else self.dof))  # type: ignore[attr-defined]
+
+    def fatigue(self, t: float) -> float:
+        """Volitional capacity ``a(t) in [a_min, 1]``."""
+        return self.fatigue_min + (1.0 - self.fatigue_min) * math.exp(-t / self.fatigue_time)  # type: ignore[attr-defined]
+
+
 @dataclass(frozen=True)
-class Participant:
+class Participant(_ParticipantBase):
     """The LEGACY participant model (``model = "legacy"``, unchanged; module docstring, last part).
 
     Units are SI in the env's joint coordinates (m and N for the manipulandum; rad and N m in
@@ -262,36 +303,10 @@ class Participant:
             "arm_mass": self.arm_mass >= 0, "drift_std": self.drift_std >= 0, "drift_time": self.drift_time > 0,
             "compensation": 0 <= self.compensation <= 1,
         }
-        for name, ok in checks.items():
-            v = getattr(self, name)
-            if not (ok and math.isfinite(v)):
-                raise ValueError(f"{name} out of range or not finite: {v}")
-        if self.feedback not in ("angle", "full"):
-            raise ValueError(f"feedback must be 'angle' or 'full', got {self.feedback!r}")
+        self._validate(checks)
         if self.feedback == "angle" and len(self.rest_position) != 2:
             raise ValueError("feedback='angle' needs a planar participant: rest_position must have 2 entries")
         object.__setattr__(self, "_rest", np.asarray(self.rest_position, dtype=np.float64))
-
-    @property
-    def dof(self) -> int:
-        return len(self.rest_position)
-
-    def as_dict(self) -> dict:
-        """All parameters as a plain dict (JSON-serialisable)."""
-        d = asdict(self)
-        d["rest_position"] = list(self.rest_position)
-        return d
-
-    def describe(self) -> str:
-        """One line per parameter, for printing each participant's parameters."""
-        return "\n".join(f"{k:>22s}: {v}" for k, v in self.as_dict().items())
-
-    def initial_state(self) -> HumanState:
-        return HumanState(np.zeros(self.dof), drift=np.zeros(1 if self.feedback == "angle" else self.dof))
-
-    def fatigue(self, t: float) -> float:
-        """Volitional capacity ``a(t) in [a_min, 1]``."""
-        return self.fatigue_min + (1.0 - self.fatigue_min) * math.exp(-t / self.fatigue_time)
 
     def perceived_position(self, q: np.ndarray, q_ref: np.ndarray, drift: np.ndarray | None = None) -> np.ndarray:
         """``p_hat``: what the participant believes their position is, ``[d]``.
@@ -406,7 +421,7 @@ def quintic(x0: float, v0: float, a0: float, x1: float, v1: float, a1: float, T:
 
 
 @dataclass(frozen=True)
-class IntermittentParticipant:
+class IntermittentParticipant(_ParticipantBase):
     """Intermittent-control participant with hand impedance (see the module docstring for the
     model, the equations and the parameter ranges). Planar (2 axes), SI units: m, N, s.
 
@@ -414,6 +429,7 @@ class IntermittentParticipant:
     """
 
     model: ClassVar[str] = "intermittent"
+    _state_type: ClassVar[type] = IntermittentState
 
     participant_id: str
     # perception and prediction
@@ -477,12 +493,7 @@ class IntermittentParticipant:
             "fatigue_min": 0 < self.fatigue_min <= 1, "fatigue_time": self.fatigue_time > 0,
             "arm_mass": self.arm_mass >= 0,
         }
-        for name, ok in checks.items():
-            v = getattr(self, name)
-            if not (ok and math.isfinite(v)):
-                raise ValueError(f"{name} out of range or not finite: {v}")
-        if self.feedback not in ("angle", "full"):
-            raise ValueError(f"feedback must be 'angle' or 'full', got {self.feedback!r}")
+        self._validate(checks)
         if len(self.rest_position) != 2 or not all(math.isfinite(float(v)) for v in self.rest_position):
             raise ValueError(f"rest_position must be 2 finite numbers [m] (planar participant), got {self.rest_position!r}")
         if self.change_kind is not None:
@@ -500,34 +511,22 @@ class IntermittentParticipant:
         object.__setattr__(self, "_rest", np.asarray(self.rest_position, dtype=np.float64))
 
     @property
-    def dof(self) -> int:
-        return 2
-
-    @property
     def stiffness_matrix(self) -> np.ndarray:
         """Baseline endpoint stiffness ``K [2, 2]`` [N/m] (no co-contraction, full capacity)."""
         kxx, kxy, kyy = self._K  # type: ignore[attr-defined]
         return np.array([[kxx, kxy], [kxy, kyy]])
 
     def as_dict(self) -> dict:
-        """All parameters as a plain dict (JSON-serialisable; ``change_time`` inf -> None)."""
-        d = asdict(self)
-        d["rest_position"] = list(self.rest_position)
+        """All parameters as a plain dict (JSON-serialisable; ``model`` added, ``change_time`` inf -> None)."""
+        d = super().as_dict()
         d["model"] = self.model
         if not math.isfinite(d["change_time"]):
             d["change_time"] = None
         return d
 
-    def describe(self) -> str:
-        """One line per parameter, for printing each participant's parameters."""
-        return "\n".join(f"{k:>22s}: {v}" for k, v in self.as_dict().items())
-
-    def initial_state(self) -> IntermittentState:
-        return IntermittentState(np.zeros(2), drift=np.zeros(1 if self.feedback == "angle" else 2))
-
     def fatigue(self, t: float) -> float:
         """Volitional capacity ``a(t)`` (gradual fatigue times a ``"fatigue_step"`` change)."""
-        a = self.fatigue_min + (1.0 - self.fatigue_min) * math.exp(-t / self.fatigue_time)
+        a = super().fatigue(t)
         if self.change_kind == "fatigue_step" and t >= self.change_time:
             a *= 1.0 - self.change_magnitude
         return a
