@@ -120,23 +120,11 @@ class FESElbowEnv(_NormalisedSpec, gym.Env):
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 25}
 
-    def __init__(
-        self,
-        muscle: MuscleParams | dict | None = None,
-        patient_seed: int | None = None,
-        control_rate: float = 50.0,
-        session_duration: float = 180.0,
-        stim_max: float = 60.0,
-        ref_center: float = 0.95,
-        ref_amplitude: float = 0.6,
-        ref_period: float = 6.0,
-        obs_noise: tuple[float, float] = (0.002, 0.01),
-        qdd_noise: float = 0.1,
-        effort_weight: float = 0.01,
-        error_scale: float = 0.1,
-        obs_dtype: Any = np.float64,
-        render_mode: str | None = None,
-    ) -> None:
+    def __init__(self, muscle: MuscleParams | dict | None = None, patient_seed: int | None = None,
+                 control_rate: float = 50.0, session_duration: float = 180.0, stim_max: float = 60.0,
+                 ref_center: float = 0.95, ref_amplitude: float = 0.6, ref_period: float = 6.0,
+                 obs_noise: tuple[float, float] = (0.002, 0.01), qdd_noise: float = 0.1, effort_weight: float = 0.01,
+                 error_scale: float = 0.1, obs_dtype: Any = np.float64, render_mode: str | None = None) -> None:
         super().__init__()
         if muscle is None:
             muscle = sample_muscle_params(patient_seed) if patient_seed is not None else MuscleParams()
@@ -308,23 +296,11 @@ class FESElbowEnv(_NormalisedSpec, gym.Env):
         t = self.time
         q_ref, qd_ref, qdd_ref = (float(v) for v in self.reference(t))
         err = float(self.data.qpos[0]) - q_ref
-        return {
-            "tracking_error": abs(err),
-            "control_norm": abs(stim),
-            "participant_id": self.participant_id,
-            "failure": False,
-            "q_ref": q_ref,
-            "qd_ref": qd_ref,
-            "qdd_ref": qdd_ref,
-            "qdd": qdd,
-            "reward_tracking": -abs(err) / self.error_scale,
-            "reward_effort": -self.effort_weight * (stim / self.stim_max) ** 2,
-            "reward_failure": 0.0,
-            "u": np.array([stim]),
-            "stimulation": stim,
-            "action_clipped": clipped,
-            "time": t,
-        }
+        return {"tracking_error": abs(err), "control_norm": abs(stim), "participant_id": self.participant_id,
+                "failure": False, "q_ref": q_ref, "qd_ref": qd_ref, "qdd_ref": qdd_ref, "qdd": qdd,
+                "reward_tracking": -abs(err) / self.error_scale,
+                "reward_effort": -self.effort_weight * (stim / self.stim_max) ** 2, "reward_failure": 0.0,
+                "u": np.array([stim]), "stimulation": stim, "action_clipped": clipped, "time": t}
 
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict]:
         """Hold the stimulation ``action`` [mA] for one control interval (``n_substeps`` x 1 ms)."""

@@ -35,14 +35,7 @@ from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
-__all__ = [
-    "MuscleParams",
-    "FESMuscle",
-    "recruitment",
-    "force_length",
-    "force_velocity",
-    "sample_muscle_params",
-]
+__all__ = ["MuscleParams", "FESMuscle", "recruitment", "force_length", "force_velocity", "sample_muscle_params"]
 
 # De Groote et al. (2016) active force-length: three Gaussians (amplitude, centre, width terms)
 _B1 = np.array([0.815, 0.433, 0.100])
@@ -231,19 +224,8 @@ def sample_muscle_params(seed: int, spread: float = 0.15, base: MuscleParams | N
 
     I_thr = b.I_thr * f()
     I_sat = max(I_thr + 20.0, b.I_sat * f())
-    p = replace(
-        b,
-        I_thr=I_thr,
-        I_sat=I_sat,
-        T_a=b.T_a * f(),
-        T_fat=b.T_fat * f(),
-        T_rec=b.T_rec * f(),
-        mu_min=float(np.clip(b.mu_min * f(), 0.1, 0.4)),
-        tau_max=b.tau_max * f(),
-        k_l=b.k_l * f(),
-        q_opt=b.q_opt * f(),
-        k_p=b.k_p * f(),
-        b_p=b.b_p * f(),
-    )
+    p = replace(b, I_thr=I_thr, I_sat=I_sat, T_a=b.T_a * f(), T_fat=b.T_fat * f(), T_rec=b.T_rec * f(),
+                mu_min=float(np.clip(b.mu_min * f(), 0.1, 0.4)), tau_max=b.tau_max * f(), k_l=b.k_l * f(),
+                q_opt=b.q_opt * f(), k_p=b.k_p * f(), b_p=b.b_p * f())
     p.validate()
     return p

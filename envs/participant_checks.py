@@ -38,17 +38,8 @@ from typing import Any
 
 import numpy as np
 
-__all__ = [
-    "INTERMITTENT_BAND_HZ",
-    "STIFFNESS_RANGE",
-    "TASK_BAND_HZ",
-    "acceptance_summary",
-    "force_vs_cocontraction",
-    "interaction_cost_us",
-    "low_gain_completion",
-    "stiffness_at_150ms",
-    "tracking_error_peak_hz",
-]
+__all__ = ["INTERMITTENT_BAND_HZ", "STIFFNESS_RANGE", "TASK_BAND_HZ", "acceptance_summary", "force_vs_cocontraction",
+           "interaction_cost_us", "low_gain_completion", "stiffness_at_150ms", "tracking_error_peak_hz"]
 
 STIFFNESS_RANGE = (100.0, 1500.0)
 """Documented endpoint stiffness range [N/m] for (a): a few hundred N/m along the weak and strong

@@ -185,19 +185,9 @@ from typing import ClassVar, Literal
 import numpy as np
 import torch
 
-__all__ = [
-    "MODELS",
-    "HumanState",
-    "IntermittentParticipant",
-    "IntermittentState",
-    "Participant",
-    "make_joint_participants",
-    "make_participants",
-    "no_participant",
-    "quintic",
-    "surrogate_participant",
-    "with_change",
-]
+__all__ = ["MODELS", "HumanState", "IntermittentParticipant", "IntermittentState", "Participant",
+           "make_joint_participants", "make_participants", "no_participant", "quintic", "surrogate_participant",
+           "with_change"]
 
 MODELS = ("intermittent", "legacy")
 """Participant models of :func:`make_participants` / :func:`surrogate_participant` (first: default)."""
@@ -764,41 +754,24 @@ def make_participants(n: int, seed: int = 0, population: Literal["healthy", "imp
             ks, vth = _u(g, 0.0, 2.0), _u(g, 0.10, 0.20)
         else:
             ks, vth = _u(g, 10.0, 40.0), _u(g, 0.03, 0.08)
-        out.append(IntermittentParticipant(
-            participant_id=f"P{i + 1:02d}",
-            visual_delay=_u(g, 0.12, 0.20),
-            radial_gain=_n(g, 1.0, 0.15, 0.6, 1.4),
-            proprio_weight=_u(g, 0.3, 1.0),
-            drift_std=_u(g, 0.01, 0.04),
-            drift_time=_u(g, 30.0, 120.0),
-            refractory=_u(g, 0.17, 0.55),
-            deadzone=_u(g, 0.005, 0.009),
-            submovement_time=_u(g, 0.25, 0.45),
-            estimate_time=_u(g, 0.3, 0.7),
-            stiffness=_u(g, 300.0, 700.0),
-            stiffness_ratio=_u(g, 1.5, 3.0),
-            stiffness_angle=math.radians(_u(g, 60.0, 120.0)),
-            damping_ratio=_u(g, 0.03, 0.08),
-            cocontraction_max=_u(g, 0.5, 1.5),
-            cocontraction_error=_u(g, 0.01, 0.03),
-            cocontraction_force=_u(g, 10.0, 30.0),
-            cocontraction_time=_u(g, 0.10, 0.30),
-            yield_rate=_u(g, 0.2, 2.0),
-            max_force=_u(g, 20.0, 40.0),
-            activation_time=_u(g, 0.04, 0.08),
-            noise_base=_u(g, 0.1, 0.5),
-            noise_cv=_u(g, 0.02, 0.05),
-            compensation=_u(g, 0.5, 1.0),
-            passive_stiffness=_u(g, 10.0, 50.0),
-            passive_damping=_u(g, 2.0, 8.0),
-            rest_position=(_n(g, 0.0, 0.02, -0.06, 0.06), _n(g, 0.0, 0.02, -0.06, 0.06)),
-            spasticity_gain=ks,
-            spasticity_threshold=vth,
-            fatigue_min=_u(g, 0.6, 0.9),
-            fatigue_time=_u(g, 60.0, 300.0),
-            arm_mass=_u(g, 1.0, 2.5),
-            feedback=feedback,
-        ))
+        out.append(IntermittentParticipant(participant_id=f"P{i + 1:02d}", visual_delay=_u(g, 0.12, 0.20),
+                                           radial_gain=_n(g, 1.0, 0.15, 0.6, 1.4), proprio_weight=_u(g, 0.3, 1.0),
+                                           drift_std=_u(g, 0.01, 0.04), drift_time=_u(g, 30.0, 120.0),
+                                           refractory=_u(g, 0.17, 0.55), deadzone=_u(g, 0.005, 0.009),
+                                           submovement_time=_u(g, 0.25, 0.45), estimate_time=_u(g, 0.3, 0.7),
+                                           stiffness=_u(g, 300.0, 700.0), stiffness_ratio=_u(g, 1.5, 3.0),
+                                           stiffness_angle=math.radians(_u(g, 60.0, 120.0)),
+                                           damping_ratio=_u(g, 0.03, 0.08), cocontraction_max=_u(g, 0.5, 1.5),
+                                           cocontraction_error=_u(g, 0.01, 0.03), cocontraction_force=_u(g, 10.0, 30.0),
+                                           cocontraction_time=_u(g, 0.10, 0.30), yield_rate=_u(g, 0.2, 2.0),
+                                           max_force=_u(g, 20.0, 40.0), activation_time=_u(g, 0.04, 0.08),
+                                           noise_base=_u(g, 0.1, 0.5), noise_cv=_u(g, 0.02, 0.05),
+                                           compensation=_u(g, 0.5, 1.0), passive_stiffness=_u(g, 10.0, 50.0),
+                                           passive_damping=_u(g, 2.0, 8.0),
+                                           rest_position=(_n(g, 0.0, 0.02, -0.06, 0.06), _n(g, 0.0, 0.02, -0.06, 0.06)),
+                                           spasticity_gain=ks, spasticity_threshold=vth, fatigue_min=_u(g, 0.6, 0.9),
+                                           fatigue_time=_u(g, 60.0, 300.0), arm_mass=_u(g, 1.0, 2.5),
+                                           feedback=feedback))
     return out
 
 
@@ -812,29 +785,15 @@ def _make_legacy(n: int, seed: int, population: str, dof: int, feedback: str) ->
             ks, vth = _u(g, 0.0, 2.0), _u(g, 0.10, 0.20)
         else:
             ks, vth = _u(g, 10.0, 40.0), _u(g, 0.03, 0.08)
-        out.append(Participant(
-            participant_id=f"P{i + 1:02d}",
-            vol_stiffness=kv,
-            vol_damping=_u(g, 0.15, 0.30) * kv,
-            radial_gain=_n(g, 1.0, 0.15, 0.6, 1.4),
-            proprio_weight=_u(g, 0.3, 1.0),
-            passive_stiffness=_u(g, 10.0, 50.0),
-            passive_damping=_u(g, 2.0, 8.0),
-            rest_position=tuple(_n(g, 0.0, 0.02, -0.06, 0.06) for _ in range(dof)),
-            spasticity_gain=ks,
-            spasticity_threshold=vth,
-            fatigue_min=_u(g, 0.6, 0.9),
-            fatigue_time=_u(g, 60.0, 300.0),
-            max_force=_u(g, 20.0, 40.0),
-            activation_time=_u(g, 0.04, 0.08),
-            noise_std=_u(g, 0.2, 1.0),
-            delay=_u(g, 0.04, 0.10),
-            drift_std=_u(g, 0.01, 0.04),
-            drift_time=_u(g, 30.0, 120.0),
-            arm_mass=_u(g, 1.0, 2.5),
-            compensation=_u(g, 0.5, 1.0),
-            feedback=feedback,
-        ))
+        out.append(Participant(participant_id=f"P{i + 1:02d}", vol_stiffness=kv, vol_damping=_u(g, 0.15, 0.30) * kv,
+                               radial_gain=_n(g, 1.0, 0.15, 0.6, 1.4), proprio_weight=_u(g, 0.3, 1.0),
+                               passive_stiffness=_u(g, 10.0, 50.0), passive_damping=_u(g, 2.0, 8.0),
+                               rest_position=tuple(_n(g, 0.0, 0.02, -0.06, 0.06) for _ in range(dof)),
+                               spasticity_gain=ks, spasticity_threshold=vth, fatigue_min=_u(g, 0.6, 0.9),
+                               fatigue_time=_u(g, 60.0, 300.0), max_force=_u(g, 20.0, 40.0),
+                               activation_time=_u(g, 0.04, 0.08), noise_std=_u(g, 0.2, 1.0), delay=_u(g, 0.04, 0.10),
+                               drift_std=_u(g, 0.01, 0.04), drift_time=_u(g, 30.0, 120.0), arm_mass=_u(g, 1.0, 2.5),
+                               compensation=_u(g, 0.5, 1.0), feedback=feedback))
     return out
 
 

@@ -27,14 +27,8 @@ from typing import Sequence
 
 import numpy as np
 
-__all__ = [
-    "Reference",
-    "FourierReference",
-    "SineReference",
-    "rounded_rectangle",
-    "rounded_rectangle_path",
-    "ellipse_joint_reference",
-]
+__all__ = ["Reference", "FourierReference", "SineReference", "rounded_rectangle", "rounded_rectangle_path",
+           "ellipse_joint_reference"]
 
 
 class Reference:
@@ -156,17 +150,11 @@ def rounded_rectangle_path(half_width: float = 0.15, half_height: float = 0.10, 
         raise ValueError(f"corner_radius must be in (0, min(half_width, half_height)], got {r}")
     sx, sy, arc = 2 * (a - r), 2 * (b - r), 0.5 * math.pi * r
     # segments (counter-clockwise from the middle of the right edge)
-    segs = [
-        ("line", (a, 0.0), (0.0, 1.0), b - r),
-        ("arc", (a - r, b - r), 0.0, arc),
-        ("line", (a - r, b), (-1.0, 0.0), sx),
-        ("arc", (-a + r, b - r), 0.5 * math.pi, arc),
-        ("line", (-a, b - r), (0.0, -1.0), sy),
-        ("arc", (-a + r, -b + r), math.pi, arc),
-        ("line", (-a + r, -b), (1.0, 0.0), sx),
-        ("arc", (a - r, -b + r), 1.5 * math.pi, arc),
-        ("line", (a, -b + r), (0.0, 1.0), b - r),
-    ]
+    segs = [("line", (a, 0.0), (0.0, 1.0), b - r), ("arc", (a - r, b - r), 0.0, arc),
+            ("line", (a - r, b), (-1.0, 0.0), sx), ("arc", (-a + r, b - r), 0.5 * math.pi, arc),
+            ("line", (-a, b - r), (0.0, -1.0), sy), ("arc", (-a + r, -b + r), math.pi, arc),
+            ("line", (-a + r, -b), (1.0, 0.0), sx), ("arc", (a - r, -b + r), 1.5 * math.pi, arc),
+            ("line", (a, -b + r), (0.0, 1.0), b - r)]
     total = sum(s[3] for s in segs)
     out = np.empty((n, 2))
     for i, s in enumerate(np.arange(n) * total / n):

@@ -43,20 +43,8 @@ from typing import Any
 
 import numpy as np
 
-__all__ = [
-    "ALGOS",
-    "EVAL_POOL_SEED",
-    "STUDY_SEED",
-    "TRAIN_POOL_SEED",
-    "LoadedPolicy",
-    "TrainResult",
-    "crash_policy",
-    "evaluate_controller",
-    "load_policy",
-    "make_training_env",
-    "plot_learning_curve",
-    "train_policy",
-]
+__all__ = ["ALGOS", "EVAL_POOL_SEED", "STUDY_SEED", "TRAIN_POOL_SEED", "LoadedPolicy", "TrainResult", "crash_policy",
+           "evaluate_controller", "load_policy", "make_training_env", "plot_learning_curve", "train_policy"]
 
 TRAIN_POOL_SEED = 200
 """Seed of the RL training participant pools (``make_participants(n, seed=200)``)."""

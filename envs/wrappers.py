@@ -32,14 +32,8 @@ import numpy as np
 from gymnasium import spaces
 from gymnasium.wrappers import RescaleAction, TransformObservation
 
-__all__ = [
-    "ParticipantPool",
-    "ResidualAction",
-    "ctc_pd_base",
-    "normalized_actions",
-    "tracking_features",
-    "tracking_observation",
-]
+__all__ = ["ParticipantPool", "ResidualAction", "ctc_pd_base", "normalized_actions", "tracking_features",
+           "tracking_observation"]
 
 
 def normalized_actions(env: gym.Env) -> gym.Env:

@@ -45,23 +45,9 @@ from .metrics import (
     tuning_cost,
 )
 
-__all__ = [
-    "ENV_ID",
-    "GP_VARIANTS",
-    "RL_BASELINES",
-    "GPController",
-    "PDController",
-    "StudyConfig",
-    "evaluate_run",
-    "explain",
-    "gp_input_scale",
-    "gp_kwargs",
-    "learner_kwargs",
-    "make_study_env",
-    "run_study",
-    "train_baselines",
-    "tune_pd",
-]
+__all__ = ["ENV_ID", "GP_VARIANTS", "RL_BASELINES", "GPController", "PDController", "StudyConfig", "evaluate_run",
+           "explain", "gp_input_scale", "gp_kwargs", "learner_kwargs", "make_study_env", "run_study", "train_baselines",
+           "tune_pd"]
 
 ENV_ID = "rehyb/Manipulandum-v0"
 
@@ -759,28 +745,16 @@ def run_study(cfg: StudyConfig, out: Path, progress: bool = True) -> dict[str, A
         figs += plot_adaptation(out, adaptation, adapt_traces, 1.0 / cfg.control_rate)
     cfg_d = asdict(cfg)
     write_rows_csv(out / "runs.csv", rows)
-    results = {
-        "config": cfg_d,
-        "study": {c: s.as_json() for c, s in study.items()},
-        "surrogate": {c: s.as_json() for c, s in sur.items()},
-        "gp_beats_low_gain_fraction": frac,
-        "gp_beats_low_gain_fraction_per_tick": frac_tick,
-        "gp_update_predict": timing,
-        "gp_update_predict_by_variant": timings,
-        "gp_rejected": gp_rejected,
-        "tuned_pd": {"kp": kp_t, "kd": kd_t, "search": tuning},
-        "rl": rl_info,
-        "learning_curves": curves,
-        "gains": {k: list(v) for k, v in gains.items()},
-        "seeds": {"study": cfg.seed, "development": cfg.development_seed},
-        "participant_model": participant_model_name(study_ps[0]),
-        "learner_diagnostics": diagnostics,
-        "learner_diagnostics_summary": diag_summary,
-        "adaptation": adaptation,
-        "adaptation_kpi_fraction": adapt_kpi,
-        "safety": safety,
-        "wall_s": wall,
-    }
+    results = {"config": cfg_d, "study": {c: s.as_json() for c, s in study.items()},
+               "surrogate": {c: s.as_json() for c, s in sur.items()}, "gp_beats_low_gain_fraction": frac,
+               "gp_beats_low_gain_fraction_per_tick": frac_tick, "gp_update_predict": timing,
+               "gp_update_predict_by_variant": timings, "gp_rejected": gp_rejected,
+               "tuned_pd": {"kp": kp_t, "kd": kd_t, "search": tuning}, "rl": rl_info, "learning_curves": curves,
+               "gains": {k: list(v) for k, v in gains.items()},
+               "seeds": {"study": cfg.seed, "development": cfg.development_seed},
+               "participant_model": participant_model_name(study_ps[0]), "learner_diagnostics": diagnostics,
+               "learner_diagnostics_summary": diag_summary, "adaptation": adaptation,
+               "adaptation_kpi_fraction": adapt_kpi, "safety": safety, "wall_s": wall}
     write_json(out / "results.json", results)
     write_summary_md(out / "summary.md", config=cfg_d, study=study, surrogate=sur, gp_frac=frac, gp_timing=timing,
                      rl_info=rl_info, tuning=tuning, figures=figs, notes=notes, wall_s=wall, extra=results)

@@ -28,19 +28,8 @@ from typing import Any
 import numpy as np
 import torch
 
-__all__ = [
-    "ControllerSummary",
-    "RunSpec",
-    "adaptation_metrics",
-    "gp_beats_fraction",
-    "gp_beats_fraction_per_tick",
-    "make_schedule",
-    "max_force_norm",
-    "moving_average",
-    "sae",
-    "summarise",
-    "tuning_cost",
-]
+__all__ = ["ControllerSummary", "RunSpec", "adaptation_metrics", "gp_beats_fraction", "gp_beats_fraction_per_tick",
+           "make_schedule", "max_force_norm", "moving_average", "sae", "summarise", "tuning_cost"]
 
 
 @dataclass(frozen=True)
@@ -54,13 +43,8 @@ class RunSpec:
     seed: int
 
 
-def make_schedule(
-    participant: str,
-    controllers: Sequence[str],
-    test_runs: int,
-    generator: torch.Generator,
-    train_runs: int = 1,
-) -> list[RunSpec]:
+def make_schedule(participant: str, controllers: Sequence[str], test_runs: int, generator: torch.Generator,
+                  train_runs: int = 1) -> list[RunSpec]:
     """Session of one participant (paper 1 Sec. V-A): ``train_runs`` per controller first (the
     training phase, in random order), then ``test_runs`` per controller with the controller of each
     run drawn in random order. All randomness comes from ``generator``; each run gets its own

@@ -24,30 +24,13 @@ from .metrics import ControllerSummary, moving_average
 
 __all__ = ["findings", "fmt", "plot_all", "write_json", "write_rows_csv", "write_summary_md"]
 
-LABELS = {
-    "low_gain": "low gain",
-    "high_gain": "high gain",
-    "gp": "GP",
-    "gp_fixed": "GP fixed hyp.",
-    "tuned_pd": "tuned PD",
-    "ppo": "PPO",
-    "sac": "SAC",
-    "ppo_residual": "PPO residual",
-    "sac_residual": "SAC residual",
-}
+LABELS = {"low_gain": "low gain", "high_gain": "high gain", "gp": "GP", "gp_fixed": "GP fixed hyp.",
+          "tuned_pd": "tuned PD", "ppo": "PPO", "sac": "SAC", "ppo_residual": "PPO residual",
+          "sac_residual": "SAC residual"}
 
 
-COLORS = {
-    "low_gain": "#1f77b4",
-    "high_gain": "#d62728",
-    "gp": "#2ca02c",
-    "gp_fixed": "#98df8a",
-    "tuned_pd": "#9467bd",
-    "ppo": "#ff7f0e",
-    "sac": "#8c564b",
-    "ppo_residual": "#ffbb78",
-    "sac_residual": "#c49c94",
-}
+COLORS = {"low_gain": "#1f77b4", "high_gain": "#d62728", "gp": "#2ca02c", "gp_fixed": "#98df8a", "tuned_pd": "#9467bd",
+          "ppo": "#ff7f0e", "sac": "#8c564b", "ppo_residual": "#ffbb78", "sac_residual": "#c49c94"}
 """One colour per controller, shared by every figure of the report."""
 
 SAE_DEFINITION = ("SAE (summed absolute error) = sum over the run's 200 Hz control ticks of the Cartesian position "
@@ -127,15 +110,9 @@ def _counts(s: ControllerSummary) -> str:
     return f"n={done}" + (f", {s.failures} failed" if s.failures else "")
 
 
-def plot_all(
-    out: Path,
-    study: Mapping[str, ControllerSummary],
-    surrogate: Mapping[str, ControllerSummary],
-    learning_curves: Mapping[str, Mapping[str, Sequence[float]]],
-    tuning: Sequence[Mapping[str, Any]],
-    traces: Mapping[str, Mapping[str, np.ndarray]],
-    rows: Sequence[Mapping[str, Any]],
-) -> list[str]:
+def plot_all(out: Path, study: Mapping[str, ControllerSummary], surrogate: Mapping[str, ControllerSummary],
+             learning_curves: Mapping[str, Mapping[str, Sequence[float]]], tuning: Sequence[Mapping[str, Any]],
+             traces: Mapping[str, Mapping[str, np.ndarray]], rows: Sequence[Mapping[str, Any]]) -> list[str]:
     """Write every PNG figure into ``out``; returns the file names."""
     files = []
     names = list(study.keys())
@@ -276,21 +253,11 @@ def findings(study: Mapping[str, ControllerSummary], gp_frac: float, gp_name: st
     return out
 
 
-def write_summary_md(
-    path: Path,
-    *,
-    config: Mapping[str, Any],
-    study: Mapping[str, ControllerSummary],
-    surrogate: Mapping[str, ControllerSummary],
-    gp_frac: float,
-    gp_timing: Mapping[str, float],
-    rl_info: Mapping[str, Mapping[str, Any]],
-    tuning: Sequence[Mapping[str, Any]],
-    figures: Sequence[str],
-    notes: Sequence[str],
-    wall_s: float,
-    extra: Mapping[str, Any] | None = None,
-) -> None:
+def write_summary_md(path: Path, *, config: Mapping[str, Any], study: Mapping[str, ControllerSummary],
+                     surrogate: Mapping[str, ControllerSummary], gp_frac: float, gp_timing: Mapping[str, float],
+                     rl_info: Mapping[str, Mapping[str, Any]], tuning: Sequence[Mapping[str, Any]],
+                     figures: Sequence[str], notes: Sequence[str], wall_s: float,
+                     extra: Mapping[str, Any] | None = None) -> None:
     """Markdown summary: comparison table, surrogate table, findings, adaptation protocol, safety
     claim, learner diagnostics, RL and timing details (``extra``: the results dict of the run)."""
     extra = extra or {}

@@ -18,19 +18,6 @@ from rehyb_torch.control.ctc import (
 from rehyb_torch.control.gains import GAINS_TABLE_I, PDGains
 from rehyb_torch.control.loop import EpisodeResult, ObsPolicy, Policy, Transition, evaluate_policy, run_episode
 
-__all__ = [
-    "CTCPD",
-    "EpisodeResult",
-    "MAX_ABS_INPUT",
-    "FeedbackLinearization",
-    "GAINS_TABLE_I",
-    "ObsPolicy",
-    "PDGains",
-    "Policy",
-    "Transition",
-    "default_features",
-    "evaluate_policy",
-    "run_episode",
-    "saturate",
-    "split_observation",
-]
+__all__ = ["CTCPD", "EpisodeResult", "MAX_ABS_INPUT", "FeedbackLinearization", "GAINS_TABLE_I", "ObsPolicy", "PDGains",
+           "Policy", "Transition", "default_features", "evaluate_policy", "run_episode", "saturate",
+           "split_observation"]

@@ -22,10 +22,6 @@ class PDGains:
             raise ValueError(f"kp and kd must be >= 0, got kp={self.kp}, kd={self.kd}")
 
 
-GAINS_TABLE_I: dict[str, PDGains] = {
-    "low": PDGains(1.0, 0.1),
-    "high": PDGains(600.0, 60.0),
-    "gp": PDGains(1.0, 0.1),
-    "tuned": PDGains(35.0, 3.5),
-}
+GAINS_TABLE_I: dict[str, PDGains] = {"low": PDGains(1.0, 0.1), "high": PDGains(600.0, 60.0), "gp": PDGains(1.0, 0.1),
+                                     "tuned": PDGains(35.0, 3.5)}
 """Paper 1 Table I: low gain, high gain, GP (used with the learned feedforward) and tuned gains."""

@@ -69,13 +69,8 @@ from torch import Tensor, nn
 
 from rehyb_torch.gp._state import TransactionalLoad
 
-__all__ = [
-    "InverseDynamics",
-    "OnlineResidualLearner",
-    "hyper_at_bound_fraction",
-    "make_loggp",
-    "split_fraction_per_input",
-]
+__all__ = ["InverseDynamics", "OnlineResidualLearner", "hyper_at_bound_fraction", "make_loggp",
+           "split_fraction_per_input"]
 
 
 class InverseDynamics(Protocol):
@@ -84,18 +79,9 @@ class InverseDynamics(Protocol):
     def inverse_dynamics(self, q: Tensor, qd: Tensor, qdd: Tensor) -> Tensor: ...
 
 
-def make_loggp(
-    dof: int,
-    *,
-    n_bar: int = 100,
-    lengthscale: float = 1.0,
-    signal_std: float = 1.0,
-    noise_std: float = 0.1,
-    hyper_update: str | None = "rprop",
-    seed: int = 0,
-    dtype: torch.dtype = torch.float64,
-    **kwargs: Any,
-) -> nn.Module:
+def make_loggp(dof: int, *, n_bar: int = 100, lengthscale: float = 1.0, signal_std: float = 1.0, noise_std: float = 0.1,
+               hyper_update: str | None = "rprop", seed: int = 0, dtype: torch.dtype = torch.float64,
+               **kwargs: Any) -> nn.Module:
     """A LoG-GP (paper 1 Sec. III-B) for the residual: input ``3 dof + 1``, output ``dof``.
 
     One independent GP per output dimension, as in Sec. IV-A, is what the LoG-GP's batched
@@ -103,18 +89,8 @@ def make_loggp(
     """
     from rehyb_torch.loggp import LoGGP
 
-    return LoGGP(
-        3 * dof + 1,
-        dof,
-        n_bar=n_bar,
-        lengthscale=lengthscale,
-        signal_std=signal_std,
-        noise_std=noise_std,
-        hyper_update=hyper_update,
-        seed=seed,
-        dtype=dtype,
-        **kwargs,
-    )
+    return LoGGP(3 * dof + 1, dof, n_bar=n_bar, lengthscale=lengthscale, signal_std=signal_std, noise_std=noise_std,
+                 hyper_update=hyper_update, seed=seed, dtype=dtype, **kwargs)
 
 
 def split_fraction_per_input(model: Any) -> list[float]:
@@ -193,24 +169,12 @@ class OnlineResidualLearner(TransactionalLoad, nn.Module):
     _state_checksum = True
     _nonfinite_ok = ("feedforward_limit",)
 
-    def __init__(
-        self,
-        dynamics: InverseDynamics,
-        dof: int,
-        model: Any | None = None,
-        *,
-        input_scale: Tensor | None = None,
-        input_offset: Tensor | None = None,
-        accel_feature: Literal["filtered", "reference"] = "filtered",
-        accel_cutoff_hz: float | None = 5.0,
-        control_period: float = 0.005,
-        feedforward_limit: float | Tensor | None = None,
-        clamp_to_observed: bool = False,
-        target_limit: float | None = 1e4,
-        input_limit: float | None = 1e3,
-        dtype: torch.dtype = torch.float64,
-        **model_kwargs: Any,
-    ) -> None:
+    def __init__(self, dynamics: InverseDynamics, dof: int, model: Any | None = None, *,
+                 input_scale: Tensor | None = None, input_offset: Tensor | None = None,
+                 accel_feature: Literal["filtered", "reference"] = "filtered", accel_cutoff_hz: float | None = 5.0,
+                 control_period: float = 0.005, feedforward_limit: float | Tensor | None = None,
+                 clamp_to_observed: bool = False, target_limit: float | None = 1e4, input_limit: float | None = 1e3,
+                 dtype: torch.dtype = torch.float64, **model_kwargs: Any) -> None:
         super().__init__()
         if not isinstance(dof, int) or dof < 1:
             raise ValueError(f"dof must be a positive int, got {dof!r}")

@@ -28,20 +28,6 @@ from rehyb_torch.fes.session import (
 )
 from rehyb_torch.fes.stim_map import OnlineStimulationMap
 
-__all__ = [
-    "ElbowDynamics",
-    "elbow_inverse_dynamics",
-    "RecruitmentCurveMap",
-    "staircase_levels",
-    "OnlineStimulationMap",
-    "MapController",
-    "PIDStimController",
-    "StimulationSafety",
-    "parse_observation",
-    "TherapySession",
-    "run_session",
-    "session_metrics",
-    "feedback_delay",
-    "measurement_noise",
-    "window_rmse",
-]
+__all__ = ["ElbowDynamics", "elbow_inverse_dynamics", "RecruitmentCurveMap", "staircase_levels", "OnlineStimulationMap",
+           "MapController", "PIDStimController", "StimulationSafety", "parse_observation", "TherapySession",
+           "run_session", "session_metrics", "feedback_delay", "measurement_noise", "window_rmse"]

@@ -130,26 +130,11 @@ class MapController(TransactionalLoad, nn.Module):
     _state_checksum = True
     _nonfinite_ok = ("stim_eff_prev",)
 
-    def __init__(
-        self,
-        dynamics: Any,
-        stim_map: nn.Module,
-        calibration: RecruitmentCurveMap,
-        kp: float = 6.0,
-        kd: float = 0.8,
-        dt: float = 0.02,
-        stim_max: float = 60.0,
-        rate_limit: float = 150.0,
-        T_a: float = 0.26,
-        T_c: float = 0.08,
-        eta_max: float = 1.0,
-        fallback_cap: float = 50.0,
-        fallback_rate: float = 5.0,
-        learn: bool = True,
-        qdd_limit: float = 200.0,
-        q_range: tuple[float, float] = (-0.5, 3.1),
-        qd_limit: float = 10.0,
-    ) -> None:
+    def __init__(self, dynamics: Any, stim_map: nn.Module, calibration: RecruitmentCurveMap, kp: float = 6.0,
+                 kd: float = 0.8, dt: float = 0.02, stim_max: float = 60.0, rate_limit: float = 150.0,
+                 T_a: float = 0.26, T_c: float = 0.08, eta_max: float = 1.0, fallback_cap: float = 50.0,
+                 fallback_rate: float = 5.0, learn: bool = True, qdd_limit: float = 200.0,
+                 q_range: tuple[float, float] = (-0.5, 3.1), qd_limit: float = 10.0) -> None:
         super().__init__()
         for name, v in (("kp", kp), ("kd", kd), ("eta_max", eta_max), ("fallback_cap", fallback_cap),
                         ("fallback_rate", fallback_rate)):
@@ -272,16 +257,8 @@ class PIDStimController(TransactionalLoad, nn.Module):
 
     _state_checksum = True
 
-    def __init__(
-        self,
-        kp: float = 100.0,
-        ki: float = 1200.0,
-        kd: float = 40.0,
-        bias: float = 25.0,
-        dt: float = 0.02,
-        stim_max: float = 60.0,
-        rate_limit: float = 150.0,
-    ) -> None:
+    def __init__(self, kp: float = 100.0, ki: float = 1200.0, kd: float = 40.0, bias: float = 25.0, dt: float = 0.02,
+                 stim_max: float = 60.0, rate_limit: float = 150.0) -> None:
         super().__init__()
         for name, v in (("kp", kp), ("ki", ki), ("kd", kd), ("bias", bias)):
             if not (math.isfinite(v) and v >= 0.0):

@@ -65,14 +65,8 @@ class ElbowDynamics(nn.Module):
 
     dof = 1
 
-    def __init__(
-        self,
-        mass: float = 1.54,
-        lc: float = 0.174,
-        inertia_com: float = 0.0220,
-        gravity: float = 9.81,
-        dtype: torch.dtype = torch.float64,
-    ) -> None:
+    def __init__(self, mass: float = 1.54, lc: float = 0.174, inertia_com: float = 0.0220, gravity: float = 9.81,
+                 dtype: torch.dtype = torch.float64) -> None:
         super().__init__()
         for name, v in (("mass", mass), ("lc", lc), ("inertia_com", inertia_com), ("gravity", gravity)):
             if not math.isfinite(v) or v < 0.0:

@@ -32,15 +32,8 @@ from rehyb_torch.control.loop import Transition, run_episode
 from rehyb_torch.fes.calibration import RecruitmentCurveMap, staircase_levels
 from rehyb_torch.fes.elbow import elbow_inverse_dynamics
 
-__all__ = [
-    "DEFAULT_PULSE_WIDTH_US",
-    "TherapySession",
-    "feedback_delay",
-    "measurement_noise",
-    "run_session",
-    "session_metrics",
-    "window_rmse",
-]
+__all__ = ["DEFAULT_PULSE_WIDTH_US", "TherapySession", "feedback_delay", "measurement_noise", "run_session",
+           "session_metrics", "window_rmse"]
 
 # Charge per pulse = amplitude x pulse width. The env models the pulse amplitude at a fixed pulse width
 # (Veltink's recruitment); 300 us is a common surface-FES setting (within the 100-500 us range of
@@ -158,16 +151,10 @@ class TherapySession:
         self.calibration_steps = tr.step + 1
 
 
-def run_session(
-    env: Any,
-    make_controller: Callable[[RecruitmentCurveMap], Any],
-    seed: int = 0,
-    calibration_kwargs: dict[str, Any] | None = None,
-    eval_every: int = 1,
-    progress: Any = None,
-    corrupt: Callable[[int, np.ndarray, float], tuple[np.ndarray, float]] | None = None,
-    callback: Callable[[int, np.ndarray, Any, Any], None] | None = None,
-) -> dict[str, Any]:
+def run_session(env: Any, make_controller: Callable[[RecruitmentCurveMap], Any], seed: int = 0,
+                calibration_kwargs: dict[str, Any] | None = None, eval_every: int = 1, progress: Any = None,
+                corrupt: Callable[[int, np.ndarray, float], tuple[np.ndarray, float]] | None = None,
+                callback: Callable[[int, np.ndarray, Any, Any], None] | None = None) -> dict[str, Any]:
     """Calibrate, then run a controller through the therapy session (one :class:`TherapySession`
     episode of :func:`rehyb_torch.control.run_episode`); returns a log of arrays, one entry per
     therapy tick.

@@ -78,25 +78,14 @@ class OnlineStimulationMap(TransactionalLoad, nn.Module):
 
     _state_checksum = True
 
-    def __init__(
-        self,
-        calibration: RecruitmentCurveMap,
-        input_scale: tuple[float, float, float, float] = (0.5, 5.0, 40.0, 20.0),
-        lower: tuple[float, float, float, float] = (0.0, -5.0, 0.0, 0.0),
-        upper: tuple[float, float, float, float] = (2.6, 5.0, 60.0, 600.0),
-        stim_grid: int = 33,
-        delta: float = 0.01,
-        bound_tau: float = 1e-8,
-        n_bar: int = 300,
-        lengthscale: float | tuple[float, ...] = (1.0, 0.6, 0.375, 1.5),
-        signal_std: float = 0.5,
-        noise_std: float = 0.02,
-        hyper_update: str | None = None,
-        overlap_ratio: float = 0.2,
-        seed: int = 0,
-        tau_limit: float = 20.0,
-        plausible_margin: float = 0.2,
-    ) -> None:
+    def __init__(self, calibration: RecruitmentCurveMap,
+                 input_scale: tuple[float, float, float, float] = (0.5, 5.0, 40.0, 20.0),
+                 lower: tuple[float, float, float, float] = (0.0, -5.0, 0.0, 0.0),
+                 upper: tuple[float, float, float, float] = (2.6, 5.0, 60.0, 600.0), stim_grid: int = 33,
+                 delta: float = 0.01, bound_tau: float = 1e-8, n_bar: int = 300,
+                 lengthscale: float | tuple[float, ...] = (1.0, 0.6, 0.375, 1.5), signal_std: float = 0.5,
+                 noise_std: float = 0.02, hyper_update: str | None = None, overlap_ratio: float = 0.2, seed: int = 0,
+                 tau_limit: float = 20.0, plausible_margin: float = 0.2) -> None:
         super().__init__()
         if not (math.isfinite(tau_limit) and tau_limit > 0.0):
             raise ValueError(f"tau_limit must be a positive finite torque [N m], got {tau_limit}")
@@ -189,17 +178,8 @@ class OnlineStimulationMap(TransactionalLoad, nn.Module):
 
     @torch.no_grad()
     @scoped(0)  # per-tick scalar work: one thread (a second one only forks and spins)
-    def invert(
-        self,
-        q: Tensor,
-        qd: Tensor,
-        t: Tensor,
-        tau: Tensor,
-        stim_lo: float | None = None,
-        stim_hi: float = 60.0,
-        warm_start: float | None = None,
-        method: str = "secant",
-    ) -> tuple[Tensor, Tensor]:
+    def invert(self, q: Tensor, qd: Tensor, t: Tensor, tau: Tensor, stim_lo: float | None = None, stim_hi: float = 60.0,
+               warm_start: float | None = None, method: str = "secant") -> tuple[Tensor, Tensor]:
         """Smallest effective stimulation [mA] whose learned torque reaches ``tau`` (scalars).
 
         Returns ``(I*, eta(I*))``, ``I*`` in ``[stim_lo, stim_hi]`` (default lower end: the

@@ -15,25 +15,7 @@ from .numerics import CholeskyError, NumericalWarning, check_matrix, psd_cholesk
 from .objective import lml_from_factor, lml_gradient_terms
 from .optim import FitResult, RPROPState, fit_hyperparameters, rprop_step
 
-__all__ = [
-    "se_ard_kernel",
-    "SEARDKernel",
-    "StationaryKernel",
-    "ExactGP",
-    "MeanFunction",
-    "psd_cholesky",
-    "check_matrix",
-    "Positive",
-    "Interval",
-    "register_constraint",
-    "CholeskyError",
-    "NumericalWarning",
-    "lml_from_factor",
-    "lml_gradient_terms",
-    "fit_hyperparameters",
-    "FitResult",
-    "rprop_step",
-    "RPROPState",
-    "UniformErrorBound",
-    "sample_lipschitz_bound",
-]
+__all__ = ["se_ard_kernel", "SEARDKernel", "StationaryKernel", "ExactGP", "MeanFunction", "psd_cholesky",
+           "check_matrix", "Positive", "Interval", "register_constraint", "CholeskyError", "NumericalWarning",
+           "lml_from_factor", "lml_gradient_terms", "fit_hyperparameters", "FitResult", "rprop_step", "RPROPState",
+           "UniformErrorBound", "sample_lipschitz_bound"]

@@ -42,15 +42,8 @@ from ._state import TransactionalLoad
 from .exact import ExactGP
 from .kernels import SEARDKernel
 
-__all__ = [
-    "UniformErrorBound",
-    "beta",
-    "derivative_kernel_bounds",
-    "kernel_lipschitz",
-    "mean_lipschitz",
-    "sample_lipschitz_bound",
-    "std_modulus",
-]
+__all__ = ["UniformErrorBound", "beta", "derivative_kernel_bounds", "kernel_lipschitz", "mean_lipschitz",
+           "sample_lipschitz_bound", "std_modulus"]
 
 
 _Num = Tensor | np.ndarray | float
@@ -111,14 +104,7 @@ def std_modulus(tau: _Num, L_k: _Num, n: int, inv_gram_norm: _Num, max_k: _Num) 
     return _sqrt(2.0 * tau * L_k * (1.0 + n * inv_gram_norm * max_k))
 
 
-def beta(
-    d: int,
-    r_inf: float,
-    tau: _Num,
-    delta: float,
-    n_leaves: int = 1,
-    edges: Tensor | None = None,
-) -> _Num:
+def beta(d: int, r_inf: float, tau: _Num, delta: float, n_leaves: int = 1, edges: Tensor | None = None) -> _Num:
     """``beta(delta, tau)`` of paper 3 eq. (11)::
 
         beta = 2 log( d^{d/2} |L| r_inf^d ) - 2 log( delta 2^d tau^d ) = 2 log( |L| M(tau) / delta )
@@ -222,18 +208,10 @@ class UniformErrorBound(TransactionalLoad, nn.Module):
     ``(mean, var, eta)``.
     """
 
-    def __init__(
-        self,
-        gp: ExactGP,
-        lower: Tensor | Sequence[float],
-        upper: Tensor | Sequence[float],
-        delta: float = 0.01,
-        tau: float | Tensor | None = None,
-        lipschitz_f: float | Tensor | None = None,
-        delta_lipschitz: float | None = None,
-        union_over_outputs: bool = False,
-        covering: str = "cube",
-    ) -> None:
+    def __init__(self, gp: ExactGP, lower: Tensor | Sequence[float], upper: Tensor | Sequence[float],
+                 delta: float = 0.01, tau: float | Tensor | None = None, lipschitz_f: float | Tensor | None = None,
+                 delta_lipschitz: float | None = None, union_over_outputs: bool = False,
+                 covering: str = "cube") -> None:
         super().__init__()
         if not isinstance(gp, ExactGP):
             raise ValueError(f"gp must be an ExactGP, got {type(gp).__name__}")

@@ -84,19 +84,10 @@ class ExactGP(TransactionalLoad, nn.Module):
     _resizable_buffers = {"train_X": (0,), "train_Y": (0,)}  # [N, d], [N, p]: N follows the data
     _optional_state = ("checksum",)  # checkpoints written before the checksum existed still load
 
-    def __init__(
-        self,
-        input_dim: int,
-        output_dim: int = 1,
-        kernel: StationaryKernel | None = None,
-        noise_std: float | Tensor = 0.1,
-        mean: nn.Module | MeanFunction | None = None,
-        dtype: torch.dtype = torch.float64,
-        device: torch.device | str | None = None,
-        jitter: float | None = None,
-        max_jitter_tries: int = 6,
-        max_condition: float | None = None,
-    ) -> None:
+    def __init__(self, input_dim: int, output_dim: int = 1, kernel: StationaryKernel | None = None,
+                 noise_std: float | Tensor = 0.1, mean: nn.Module | MeanFunction | None = None,
+                 dtype: torch.dtype = torch.float64, device: torch.device | str | None = None,
+                 jitter: float | None = None, max_jitter_tries: int = 6, max_condition: float | None = None) -> None:
         super().__init__()
         if not isinstance(input_dim, int) or input_dim < 1:
             raise ValueError(f"input_dim must be a positive int, got {input_dim!r}")
@@ -341,16 +332,8 @@ class ExactGP(TransactionalLoad, nn.Module):
         self.checksum.fill_(self._crc_of(entries))
         super()._save_to_state_dict(destination, prefix, keep_vars)
 
-    def _load_from_state_dict(
-        self,
-        state_dict: Mapping[str, Any],
-        prefix: str,
-        local_metadata: dict,
-        strict: bool,
-        missing_keys: list[str],
-        unexpected_keys: list[str],
-        error_msgs: list[str],
-    ) -> None:
+    def _load_from_state_dict(self, state_dict: Mapping[str, Any], prefix: str, local_metadata: dict, strict: bool,
+                              missing_keys: list[str], unexpected_keys: list[str], error_msgs: list[str]) -> None:
         # The data buffers change size with the data set (``_resizable_buffers``: re-allocated by
         # TransactionalLoad). Everything is validated before any buffer is touched.
         for key, v in state_dict.items():

@@ -52,15 +52,8 @@ def scaled_sqdist(z1: Tensor, z2: Tensor) -> Tensor:
 
 
 
-def se_ard_kernel(
-    x1: Tensor,
-    x2: Tensor,
-    lengthscale: Tensor,
-    signal_var: Tensor | float | None = None,
-    *,
-    log_signal_var: Tensor | None = None,
-    exact_diagonal: bool = False,
-) -> Tensor:
+def se_ard_kernel(x1: Tensor, x2: Tensor, lengthscale: Tensor, signal_var: Tensor | float | None = None, *,
+                  log_signal_var: Tensor | None = None, exact_diagonal: bool = False) -> Tensor:
     """Squared-exponential ARD kernel, paper 1 eq. (2) (paper 2 eq. (6))::
 
         k(x, x') = sigma_f^2 exp(-1/2 sum_i ((x_i - x'_i) / l_i)^2)
@@ -163,15 +156,10 @@ class SEARDKernel(StationaryKernel):
         raw_log_signal_std: ``nn.Parameter [*batch]``, ``sigma_f = exp(raw)``.
     """
 
-    def __init__(
-        self,
-        input_dim: int,
-        lengthscale: float | Sequence[float] | Tensor = 1.0,
-        signal_std: float | Sequence[float] | Tensor = 1.0,
-        batch_shape: torch.Size | Sequence[int] = torch.Size(),
-        dtype: torch.dtype = torch.float64,
-        device: torch.device | str | None = None,
-    ) -> None:
+    def __init__(self, input_dim: int, lengthscale: float | Sequence[float] | Tensor = 1.0,
+                 signal_std: float | Sequence[float] | Tensor = 1.0,
+                 batch_shape: torch.Size | Sequence[int] = torch.Size(), dtype: torch.dtype = torch.float64,
+                 device: torch.device | str | None = None) -> None:
         super().__init__()
         if not isinstance(input_dim, int) or input_dim < 1:
             raise ValueError(f"input_dim must be a positive int, got {input_dim!r}")
@@ -204,11 +192,8 @@ class SEARDKernel(StationaryKernel):
     def signal_std(self, value: float | Sequence[float] | Tensor) -> None:
         self.set_hyperparameters(signal_std=value)
 
-    def set_hyperparameters(
-        self,
-        lengthscale: float | Sequence[float] | Tensor | None = None,
-        signal_std: float | Sequence[float] | Tensor | None = None,
-    ) -> None:
+    def set_hyperparameters(self, lengthscale: float | Sequence[float] | Tensor | None = None,
+                            signal_std: float | Sequence[float] | Tensor | None = None) -> None:
         """Set ``l`` (broadcast to ``[*batch, d]``) and/or ``sigma_f`` (broadcast to ``[*batch]``).
 
         Raises ``ValueError`` (and changes nothing) if a value is non-finite, <= 0 or of a shape that

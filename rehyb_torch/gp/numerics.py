@@ -13,19 +13,8 @@ from typing import Sequence
 import torch
 from torch import Tensor
 
-__all__ = [
-    "psd_cholesky",
-    "solve_cholesky",
-    "pivot_condition",
-    "default_max_condition",
-    "NumericalWarning",
-    "CholeskyError",
-    "check_finite",
-    "check_matrix",
-    "check_positive",
-    "default_jitter",
-    "jitter_events",
-]
+__all__ = ["psd_cholesky", "solve_cholesky", "pivot_condition", "default_max_condition", "NumericalWarning",
+           "CholeskyError", "check_finite", "check_matrix", "check_positive", "default_jitter", "jitter_events"]
 
 #: Number of :func:`psd_cholesky` calls, process-wide, that needed jitter beyond the regulariser.
 jitter_events = 0
@@ -87,17 +76,9 @@ def default_jitter(dtype: torch.dtype) -> float:
     return 1e-10 if dtype == torch.float64 else 1e-6
 
 
-def psd_cholesky(
-    A: Tensor,
-    *,
-    jitter: float | None = None,
-    max_tries: int = 6,
-    growth: float = 10.0,
-    name: str = "matrix",
-    check_finite: bool = True,
-    regulariser: float = 0.0,
-    warn: bool = False,
-) -> tuple[Tensor, Tensor]:
+def psd_cholesky(A: Tensor, *, jitter: float | None = None, max_tries: int = 6, growth: float = 10.0,
+                 name: str = "matrix", check_finite: bool = True, regulariser: float = 0.0,
+                 warn: bool = False) -> tuple[Tensor, Tensor]:
     """Lower Cholesky factor of a (batch of) symmetric positive (semi-)definite matrices.
 
     The one Cholesky entry point of the package (exact GP, GP-SSM, Lyapunov functions). A fixed

@@ -33,18 +33,9 @@ __all__ = ["fit_hyperparameters", "FitResult", "rprop_step", "RPROPState", "RPRO
 RPROP_ETA_PLUS, RPROP_ETA_MINUS = 1.2, 0.5
 
 
-def rprop_step(
-    theta: Tensor,
-    grad: Tensor,
-    prev_grad: Tensor,
-    step_size: Tensor,
-    *,
-    eta_plus: float = RPROP_ETA_PLUS,
-    eta_minus: float = RPROP_ETA_MINUS,
-    step_min: float = 1e-6,
-    step_max: float = 50.0,
-    maximize: bool = True,
-) -> tuple[Tensor, Tensor, Tensor]:
+def rprop_step(theta: Tensor, grad: Tensor, prev_grad: Tensor, step_size: Tensor, *, eta_plus: float = RPROP_ETA_PLUS,
+               eta_minus: float = RPROP_ETA_MINUS, step_min: float = 1e-6, step_max: float = 50.0,
+               maximize: bool = True) -> tuple[Tensor, Tensor, Tensor]:
     """One RPROP update, elementwise and batched (paper 1 eq. (8) with ``psi`` = RPROP).
 
     For each element: if ``grad * prev_grad > 0`` the step grows by ``eta_plus``; if ``< 0`` it
@@ -84,17 +75,9 @@ class RPROPState(TransactionalLoad, nn.Module):
     prev_grad: Tensor
     step_size: Tensor
 
-    def __init__(
-        self,
-        shape: torch.Size | tuple[int, ...],
-        step_init: float = 0.1,
-        eta_plus: float = RPROP_ETA_PLUS,
-        eta_minus: float = RPROP_ETA_MINUS,
-        step_min: float = 1e-6,
-        step_max: float = 50.0,
-        dtype: torch.dtype = torch.float64,
-        device: torch.device | str | None = None,
-    ) -> None:
+    def __init__(self, shape: torch.Size | tuple[int, ...], step_init: float = 0.1, eta_plus: float = RPROP_ETA_PLUS,
+                 eta_minus: float = RPROP_ETA_MINUS, step_min: float = 1e-6, step_max: float = 50.0,
+                 dtype: torch.dtype = torch.float64, device: torch.device | str | None = None) -> None:
         super().__init__()
         if not (step_min <= step_init <= step_max):
             raise ValueError(f"step_init must lie in [step_min, step_max] = [{step_min}, {step_max}], got {step_init}")
@@ -194,16 +177,9 @@ def _flat_params(gp: ExactGP) -> list[tuple[str, nn.Parameter]]:
     return [(n, p) for n, p in gp.named_parameters() if p.requires_grad]
 
 
-def fit_hyperparameters(
-    gp: ExactGP,
-    method: Literal["lbfgs", "adam", "rprop"] = "lbfgs",
-    steps: int = 100,
-    lr: float | None = None,
-    min_noise_std: float = 1e-6,
-    max_abs_log: float = 25.0,
-    tol: float = 1e-9,
-    progress: bool = False,
-) -> FitResult:
+def fit_hyperparameters(gp: ExactGP, method: Literal["lbfgs", "adam", "rprop"] = "lbfgs", steps: int = 100,
+                        lr: float | None = None, min_noise_std: float = 1e-6, max_abs_log: float = 25.0,
+                        tol: float = 1e-9, progress: bool = False) -> FitResult:
     """Maximise the log marginal likelihood eq. (3) of ``gp`` over its hyperparameters.
 
     Args:

@@ -26,29 +26,8 @@ from rehyb_torch.lagrangian.operators import (
 )
 from rehyb_torch.lagrangian.priors import LagrangianPrior, TwoLinkPrior, ZeroPrior, christoffel_coriolis
 
-__all__ = [
-    "LagrangianGP",
-    "HYPER_NAMES",
-    "LagrangianPrior",
-    "TwoLinkPrior",
-    "ZeroPrior",
-    "christoffel_coriolis",
-    "kinetic_kernel",
-    "gravity_kernel",
-    "elastic_kernel",
-    "lagrangian_operator",
-    "torque_kernel",
-    "make_paper_dataset",
-    "two_link_params",
-    "LINK_READINGS",
-    "paper_true_arm",
-    "TwoLinkArm",
-    "rk4",
-    "RK4Env",
-    "ZeroTorque",
-    "state_trajectory",
-    "sinusoid_reference",
-    "NominalModel",
-    "IndependentJointGP",
-    "DeLaNBaseline",
-]
+__all__ = ["LagrangianGP", "HYPER_NAMES", "LagrangianPrior", "TwoLinkPrior", "ZeroPrior", "christoffel_coriolis",
+           "kinetic_kernel", "gravity_kernel", "elastic_kernel", "lagrangian_operator", "torque_kernel",
+           "make_paper_dataset", "two_link_params", "LINK_READINGS", "paper_true_arm", "TwoLinkArm", "rk4", "RK4Env",
+           "ZeroTorque", "state_trajectory", "sinusoid_reference", "NominalModel", "IndependentJointGP",
+           "DeLaNBaseline"]

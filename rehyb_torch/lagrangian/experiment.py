@@ -35,18 +35,8 @@ from torch import Tensor
 
 from rehyb_torch.dynamics import PlanarTwoLinkParams, load_dynamics, planar_two_link_mjcf
 
-__all__ = [
-    "LINK_READINGS",
-    "TwoLinkArm",
-    "two_link_params",
-    "paper_true_arm",
-    "make_paper_dataset",
-    "rk4",
-    "RK4Env",
-    "ZeroTorque",
-    "state_trajectory",
-    "sinusoid_reference",
-]
+__all__ = ["LINK_READINGS", "TwoLinkArm", "two_link_params", "paper_true_arm", "make_paper_dataset", "rk4", "RK4Env",
+           "ZeroTorque", "state_trajectory", "sinusoid_reference"]
 
 
 LINK_READINGS = ("point", "rods", "reference")
@@ -145,15 +135,9 @@ def paper_true_arm(links: str = "point", backend: str = "pinocchio") -> TwoLinkA
     return TwoLinkArm(two_link_params(1.0, 1.0, 1.0, 1.0, links), backend)
 
 
-def make_paper_dataset(
-    generator: torch.Generator,
-    torque_noise_std: float = 0.1,
-    accel_noise_std: float = math.pi / 180.0,
-    per_axis: int = 5,
-    box: float = 1.0,
-    dtype: torch.dtype = torch.float64,
-    links: str = "point",
-) -> dict[str, Tensor]:
+def make_paper_dataset(generator: torch.Generator, torque_noise_std: float = 0.1,
+                       accel_noise_std: float = math.pi / 180.0, per_axis: int = 5, box: float = 1.0,
+                       dtype: torch.dtype = torch.float64, links: str = "point") -> dict[str, Tensor]:
     """25 pairs equally spaced on ``q in [-1, 1]^2``, ``qd_n = (-1)^n``, ``qdd = 1`` (Sec. VI-A).
 
     The true acceleration is 1; the *measured* accelerations carry ``N(0, sigma_alpha^2)`` noise

@@ -85,28 +85,17 @@ class LagrangianGP(CertifyMixin, TransactionalLoad, nn.Module):
         jitter: relative diagonal jitter of the Gram matrix Cholesky.
     """
 
-    def __init__(
-        self,
-        dof: int,
-        prior: LagrangianPrior | None = None,
-        *,
-        chol_T: float | Tensor | None = 1.0,
-        kinetic_lengthscale: float | Sequence[float] | Tensor = 1.0,
-        gravity: bool = True,
-        gravity_std: float = 1.0,
-        gravity_lengthscale: float | Sequence[float] | Tensor = 1.0,
-        elastic: bool = False,
-        chol_U: float | Tensor | None = 1.0,
-        elastic_lengthscale: float | Sequence[float] | Tensor = 1.0,
-        torque_noise_std: float | Sequence[float] | Tensor = 0.1,
-        accel_noise_std: float | Sequence[float] | Tensor | None = None,
-        vel_noise_std: float | Sequence[float] | Tensor | None = None,
-        noise_compensation: Literal["exact", "paper"] | None = None,
-        learn: Sequence[str] = ("chol_T", "sigma_G"),
-        jitter: float = 1e-10,
-        dtype: torch.dtype = torch.float64,
-        device: torch.device | str | None = None,
-    ) -> None:
+    def __init__(self, dof: int, prior: LagrangianPrior | None = None, *, chol_T: float | Tensor | None = 1.0,
+                 kinetic_lengthscale: float | Sequence[float] | Tensor = 1.0, gravity: bool = True,
+                 gravity_std: float = 1.0, gravity_lengthscale: float | Sequence[float] | Tensor = 1.0,
+                 elastic: bool = False, chol_U: float | Tensor | None = 1.0,
+                 elastic_lengthscale: float | Sequence[float] | Tensor = 1.0,
+                 torque_noise_std: float | Sequence[float] | Tensor = 0.1,
+                 accel_noise_std: float | Sequence[float] | Tensor | None = None,
+                 vel_noise_std: float | Sequence[float] | Tensor | None = None,
+                 noise_compensation: Literal["exact", "paper"] | None = None,
+                 learn: Sequence[str] = ("chol_T", "sigma_G"), jitter: float = 1e-10,
+                 dtype: torch.dtype = torch.float64, device: torch.device | str | None = None) -> None:
         super().__init__()
         if not isinstance(dof, int) or dof < 1:
             raise ValueError(f"dof must be a positive int, got {dof!r}")
@@ -164,18 +153,10 @@ class LagrangianGP(CertifyMixin, TransactionalLoad, nn.Module):
         pi/180 rad/s^2 (used if ``noise_compensation`` is given)."""
         if prior.dof != 2:
             raise ValueError(f"paper_preset is the two-link setup (dof 2), got prior.dof={prior.dof}")
-        opts: dict[str, Any] = dict(
-            chol_T=1.0,
-            kinetic_lengthscale=100.0,
-            gravity=True,
-            gravity_std=5.0,
-            gravity_lengthscale=[1.6, 2.7],
-            torque_noise_std=0.1,
-            accel_noise_std=math.pi / 180.0,
-            vel_noise_std=None,
-            noise_compensation="paper",
-            learn=("chol_T", "sigma_G"),
-        )
+        opts: dict[str, Any] = dict(chol_T=1.0, kinetic_lengthscale=100.0, gravity=True, gravity_std=5.0,
+                                    gravity_lengthscale=[1.6, 2.7], torque_noise_std=0.1,
+                                    accel_noise_std=math.pi / 180.0, vel_noise_std=None, noise_compensation="paper",
+                                    learn=("chol_T", "sigma_G"))
         opts.update(kwargs)
         return cls(2, prior, **opts)
 
@@ -215,14 +196,8 @@ class LagrangianGP(CertifyMixin, TransactionalLoad, nn.Module):
         return torch.exp(-2.0 * self.log_ls_U)
 
     def _param_of(self, name: str) -> nn.Parameter:
-        return {
-            "chol_T": self.raw_chol_T,
-            "ls_T": self.log_ls_T,
-            "sigma_G": self.log_sigma_G,
-            "ls_G": self.log_ls_G,
-            "chol_U": self.raw_chol_U,
-            "ls_U": self.log_ls_U,
-        }[name]
+        return {"chol_T": self.raw_chol_T, "ls_T": self.log_ls_T, "sigma_G": self.log_sigma_G, "ls_G": self.log_ls_G,
+                "chol_U": self.raw_chol_U, "ls_U": self.log_ls_U}[name]
 
     def _hyper(self) -> KernelHypers:
         """The current hyperparameters as one kernel set (the terms of the enabled GPs only)."""
@@ -235,13 +210,8 @@ class LagrangianGP(CertifyMixin, TransactionalLoad, nn.Module):
 
     # ------------------------------------------------------------------ fitting
     @scoped()
-    def fit(
-        self,
-        learn: Sequence[str] | None = None,
-        steps: int = 60,
-        method: Literal["lbfgs", "adam"] = "lbfgs",
-        lr: float | None = None,
-    ) -> dict[str, float]:
+    def fit(self, learn: Sequence[str] | None = None, steps: int = 60, method: Literal["lbfgs", "adam"] = "lbfgs",
+            lr: float | None = None) -> dict[str, float]:
         """Maximise :meth:`log_marginal_likelihood` over the hyperparameters in ``learn``
         (default: the preset split, Sec. VI-A). The others stay fixed. On a non-finite result the
         previous hyperparameters are restored and ValueError is raised.

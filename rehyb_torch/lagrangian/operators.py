@@ -25,13 +25,7 @@ import torch
 from torch import Tensor
 from torch.func import jacfwd, jvp
 
-__all__ = [
-    "kinetic_kernel",
-    "gravity_kernel",
-    "elastic_kernel",
-    "lagrangian_operator",
-    "torque_kernel",
-]
+__all__ = ["kinetic_kernel", "gravity_kernel", "elastic_kernel", "lagrangian_operator", "torque_kernel"]
 
 
 def kinetic_kernel(z1: Tensor, z2: Tensor, S: Tensor, lam: Tensor) -> Tensor:

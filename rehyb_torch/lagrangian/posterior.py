@@ -345,14 +345,8 @@ class PosteriorMixin(NoiseMixin):
         return M, c, g
 
     @scoped(lambda self, q, *args, **kwargs: _query_flops(self, q))
-    def predict_torque(
-        self,
-        q: Tensor,
-        qd: Tensor,
-        qdd: Tensor,
-        method: Method = "analytic",
-        return_cov: bool = False,
-    ) -> Tensor | tuple[Tensor, Tensor]:
+    def predict_torque(self, q: Tensor, qd: Tensor, qdd: Tensor, method: Method = "analytic",
+                       return_cov: bool = False) -> Tensor | tuple[Tensor, Tensor]:
         """tau_hat = M_hat qdd + C_hat qd + g_hat, eq. (42): ``[..., N] x 3 -> [..., N]``.
 
         With ``return_cov=True`` also the posterior covariance of the latent torque,

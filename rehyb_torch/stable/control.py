@@ -65,16 +65,8 @@ class StabilisedModel(TransactionalLoad, nn.Module):
         tol: SQP stops when an iteration lowers ``|u|^2`` by less than this fraction.
     """
 
-    def __init__(
-        self,
-        nominal: GPSSM,
-        lyapunov: LyapunovFunction,
-        candidates: Tensor,
-        rho: float = 0.01,
-        solver: str = "sqp",
-        max_iter: int = 20,
-        tol: float = 1e-4,
-    ) -> None:
+    def __init__(self, nominal: GPSSM, lyapunov: LyapunovFunction, candidates: Tensor, rho: float = 0.01,
+                 solver: str = "sqp", max_iter: int = 20, tol: float = 1e-4) -> None:
         super().__init__()
         if solver not in ("sqp", "slsqp"):
             raise ValueError(f"solver must be 'sqp' or 'slsqp', got {solver!r}")
@@ -209,14 +201,9 @@ class StabilisedModel(TransactionalLoad, nn.Module):
                 _, gr = V.value_and_grad(m_i + t)
                 return -gr[0].cpu().numpy()
 
-            res = minimize(
-                lambda uu: 0.5 * float(uu @ uu),
-                u0[i].cpu().numpy(),
-                jac=lambda uu: uu,
-                method="SLSQP",
-                constraints=[{"type": "ineq", "fun": con, "jac": con_jac}],
-                options={"maxiter": self.max_iter * 5, "ftol": 1e-12},
-            )
+            res = minimize(lambda uu: 0.5 * float(uu @ uu), u0[i].cpu().numpy(), jac=lambda uu: uu, method="SLSQP",
+                           constraints=[{"type": "ineq", "fun": con, "jac": con_jac}],
+                           options={"maxiter": self.max_iter * 5, "ftol": 1e-12})
             cand = torch.as_tensor(res.x, dtype=mu.dtype)
             # keep SLSQP's answer only if feasible (it may end slightly infeasible)
             if con(res.x) >= 0:

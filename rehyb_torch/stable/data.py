@@ -15,18 +15,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-__all__ = [
-    "LasaShape",
-    "lasa_names",
-    "single_pattern_names",
-    "load_lasa_shape",
-    "make_pairs",
-    "thin_trajectories",
-    "pairs_from_trajectories",
-    "downsample_indices",
-    "perturbed_starts",
-    "PAPER_POINTS_PER_DEMO",
-]
+__all__ = ["LasaShape", "lasa_names", "single_pattern_names", "load_lasa_shape", "make_pairs", "thin_trajectories",
+           "pairs_from_trajectories", "downsample_indices", "perturbed_starts", "PAPER_POINTS_PER_DEMO"]
 
 PAPER_POINTS_PER_DEMO = 20
 """Points per demonstration of the paper's sparse data (its release: 150 or 250 samples downsampled

@@ -37,17 +37,8 @@ from rehyb_torch.stable.lyapunov import LyapunovFunction, NonparametricLyapunov,
 from rehyb_torch.stable.metrics import area_between_curves, steps_to_ball, truncate_at_ball
 from rehyb_torch.threads import scoped
 
-__all__ = [
-    "METHODS",
-    "Protocol",
-    "PROTOCOLS",
-    "get_protocol",
-    "MethodResult",
-    "ShapeResult",
-    "make_lyapunov",
-    "evaluate_shape",
-    "grid_box",
-]
+__all__ = ["METHODS", "Protocol", "PROTOCOLS", "get_protocol", "MethodResult", "ShapeResult", "make_lyapunov",
+           "evaluate_shape", "grid_box"]
 
 METHODS = ("wsaqf", "sos", "np")
 
@@ -88,27 +79,11 @@ class Protocol:
 
 
 PROTOCOLS: dict[str, Protocol] = {
-    "paper": Protocol(
-        name="paper",
-        downsample=50,
-        min_separation=0.0,
-        prior_mean="zero",
-        lengthscale_bounds=(0.01, 1000.0),
-        lengthscale_init="step",
-        max_reproduction_error=1e-6,
-        max_rollout_error=1e-3,
-        max_bellman_residual=1e-6,
-        reference="full",
-    ),
-    "dense": Protocol(
-        name="dense",
-        downsample=10,
-        min_separation=0.5,
-        prior_mean="identity",
-        lengthscale_bounds=(0.25, 1.25),
-        lengthscale_init="mid",
-        reference="truncated",
-    ),
+    "paper": Protocol(name="paper", downsample=50, min_separation=0.0, prior_mean="zero",
+                      lengthscale_bounds=(0.01, 1000.0), lengthscale_init="step", max_reproduction_error=1e-6,
+                      max_rollout_error=1e-3, max_bellman_residual=1e-6, reference="full"),
+    "dense": Protocol(name="dense", downsample=10, min_separation=0.5, prior_mean="identity",
+                      lengthscale_bounds=(0.25, 1.25), lengthscale_init="mid", reference="truncated"),
 }
 
 
@@ -121,26 +96,16 @@ def get_protocol(protocol: str | Protocol) -> Protocol:
     return PROTOCOLS[protocol]
 
 
-def make_lyapunov(
-    method: str,
-    regulariser: float = 1e-14,
-    lengthscale_bounds: tuple[float, float] = (0.25, 1.25),
-    lengthscale: float | None = None,
-    max_bellman_residual: float | None = None,
-) -> LyapunovFunction:
+def make_lyapunov(method: str, regulariser: float = 1e-14, lengthscale_bounds: tuple[float, float] = (0.25, 1.25),
+                  lengthscale: float | None = None, max_bellman_residual: float | None = None) -> LyapunovFunction:
     """A fresh Lyapunov function: ``"wsaqf"`` (L = 3), ``"sos"`` (degree 2) or ``"np"``."""
     if method == "wsaqf":
         return WSAQFLyapunov(2, num_terms=3)
     if method == "sos":
         return SOSLyapunov(2)
     if method == "np":
-        return NonparametricLyapunov(
-            2,
-            regulariser=regulariser,
-            lengthscale_bounds=lengthscale_bounds,
-            lengthscale=lengthscale,
-            max_bellman_residual=max_bellman_residual,
-        )
+        return NonparametricLyapunov(2, regulariser=regulariser, lengthscale_bounds=lengthscale_bounds,
+                                     lengthscale=lengthscale, max_bellman_residual=max_bellman_residual)
     raise ValueError(f"method must be one of {METHODS}, got {method!r}")
 
 
@@ -228,21 +193,10 @@ def grid_box(demos: Tensor, margin: float = 0.1) -> tuple[Tensor, Tensor]:
 
 
 @scoped(0)  # one shape: fits of a few hundred points and many small rollout steps (measured 1.2x slower on 2 threads idle)
-def evaluate_shape(
-    name: str,
-    methods: tuple[str, ...] = METHODS,
-    protocol: str | Protocol = "paper",
-    target_radius: float = 10.0,
-    max_steps: int = 1000,
-    grid: int = 100,
-    single_samples: int = 20,
-    rho: float = 0.01,
-    seed: int = 0,
-    time_grid: bool = True,
-    perturbed: int = 2,
-    perturbed_fractions: tuple[float, ...] = (0.05, 0.2),
-    **overrides,
-) -> ShapeResult:
+def evaluate_shape(name: str, methods: tuple[str, ...] = METHODS, protocol: str | Protocol = "paper",
+                   target_radius: float = 10.0, max_steps: int = 1000, grid: int = 100, single_samples: int = 20,
+                   rho: float = 0.01, seed: int = 0, time_grid: bool = True, perturbed: int = 2,
+                   perturbed_fractions: tuple[float, ...] = (0.05, 0.2), **overrides) -> ShapeResult:
     """Run the paper 2 Sec. IV protocol on LASA shape ``name``.
 
     Args:
@@ -272,15 +226,9 @@ def evaluate_shape(
         ls0 = float((x_k1 - x_k).norm(dim=-1).median())
         ls0 = min(max(ls0, 1.01 * bounds[0]), 0.99 * bounds[1])
     t0 = time.perf_counter()
-    nominal = GPSSM(
-        2,
-        regulariser=proto.regulariser,
-        lengthscale_bounds=bounds,
-        lengthscale=ls0,
-        prior_mean=proto.prior_mean,
-        max_reproduction_error=proto.max_reproduction_error,
-        max_rollout_error=proto.max_rollout_error,
-    ).fit(x_k, x_k1)
+    nominal = GPSSM(2, regulariser=proto.regulariser, lengthscale_bounds=bounds, lengthscale=ls0,
+                    prior_mean=proto.prior_mean, max_reproduction_error=proto.max_reproduction_error,
+                    max_rollout_error=proto.max_rollout_error).fit(x_k, x_k1)
     t_gp = time.perf_counter() - t0
     with torch.no_grad():
         rep_err = float((nominal(x_k) - x_k1).abs().max())
@@ -331,21 +279,11 @@ def evaluate_shape(
             for i in idx.tolist():
                 model.control(G[i : i + 1])
             t_single = 1e3 * (time.perf_counter() - t2) / idx.numel()
-        res.methods[method] = MethodResult(
-            areas=areas,
-            areas_full=areas_full,
-            converged=conv,
-            t_train_s=V.train_seconds,
-            t_test_ms=t_test,
-            t_test_single_ms=t_single,
-            nontrivial_grid=n_nt,
-            infeasible_grid=n_inf,
-            violations=violations,
-            trajectories=trajs,
-            model=model,
-            areas_fullres=areas_fullres,
-            steps=[steps_to_ball(t, target_radius) for t in trajs],
-            perturbed_steps=[steps_to_ball(t, target_radius) for t in p_trajs],
-            perturbed_trajectories=p_trajs,
-        )
+        res.methods[method] = MethodResult(areas=areas, areas_full=areas_full, converged=conv,
+                                           t_train_s=V.train_seconds, t_test_ms=t_test, t_test_single_ms=t_single,
+                                           nontrivial_grid=n_nt, infeasible_grid=n_inf, violations=violations,
+                                           trajectories=trajs, model=model, areas_fullres=areas_fullres,
+                                           steps=[steps_to_ball(t, target_radius) for t in trajs],
+                                           perturbed_steps=[steps_to_ball(t, target_radius) for t in p_trajs],
+                                           perturbed_trajectories=p_trajs)
     return res

@@ -58,20 +58,11 @@ class GPSSM(TransactionalLoad, nn.Module):
         dtype: floating dtype (float64 is needed for the 1e-14 regulariser).
     """
 
-    def __init__(
-        self,
-        state_dim: int = 2,
-        regulariser: float = 1e-14,
-        fit_noise_var: float = 1e-4,
-        lengthscale: float | None = None,
-        signal_std: float = 1.0,
-        prior_mean: str = "identity",
-        lengthscale_bounds: tuple[float, float] = (0.25, 1.25),
-        max_reproduction_error: float | None = None,
-        max_rollout_error: float | None = None,
-        shrink: float = 0.8,
-        dtype: torch.dtype = torch.float64,
-    ) -> None:
+    def __init__(self, state_dim: int = 2, regulariser: float = 1e-14, fit_noise_var: float = 1e-4,
+                 lengthscale: float | None = None, signal_std: float = 1.0, prior_mean: str = "identity",
+                 lengthscale_bounds: tuple[float, float] = (0.25, 1.25), max_reproduction_error: float | None = None,
+                 max_rollout_error: float | None = None, shrink: float = 0.8,
+                 dtype: torch.dtype = torch.float64) -> None:
         super().__init__()
         if max_rollout_error is not None and not (max_rollout_error > 0 and math.isfinite(max_rollout_error)):
             raise ValueError(f"max_rollout_error must be None or a finite positive float, got {max_rollout_error!r}")
@@ -167,14 +158,8 @@ class GPSSM(TransactionalLoad, nn.Module):
 
     # -- training --------------------------------------------------------------------------
     @scoped()
-    def fit(
-        self,
-        x_k: Tensor,
-        x_k1: Tensor,
-        optimise: bool = True,
-        max_iter: int = 10,
-        add_origin: bool = True,
-    ) -> "GPSSM":
+    def fit(self, x_k: Tensor, x_k1: Tensor, optimise: bool = True, max_iter: int = 10,
+            add_origin: bool = True) -> "GPSSM":
         """Condition on the pairs ``(x_k[m], x_k1[m])`` (plus ``(0, 0)``), optionally after fitting
         the hyperparameters by maximising eq. (10) with L-BFGS.
 

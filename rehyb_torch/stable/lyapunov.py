@@ -132,15 +132,8 @@ class ParametricLyapunov(LyapunovFunction):
                 mod.randomise(gen, 0.7)
 
     @scoped()
-    def fit(
-        self,
-        x_k: Tensor,
-        x_k1: Tensor,
-        steps: int = 200,
-        lr: float = 0.05,
-        restarts: int = 3,
-        generator: torch.Generator | None = None,
-    ) -> "ParametricLyapunov":
+    def fit(self, x_k: Tensor, x_k1: Tensor, steps: int = 200, lr: float = 0.05, restarts: int = 3,
+            generator: torch.Generator | None = None) -> "ParametricLyapunov":
         """Fit the parameters by eq. (23): Adam from ``restarts`` starts (the first from the default
         init, the others from :meth:`_randomise`), keeping the best. ``x_k, x_k1``: ``[M, d]``."""
         x_k, x_k1 = self._check_pairs(x_k, x_k1)
@@ -301,19 +294,10 @@ class NonparametricLyapunov(LyapunovFunction):
         shrink: factor of one cap step (0 < shrink < 1).
     """
 
-    def __init__(
-        self,
-        state_dim: int = 2,
-        regulariser: float = 1e-14,
-        floor: float = 0.01,
-        lengthscale: float | None = None,
-        signal_std: float = 1.0,
-        lengthscale_bounds: tuple[float, float] = (0.25, 1.25),
-        dtype: torch.dtype = torch.float64,
-        normalise: bool = False,
-        max_bellman_residual: float | None = None,
-        shrink: float = 0.8,
-    ) -> None:
+    def __init__(self, state_dim: int = 2, regulariser: float = 1e-14, floor: float = 0.01,
+                 lengthscale: float | None = None, signal_std: float = 1.0,
+                 lengthscale_bounds: tuple[float, float] = (0.25, 1.25), dtype: torch.dtype = torch.float64,
+                 normalise: bool = False, max_bellman_residual: float | None = None, shrink: float = 0.8) -> None:
         super().__init__(state_dim, dtype, normalise)
         if max_bellman_residual is not None and not (max_bellman_residual > 0 and math.isfinite(max_bellman_residual)):
             raise ValueError(f"max_bellman_residual must be None or a finite positive float, got {max_bellman_residual!r}")
