@@ -72,11 +72,8 @@ class ExoArm4Env(RehybMujocoEnv):
         rad/s, rad/s^2, s).
 
     Rewards:
-        ``r = reward_alive + reward_tracking + reward_effort + reward_failure`` (all four in ``info``):
-        ``c_max = tracking_cap + effort_weight d`` for staying alive, minus the tracking error
-        ``min(||q - q_ref|| / error_scale, tracking_cap)``, minus ``effort_weight ||u / u_max||^2``,
-        and ``-(failure_penalty + N c_max)`` on a safety stop, so every failed run scores below every
-        completed one (:mod:`rehyb_envs.base`).
+        ``r = reward_alive + reward_tracking + reward_effort + reward_failure`` (all four in ``info``;
+        equations in :mod:`rehyb_envs.base`): every failed run scores below every completed one.
 
     Episode end:
         ``terminated`` when a joint leaves ``SAFETY_LIMITS`` (2.5, 2.5, 2.5, 2.8 rad; ``info["failure"]``)
@@ -84,10 +81,8 @@ class ExoArm4Env(RehybMujocoEnv):
         ellipse periods of 6 s: 61,000 steps at 1 kHz).
 
     Transition info:
-        Every ``step``'s ``info`` holds the finished transition (:mod:`rehyb_envs.base`): ``q_prev``,
-        ``qd_prev`` ``[4]`` the state the step started from, ``u`` ``[4]`` the torque applied over it
-        (after clipping) and ``qdd`` ``[4]`` the mean acceleration over it; the label of paper 1
-        eq. (12) is ``u - u_hat(q_prev, qd_prev, qdd)``.
+        ``q_prev``, ``qd_prev``, ``u`` (torque, after clipping), ``qdd`` ``[4]`` of the finished step, as
+        in :mod:`rehyb_envs.base` (paper 1 eq. (12) label ``u - u_hat(q_prev, qd_prev, qdd)``).
 
     Arguments:
         participant: ``None`` or a 4-DoF joint-space participant, or the JSON forms ``"none"``,

@@ -149,10 +149,8 @@ class FESElbowEnv(_NormalisedSpec, gym.Env):
                 raise ValueError(f"{name} must be a positive finite number, got {v}")
         lo, hi = self.model.jnt_range[0]
         if not (ref_amplitude >= 0.0 and lo <= ref_center - ref_amplitude and ref_center + ref_amplitude <= hi):
-            raise ValueError(
-                f"reference ref_center +- ref_amplitude must lie in the joint range [{lo}, {hi}] rad, "
-                f"got {ref_center} +- {ref_amplitude}"
-            )
+            raise ValueError(f"reference ref_center +- ref_amplitude must lie in the joint range [{lo}, {hi}] rad, "
+                             f"got {ref_center} +- {ref_amplitude}")
         if len(obs_noise) != 2 or any((not math.isfinite(s)) or s < 0.0 for s in obs_noise):
             raise ValueError(f"obs_noise must be two finite stds >= 0 (angle, velocity), got {obs_noise}")
         if not (math.isfinite(qdd_noise) and qdd_noise >= 0.0):

@@ -44,11 +44,8 @@ class ManipulandumEnv(RehybMujocoEnv):
         position [m], velocity [m/s], reference position, velocity, acceleration, time [s]).
 
     Rewards:
-        ``r = reward_alive + reward_tracking + reward_effort + reward_failure`` (all four in ``info``):
-        ``c_max = tracking_cap + effort_weight d`` for staying alive, minus the tracking error
-        ``min(||q - q_ref|| / error_scale, tracking_cap)``, minus ``effort_weight ||u / u_max||^2``,
-        and ``-(failure_penalty + N c_max)`` on a safety stop, so every failed run scores below every
-        completed one (:mod:`rehyb_envs.base`).
+        ``r = reward_alive + reward_tracking + reward_effort + reward_failure`` (all four in ``info``;
+        equations in :mod:`rehyb_envs.base`): every failed run scores below every completed one.
 
     Episode end:
         ``terminated`` when the handle leaves the +-0.20 m workspace (``WORKSPACE_LIMIT``, the device's
@@ -56,10 +53,8 @@ class ManipulandumEnv(RehybMujocoEnv):
         reference (2 s ramp + ``repetitions`` laps of ``lap_time`` s: 10,200 steps at 200 Hz).
 
     Transition info:
-        Every ``step``'s ``info`` holds the finished transition (:mod:`rehyb_envs.base`): ``q_prev``,
-        ``qd_prev`` ``[2]`` the state the step started from, ``u`` ``[2]`` the rail force applied over it
-        (after clipping) and ``qdd`` ``[2]`` the mean acceleration over it; the label of paper 1
-        eq. (12) is ``u - u_hat(q_prev, qd_prev, qdd)``.
+        ``q_prev``, ``qd_prev``, ``u`` (rail force, after clipping), ``qdd`` ``[2]`` of the finished step, as
+        in :mod:`rehyb_envs.base` (paper 1 eq. (12) label ``u - u_hat(q_prev, qd_prev, qdd)``).
 
     Arguments:
         participant: a :class:`~rehyb_envs.patients.Participant` (``None``: the surrogate participant;

@@ -55,10 +55,8 @@ class TwoLinkArmEnv(RehybMujocoEnv):
         ``duration`` seconds (4 pi s: 12,566 steps at 1 kHz).
 
     Transition info:
-        Every ``step``'s ``info`` holds the finished transition (:mod:`rehyb_envs.base`): ``q_prev``,
-        ``qd_prev`` ``[2]`` the state the step started from, ``u`` ``[2]`` the torque applied over it
-        (after clipping) and ``qdd`` ``[2]`` the mean acceleration over it; the label of paper 1
-        eq. (12) is ``u - u_hat(q_prev, qd_prev, qdd)``.
+        ``q_prev``, ``qd_prev``, ``u`` (torque, after clipping), ``qdd`` ``[2]`` of the finished step, as
+        in :mod:`rehyb_envs.base` (paper 1 eq. (12) label ``u - u_hat(q_prev, qd_prev, qdd)``).
 
     Arguments:
         participant: ``None`` (no human) or a 2-DoF joint-space participant, or the JSON forms

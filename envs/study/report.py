@@ -244,12 +244,10 @@ def findings(study: Mapping[str, ControllerSummary], gp_frac: float, gp_name: st
             f"max force {lab} {fmt(gp.max_force_mean)} N vs high gain {fmt(hi.max_force_mean)} N (ratio {fmt(ratio)})",
         ))
     if tu and gp:
-        out.append((
-            f"{lab}'s inter-subject spread is smaller than the tuned PD's",
-            bool(gp.inter_subject_std < tu.inter_subject_std),
-            f"inter-subject std {lab} {fmt(gp.inter_subject_std)} vs tuned PD {fmt(tu.inter_subject_std)}; "
-            f"intra-subject std {lab} {fmt(gp.intra_subject_std)} vs tuned PD {fmt(tu.intra_subject_std)}",
-        ))
+        out.append((f"{lab}'s inter-subject spread is smaller than the tuned PD's",
+                    bool(gp.inter_subject_std < tu.inter_subject_std),
+                    f"inter-subject std {lab} {fmt(gp.inter_subject_std)} vs tuned PD {fmt(tu.inter_subject_std)}; "
+                    f"intra-subject std {lab} {fmt(gp.intra_subject_std)} vs tuned PD {fmt(tu.intra_subject_std)}"))
     return out
 
 
@@ -352,11 +350,9 @@ def write_summary_md(path: Path, *, config: Mapping[str, Any], study: Mapping[st
     L += ["", "## LoG-GP timing per control tick", ""]
     L.append("| update+predict mean [us] | p50 [us] | p99 [us] | max [us] | ticks | 200 Hz budget [us] |")
     L.append("|---|---|---|---|---|---|")
-    L.append(
-        f"| {fmt(gp_timing.get('mean_us', float('nan')), 1)} | {fmt(gp_timing.get('p50_us', float('nan')), 1)} | "
-        f"{fmt(gp_timing.get('p99_us', float('nan')), 1)} | {fmt(gp_timing.get('max_us', float('nan')), 1)} | "
-        f"{gp_timing.get('ticks', 0)} | 5000 |"
-    )
+    L.append(f"| {fmt(gp_timing.get('mean_us', float('nan')), 1)} | {fmt(gp_timing.get('p50_us', float('nan')), 1)} | "
+             f"{fmt(gp_timing.get('p99_us', float('nan')), 1)} | {fmt(gp_timing.get('max_us', float('nan')), 1)} | "
+             f"{gp_timing.get('ticks', 0)} | 5000 |")
     L.append("")
     L.append("Timed with `time.perf_counter` around the LoG-GP update and prediction inside the loop, on a shared "
              "2-core CPU under load from other processes.")

@@ -188,9 +188,7 @@ class ExactGP(TransactionalLoad, nn.Module):
         if m.dim() == 1 and self.output_dim == 1:
             m = m.unsqueeze(-1)
         if m.shape != (X.shape[0], self.output_dim):
-            raise ValueError(
-                f"mean function must return shape [{X.shape[0]}, {self.output_dim}], got {tuple(m.shape)}"
-            )
+            raise ValueError(f"mean function must return shape [{X.shape[0]}, {self.output_dim}], got {tuple(m.shape)}")
         check_finite(m, "mean function output")
         return m.to(X.dtype)
 
@@ -251,13 +249,10 @@ class ExactGP(TransactionalLoad, nn.Module):
                     raise CholeskyError(f"K + noise_std^2 I of size {n}x{n} is not positive definite after jitter")
         if bool((added > 0).any()):
             self.jitter_events += 1
-            warnings.warn(
-                f"ExactGP: added diagonal jitter up to {float(added.max()):.1e} (noise variance "
-                f"{float(noise_var.min()):.1e}) to K + noise_std^2 I of size {n}x{n}: the matrix is "
-                f"ill-conditioned (condition bound > {self.max_condition:.0e}) or not positive definite",
-                NumericalWarning,
-                stacklevel=3,
-            )
+            warnings.warn(f"ExactGP: added diagonal jitter up to {float(added.max()):.1e} (noise variance "
+                          f"{float(noise_var.min()):.1e}) to K + noise_std^2 I of size {n}x{n}: the matrix is "
+                          f"ill-conditioned (condition bound > {self.max_condition:.0e}) or not positive definite",
+                          NumericalWarning, stacklevel=3)
         alpha = solve_cholesky(L, R)
         if not torch.isfinite(alpha).all():
             raise ValueError("posterior weights alpha are not finite: the regularised Gram matrix is too ill-conditioned")
@@ -357,10 +352,8 @@ class ExactGP(TransactionalLoad, nn.Module):
                     raise ValueError(f"state_dict[{key!r}] must be a finite tensor of shape [N, {cols}]")
                 new_shapes[name] = v.shape
         if len(new_shapes) == 2 and new_shapes["train_X"][0] != new_shapes["train_Y"][0]:
-            raise ValueError(
-                f"state_dict train_X and train_Y must have the same number of rows, got "
-                f"{tuple(new_shapes['train_X'])} and {tuple(new_shapes['train_Y'])}"
-            )
+            raise ValueError(f"state_dict train_X and train_Y must have the same number of rows, got "
+                             f"{tuple(new_shapes['train_X'])} and {tuple(new_shapes['train_Y'])}")
         super()._load_from_state_dict(
             state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs
         )
@@ -592,11 +585,9 @@ class ExactGP(TransactionalLoad, nn.Module):
     def _check_lml(self, lml: Tensor) -> None:
         if not bool(torch.isfinite(lml).all()):
             r = float(self.train_Y.abs().max())
-            raise ValueError(
-                f"log marginal likelihood is not finite ({lml.detach().tolist()}): with targets up to "
-                f"|y| = {r:.3g} the quadratic term r^T (K + noise_std^2 I)^-1 r overflows "
-                f"{self.dtype}; standardise Y (or give a prior mean) before evaluating the likelihood"
-            )
+            raise ValueError(f"log marginal likelihood is not finite ({lml.detach().tolist()}): with targets up to "
+                             f"|y| = {r:.3g} the quadratic term r^T (K + noise_std^2 I)^-1 r overflows "
+                             f"{self.dtype}; standardise Y (or give a prior mean) before evaluating the likelihood")
 
     def lml_grad(self) -> dict[str, Tensor]:
         """Analytic gradient eq. (7) of ``sum_p log p(y_p)`` w.r.t. the raw parameters (see :meth:`lml_and_grad`)."""

@@ -165,9 +165,7 @@ class SEARDKernel(StationaryKernel):
             raise ValueError(f"input_dim must be a positive int, got {input_dim!r}")
         self.input_dim = input_dim
         self.batch_shape = torch.Size(batch_shape)
-        self.raw_log_lengthscale = nn.Parameter(
-            torch.zeros(*self.batch_shape, input_dim, dtype=dtype, device=device)
-        )
+        self.raw_log_lengthscale = nn.Parameter(torch.zeros(*self.batch_shape, input_dim, dtype=dtype, device=device))
         self.raw_log_signal_std = nn.Parameter(torch.zeros(self.batch_shape, dtype=dtype, device=device))
         register_constraint(self, "raw_log_lengthscale", Positive())
         register_constraint(self, "raw_log_signal_std", Positive())

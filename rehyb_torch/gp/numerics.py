@@ -156,11 +156,9 @@ def psd_cholesky(A: Tensor, *, jitter: float | None = None, max_tries: int = 6, 
         sym = 0.5 * (A + A.transpose(-1, -2))
         lam_min = torch.linalg.eigvalsh(sym.to(torch.float64))[..., 0]
         worst = float(lam_min[failed].min()) if failed.dim() > 0 else float(lam_min)
-    raise CholeskyError(
-        f"{name} of size {n}x{n} (batch {tuple(batch)}) is not positive definite after "
-        f"{max_tries} jitter tries up to {eps0 * growth ** (max_tries - 1):.1e} x mean diagonal; "
-        f"smallest eigenvalue estimate {worst:.3e}"
-    )
+    raise CholeskyError(f"{name} of size {n}x{n} (batch {tuple(batch)}) is not positive definite after "
+                        f"{max_tries} jitter tries up to {eps0 * growth ** (max_tries - 1):.1e} x mean diagonal; "
+                        f"smallest eigenvalue estimate {worst:.3e}")
 
 
 def check_finite(x: Tensor, name: str) -> None:
@@ -177,9 +175,7 @@ def check_matrix(x: Tensor, name: str, cols: int | None = None, min_rows: int = 
     if not isinstance(x, Tensor):
         raise ValueError(f"{name} must be a torch.Tensor of shape [n, {cols if cols is not None else 'd'}], got {type(x).__name__}")
     if x.dim() != 2 or (cols is not None and x.shape[1] != cols):
-        raise ValueError(
-            f"{name} must have shape [n, {cols if cols is not None else 'd'}], got {tuple(x.shape)}"
-        )
+        raise ValueError(f"{name} must have shape [n, {cols if cols is not None else 'd'}], got {tuple(x.shape)}")
     if x.shape[0] < min_rows:
         raise ValueError(f"{name} must have at least {min_rows} rows, got shape {tuple(x.shape)}")
     if not x.is_floating_point():

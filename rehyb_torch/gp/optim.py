@@ -242,10 +242,8 @@ def fit_hyperparameters(gp: ExactGP, method: Literal["lbfgs", "adam", "rprop"] =
 
     initial = evaluate()
     if not math.isfinite(initial):
-        raise ValueError(
-            "the initial hyperparameters give a non positive-definite Gram matrix or non-finite LML: "
-            f"{state.get('last_error', '')}"
-        )
+        raise ValueError("the initial hyperparameters give a non positive-definite Gram matrix or non-finite LML: "
+                         f"{state.get('last_error', '')}")
     initial_lml = -initial * n
 
     log_params = [p for nm, p in named if nm.split(".")[-1].startswith("raw_log_") and not nm.startswith("mean.")]

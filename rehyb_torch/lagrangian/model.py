@@ -297,10 +297,8 @@ class LagrangianGP(CertifyMixin, TransactionalLoad, nn.Module):
                 raise ValueError(f"loaded {name} has {getattr(self, name).shape[0]} rows, Q has {D}")
         M = D * n + (n + 1 if self.gravity_on and D else 0)
         if self.chol.shape != (M, M) or self.alpha.shape != (M,):
-            raise ValueError(
-                f"loaded chol {list(self.chol.shape)} / alpha {list(self.alpha.shape)} do not match "
-                f"{D} data points of dof {n}: expected [{M}, {M}] / [{M}]"
-            )
+            raise ValueError(f"loaded chol {list(self.chol.shape)} / alpha {list(self.alpha.shape)} do not match "
+                             f"{D} data points of dof {n}: expected [{M}, {M}] / [{M}]")
         if D:
             diag = torch.diagonal(self.chol)
             if not bool((diag > 0).all()) or not torch.equal(self.chol, torch.tril(self.chol)):

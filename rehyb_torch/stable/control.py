@@ -218,10 +218,8 @@ class StabilisedModel(TransactionalLoad, nn.Module):
 
     def _validate_loaded(self) -> None:
         if self.candidate_values.shape[0] != self.candidates.shape[0]:
-            raise ValueError(
-                f"loaded candidates {list(self.candidates.shape)} and candidate_values "
-                f"{list(self.candidate_values.shape)} must hold the same number of states"
-            )
+            raise ValueError(f"loaded candidates {list(self.candidates.shape)} and candidate_values "
+                             f"{list(self.candidate_values.shape)} must hold the same number of states")
 
     @torch.no_grad()
     def forward(self, x: Tensor) -> Tensor:
