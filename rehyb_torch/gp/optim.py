@@ -254,6 +254,11 @@ def fit_hyperparameters(gp: ExactGP, method: Literal["lbfgs", "adam", "rprop"] =
                 p.clamp_(-max_abs_log, max_abs_log)
             gp.raw_log_noise_std.clamp_(min=log_min_noise)
 
+    def restore_best() -> None:
+        with torch.no_grad():
+            for p, b in zip(params, state["best_params"]):
+                p.copy_(b)
+
     if progress:
         from tqdm.auto import tqdm
 
@@ -276,46 +281,41 @@ def fit_hyperparameters(gp: ExactGP, method: Literal["lbfgs", "adam", "rprop"] =
         opt.step(closure)
         done = int(opt.state[opt._params[0]].get("n_iter", steps))
         bar.update(done)
-    elif method == "adam" and steps > 0:
-        opt = _Adam(params, lr=0.05 if lr is None else lr)
-        for _ in range(steps):
-            opt.step()
-            clamp_noise()
-            loss = evaluate()
-            done += 1
-            bar.update(1)
-            if not math.isfinite(loss):
-                # step back to the best point and halve the step
-                with torch.no_grad():
-                    for p, b in zip(params, state["best_params"]):
-                        p.copy_(b)
+    elif steps > 0:  # adam / rprop: a rejected step goes back to the best point with a halved step
+        if method == "adam":
+            opt = _Adam(params, lr=0.05 if lr is None else lr)
+            step = opt.step
+
+            def halve() -> None:
                 for g in opt.param_groups:
                     g["lr"] *= 0.5
-                evaluate()
-    elif method == "rprop" and steps > 0:
-        rstate = [RPROPState(p.shape, step_init=0.1 if lr is None else lr, dtype=p.dtype, device=p.device) for p in params]
-        for _ in range(steps):
-            with torch.no_grad():
-                for p, s in zip(params, rstate):
-                    p.copy_(s.step(p.detach(), -p.grad))  # p.grad holds the loss gradient
-            clamp_noise()
-            loss = evaluate()
-            done += 1
-            bar.update(1)
-            if not math.isfinite(loss):
+        else:
+            rstate = [RPROPState(p.shape, step_init=0.1 if lr is None else lr, dtype=p.dtype, device=p.device)
+                      for p in params]
+
+            def step() -> None:
                 with torch.no_grad():
-                    for p, b in zip(params, state["best_params"]):
-                        p.copy_(b)
+                    for p, s in zip(params, rstate):
+                        p.copy_(s.step(p.detach(), -p.grad))  # p.grad holds the loss gradient
+
+            def halve() -> None:
                 for s in rstate:
                     s.step_size.mul_(0.5)
                     s.prev_grad.zero_()
+        for _ in range(steps):
+            step()
+            clamp_noise()
+            loss = evaluate()
+            done += 1
+            bar.update(1)
+            if not math.isfinite(loss):
+                restore_best()
+                halve()
                 evaluate()
     bar.close()
-    with torch.no_grad():
-        for p, b in zip(params, state["best_params"]):
-            p.copy_(b)
-        for p in params:
-            p.grad = None
+    restore_best()
+    for p in params:
+        p.grad = None
     gp.refresh()
     return FitResult(
         best_lml=float(state["best"]), initial_lml=float(initial_lml), steps=done, evaluations=int(state["evals"]),
