@@ -26,7 +26,34 @@ __all__ = ["GPSSM"]
 MAX_JITTER_TRIES = 12
 
 
-class GPSSM(TransactionalLoad, nn.Module):
+class SEARDHyperparameters:
+    """The SE-ARD hyperparameters (eq. (6)) of :class:`GPSSM` and of
+    :class:`~rehyb_torch.stable.lyapunov.NonparametricLyapunov`: sigmoid-bounded length-scales
+    ``raw_lengthscale`` and ``log_signal_std``."""
+
+    def _init_se_ard(self, ls_shape: tuple[int, ...], sf_shape: tuple[int, ...], lengthscale: float,
+                     signal_std: float, bounds: tuple[float, float], dtype: torch.dtype) -> float:
+        """Register both parameters at ``lengthscale`` / ``signal_std``; returns the raw length-scale."""
+        bounded = Interval(*bounds)
+        raw = bounded.inverse_transform(float(lengthscale))
+        self.raw_lengthscale = nn.Parameter(torch.full(ls_shape, raw, dtype=dtype))
+        register_constraint(self, "raw_lengthscale", bounded)  # type: ignore[arg-type]
+        self.log_signal_std = nn.Parameter(torch.full(sf_shape, math.log(signal_std), dtype=dtype))
+        return raw
+
+    @property
+    def lengthscale(self) -> Tensor:
+        """SE-ARD length-scales inside ``lengthscale_bounds``: ``[d_out, d]`` (GPSSM, one row per output
+        GP) or ``[d]`` (V_NP)."""
+        return self.raw_lengthscale_constraint.transform(self.raw_lengthscale)  # type: ignore[attr-defined]
+
+    @property
+    def signal_var(self) -> Tensor:
+        """Signal variances ``sigma_f^2``: ``[d_out]`` (GPSSM) or scalar (V_NP)."""
+        return (2.0 * self.log_signal_std).exp()
+
+
+class GPSSM(SEARDHyperparameters, TransactionalLoad, nn.Module):
     """Noise-free GP state-space model ``x_{k+1} = mu(x_k)`` (eqs. (7)-(11)).
 
     One GP per output dimension ``i`` with its own SE-ARD hyperparameters ``psi_i = [l, sigma_f]``,
@@ -94,12 +121,8 @@ class GPSSM(TransactionalLoad, nn.Module):
         self.regulariser = float(regulariser)
         self.fit_noise_var = float(fit_noise_var)
         d = state_dim
-        bounded = Interval(lo, hi)
-        self._raw_init = bounded.inverse_transform(float(lengthscale))  # start of every eq. (10) fit
-        self.raw_lengthscale = nn.Parameter(torch.full((d, d), self._raw_init, dtype=dtype))
-        register_constraint(self, "raw_lengthscale", bounded)
+        self._raw_init = self._init_se_ard((d, d), (d,), lengthscale, signal_std, (lo, hi), dtype)  # eq. (10) start
         self.cap_steps = 0  # Lemma 1 cap steps taken by the last fit (per fit, all outputs)
-        self.log_signal_std = nn.Parameter(torch.full((d,), math.log(signal_std), dtype=dtype))
         # noise used only while fitting eq. (10) (absorbs near-duplicate conflicts); the final
         # model is noise-free apart from the regulariser
         self.log_fit_noise_std = nn.Parameter(torch.full((d,), 0.5 * math.log(fit_noise_var), dtype=dtype))
@@ -107,17 +130,6 @@ class GPSSM(TransactionalLoad, nn.Module):
         self.register_buffer("Y", torch.zeros(0, d, dtype=dtype))
         self.register_buffer("alpha", torch.zeros(d, 0, dtype=dtype))
         self.register_buffer("jitter", torch.zeros(d, dtype=dtype))
-
-    # -- hyperparameters -------------------------------------------------------------------
-    @property
-    def lengthscale(self) -> Tensor:
-        """``[d_out, d]`` SE-ARD length-scales ``l_i`` per output GP (inside ``lengthscale_bounds``)."""
-        return self.raw_lengthscale_constraint.transform(self.raw_lengthscale)
-
-    @property
-    def signal_var(self) -> Tensor:
-        """``[d_out]`` signal variances ``sigma_f^2``."""
-        return (2.0 * self.log_signal_std).exp()
 
     @property
     def num_data(self) -> int:

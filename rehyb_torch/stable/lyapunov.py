@@ -18,10 +18,9 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from rehyb_torch.gp._state import TransactionalLoad
-from rehyb_torch.gp.constraints import Interval, register_constraint
 from rehyb_torch.gp.kernels import se_ard_kernel
 from rehyb_torch.gp.numerics import check_matrix, psd_cholesky
-from rehyb_torch.stable.gpssm import MAX_JITTER_TRIES
+from rehyb_torch.stable.gpssm import MAX_JITTER_TRIES, SEARDHyperparameters
 from rehyb_torch.threads import scoped
 
 __all__ = ["PDMatrix", "LyapunovFunction", "ParametricLyapunov", "NonparametricLyapunov", "WSAQFLyapunov", "SOSLyapunov"]
@@ -263,7 +262,7 @@ class SOSLyapunov(ParametricLyapunov):
             return (m * pm).sum(-1), g / self.scale
 
 
-class NonparametricLyapunov(LyapunovFunction):
+class NonparametricLyapunov(SEARDHyperparameters, LyapunovFunction):
     """Nonparametric control Lyapunov function V_NP, eqs. (12)-(16), Lemma 2.
 
     ``V_inf(x) = lambda^T (k(X_k, x) - k(X_{k+1}, x))`` (eq. (12)) with
@@ -317,26 +316,13 @@ class NonparametricLyapunov(LyapunovFunction):
             raise ValueError(f"signal_std must be > 0, got {signal_std!r}")
         self.regulariser = float(regulariser)
         self.lengthscale_bounds = (lo, hi)
-        bounded = Interval(lo, hi)
-        self.raw_lengthscale = nn.Parameter(torch.full((state_dim,), bounded.inverse_transform(float(lengthscale)), dtype=dtype))
-        register_constraint(self, "raw_lengthscale", bounded)
-        self.log_signal_std = nn.Parameter(torch.full((), math.log(signal_std), dtype=dtype))
+        self._init_se_ard((state_dim,), (), lengthscale, signal_std, (lo, hi), dtype)
         self.P0 = PDMatrix(state_dim, floor, 1.0, dtype)
         self.register_buffer("Z", torch.zeros(0, state_dim, dtype=dtype))  # [U, d] unique rows of [X_k; X_{k+1}]
         self.register_buffer("w", torch.zeros(0, dtype=dtype))  # [U] merged [lambda; -lambda]
         self.register_buffer("v_inf0", torch.zeros((), dtype=dtype))
         self.register_buffer("jitter", torch.zeros((), dtype=dtype))
         self._frozen: tuple[Tensor, Tensor, Tensor, Tensor] | None = None
-
-    @property
-    def lengthscale(self) -> Tensor:
-        """``[d]`` SE-ARD length-scales (inside ``lengthscale_bounds``)."""
-        return self.raw_lengthscale_constraint.transform(self.raw_lengthscale)
-
-    @property
-    def signal_var(self) -> Tensor:
-        """Scalar signal variance ``sigma_f^2``."""
-        return (2.0 * self.log_signal_std).exp()
 
     def stage_cost(self, x: Tensor) -> Tensor:
         """``l(x) = z^T P0 z``, ``z = x / s``: ``[..., d]`` -> ``[...]``."""
