@@ -392,10 +392,7 @@ def learner_diagnostics(ctrl: Any) -> dict[str, Any] | None:
     per input dimension ``[q, qd, a, t]``, fraction of leaf hyperparameters at a bound of their box,
     and the prequential feedforward error (feedforward predicted at each tick against the label
     measured for that tick afterwards) over all its runs, RMS over ticks of the vector norm [N]."""
-    from rehyb_torch.control.online_learning import (
-        hyper_at_bound_fraction,
-        split_fraction_per_input,
-    )
+    from rehyb_torch.control.online_learning import hyper_at_bound_fraction, split_fraction_per_input
 
     model = getattr(getattr(ctrl, "learner", None), "model", None)
     if model is None or not hasattr(model, "split_dim"):
@@ -651,13 +648,7 @@ def run_study(cfg: StudyConfig, out: Path, progress: bool = True) -> dict[str, A
 
     from rehyb_envs.patients import make_participants, surrogate_participant
 
-    from .report import (
-        plot_adaptation,
-        plot_all,
-        write_json,
-        write_rows_csv,
-        write_summary_md,
-    )
+    from .report import plot_adaptation, plot_all, write_json, write_rows_csv, write_summary_md
 
     t_start = time.perf_counter()
     torch.set_num_threads(1)  # small MLPs and 2 shared cores: more threads only contend

@@ -35,13 +35,7 @@ from rehyb_torch.stable.evaluation import (
     make_lyapunov,
 )
 from rehyb_torch.stable.gpssm import GPSSM
-from rehyb_torch.stable.lyapunov import (
-    LyapunovFunction,
-    NonparametricLyapunov,
-    PDMatrix,
-    SOSLyapunov,
-    WSAQFLyapunov,
-)
+from rehyb_torch.stable.lyapunov import LyapunovFunction, NonparametricLyapunov, PDMatrix, SOSLyapunov, WSAQFLyapunov
 from rehyb_torch.stable.metrics import (
     area_between_curves,
     closed_polygon,
