@@ -103,6 +103,18 @@ def _check_inputs(limit: float, **arrays: Any) -> None:
             )
 
 
+def _checked_states(ctrl: Any, dtype: torch.dtype, q: Tensor, qd: Tensor, q_ref: Tensor, qd_ref: Tensor,
+                    qdd_ref: Tensor, x_feat: Tensor | None, t: Tensor | None) -> tuple[Tensor, ...]:
+    """Shapes ``[..., dof]`` and magnitudes (:func:`_check_inputs`) of a control law's inputs checked;
+    ``(q, qd, q_ref, qd_ref, qdd_ref)`` cast to ``dtype``."""
+    states = (("q", q), ("qd", qd), ("q_ref", q_ref), ("qd_ref", qd_ref), ("qdd_ref", qdd_ref))
+    for name, v in states:
+        if v.shape[-1:] != (ctrl.dof,):
+            raise ValueError(f"{name} must have shape [..., {ctrl.dof}], got {tuple(v.shape)}")
+    _check_inputs(ctrl.max_abs_input, q=q, qd=qd, q_ref=q_ref, qd_ref=qd_ref, qdd_ref=qdd_ref, x_feat=x_feat, t=t)
+    return tuple(v.to(dtype) for _, v in states)
+
+
 def _check_output(u: Any, what: str) -> None:
     finite = bool(torch.isfinite(u).all()) if isinstance(u, Tensor) else bool(np.isfinite(u).all())
     if not finite:
@@ -217,12 +229,8 @@ class CTCPD(_PolicyMixin, nn.Module):
     def forward(self, q: Tensor, qd: Tensor, q_ref: Tensor, qd_ref: Tensor, qdd_ref: Tensor,
                 x_feat: Tensor | None = None, t: Tensor | None = None) -> Tensor:
         """Control input ``[..., d]`` for states and references ``[..., d]`` (eq. (13))."""
-        for name, v in (("q", q), ("qd", qd), ("q_ref", q_ref), ("qd_ref", qd_ref), ("qdd_ref", qdd_ref)):
-            if v.shape[-1:] != (self.dof,):
-                raise ValueError(f"{name} must have shape [..., {self.dof}], got {tuple(v.shape)}")
-        _check_inputs(self.max_abs_input, q=q, qd=qd, q_ref=q_ref, qd_ref=qd_ref, qdd_ref=qdd_ref, x_feat=x_feat, t=t)
         dt = self.Kp.dtype
-        q, qd, q_ref, qd_ref, qdd_ref = (v.to(dt) for v in (q, qd, q_ref, qd_ref, qdd_ref))
+        q, qd, q_ref, qd_ref, qdd_ref = _checked_states(self, dt, q, qd, q_ref, qd_ref, qdd_ref, x_feat, t)
         H = self.dynamics.inertia(q).to(dt)
         C = self.dynamics.coriolis(q, qd).to(dt)
         u = (H @ qdd_ref.unsqueeze(-1)).squeeze(-1) + (C @ qd_ref.unsqueeze(-1)).squeeze(-1)
@@ -319,12 +327,8 @@ class FeedbackLinearization(_PolicyMixin, nn.Module):
     def forward(self, q: Tensor, qd: Tensor, q_ref: Tensor, qd_ref: Tensor, qdd_ref: Tensor,
                 x_feat: Tensor | None = None, t: Tensor | None = None) -> Tensor:
         """Control input ``[..., d]`` (eq. (19))."""
-        for name, v in (("q", q), ("qd", qd), ("q_ref", q_ref), ("qd_ref", qd_ref), ("qdd_ref", qdd_ref)):
-            if v.shape[-1:] != (self.dof,):
-                raise ValueError(f"{name} must have shape [..., {self.dof}], got {tuple(v.shape)}")
-        _check_inputs(self.max_abs_input, q=q, qd=qd, q_ref=q_ref, qd_ref=qd_ref, qdd_ref=qdd_ref, x_feat=x_feat, t=t)
         dt = self.kc.dtype
-        q, qd, q_ref, qd_ref, qdd_ref = (v.to(dt) for v in (q, qd, q_ref, qd_ref, qdd_ref))
+        q, qd, q_ref, qd_ref, qdd_ref = _checked_states(self, dt, q, qd, q_ref, qd_ref, qdd_ref, x_feat, t)
         nu = -self.kc * (self.lam * (q - q_ref) + (qd - qd_ref))
         H = self.dynamics.inertia(q).to(dt)
         a = nu + qdd_ref
