@@ -12,49 +12,35 @@ prediction ``mu(x)`` is added as feedforward to CTC + PD, eq. (13):
 
     u = u_CTC(q, qd, q_ref, qd_ref, qdd_ref) + u_PD(e, ed) + mu(x).
 
-Design decisions (documented in ``docs/study.md``):
+Design decisions (the reasons and the measurements behind them: ``docs/study.md``):
 
 * **One acceleration signal for training and query (no covariate shift).** The label of eq. (11)
-  needs the acceleration that the applied ``u`` produced, ``qdd_k = (qd_{k+1} - qd_k) / tau``; it is
-  only known one tick later. The *input* of the GP, however, must be a quantity that is known
-  when the force is chosen, and it must be the same quantity at training and at query time;
-  otherwise the tree splits on a noisy axis that the queries never visit (with training on the
-  raw finite difference and queries at ``qdd_ref``, a quarter of the splits fell on the
-  acceleration axis). The acceleration entry ``a_k`` of ``x_k`` is therefore one of:
+  needs the acceleration the applied ``u`` produced, ``qdd_k = (qd_{k+1} - qd_k) / tau``, known one
+  tick later; the GP *input* must be known when ``u`` is chosen and be the same quantity at
+  training and query time. The acceleration entry ``a_k`` of ``x_k`` is therefore one of:
 
   - ``accel_feature="filtered"`` (default): a causal first-order low-pass (cut-off
-    ``accel_cutoff_hz``) of the measured accelerations up to the interval that *ended* at tick
-    ``k``, i.e. the smoothed measured acceleration a device has when it decides ``u_k``. The
-    training pair ``(x_k, y_k)`` carries the filter state of tick ``k`` (before the label's own
-    interval is added), and the query at tick ``k + 1`` uses the state of tick ``k + 1``: the same
-    signal, one tick apart, as eq. (12) samples it.
-  - ``accel_feature="reference"``: ``qdd_ref_k`` at training and query time (the acceleration the
-    device is asked to produce; noise free, equal to the measured one once tracking is good).
-  - ``accel_cutoff_hz=None`` with ``"filtered"`` uses the raw last measured acceleration.
+    ``accel_cutoff_hz``; ``None``: the raw last measurement) of the measured accelerations up to
+    the interval that *ended* at tick ``k``. The pair ``(x_k, y_k)`` carries the filter state of
+    tick ``k`` (before the label's own interval is added), the query at ``k + 1`` the state of
+    ``k + 1``: the same signal, one tick apart, as eq. (12) samples it.
+  - ``accel_feature="reference"``: ``qdd_ref_k`` at training and query time (noise free).
 
   The label always uses the measured acceleration of the interval, so eq. (10) holds exactly.
-* **How ``t`` enters.** ``t`` is the time since the start of the current run in seconds, so one
-  model learned over a run of one participant represents within-run changes such as fatigue
-  (paper 1 Remark 1). Inputs are affinely scaled by fixed, user-given per-dimension
-  ``input_scale`` (a-priori length scales in physical units) before they reach the GP, so that one
-  initial length scale (1) fits all dimensions and the hyperparameter box is set in multiples of
-  those physical scales.
+* **How ``t`` enters.** ``t`` is the time since the start of the run [s] (within-run changes such as
+  fatigue, paper 1 Remark 1). Inputs are divided by fixed per-dimension ``input_scale`` (a-priori
+  length scales in physical units), so one initial length scale (1) fits all dimensions.
 * **Predict-then-update.** :meth:`OnlineResidualLearner.step` first adds the training pair of the
-  previous tick, then predicts at the current tick, so a 200 Hz loop costs one update and one
-  prediction per tick; both are timed.
-* **Plausible range.** Bad measurements (wrong shape, NaN or inf anywhere, including a
-  non-finite ``y``) raise ``ValueError`` naming the argument. Finite outliers are rejected too,
-  so that one sample can never poison the model: a label with ``|y_j| > target_limit`` (default
-  1e4, in the units of ``u``: far above any human limb's force or torque and the envs' actuator
-  limits of at most 150 N; the study passes the actuator force limit, since the human force plus
-  the arm's inertial force cannot exceed what the device can resist without hitting its own
-  limit), a scaled input with ``|x_j| > input_limit`` (default 1000 length scales; the time entry
-  is exempt: it grows over a session and is only required to be finite and >= 0), or a
-  measured acceleration ``qdd`` outside that same input range (scaled like the acceleration
-  entry of ``x``; this keeps the acceleration filter, a convex combination of accepted
-  accelerations, inside the range, so one spike can never lock every later tick out). A rejected
-  sample raises ``ValueError``, is counted in ``num_rejected`` and leaves the model and the
-  acceleration filter untouched.
+  previous tick, then predicts at the current tick (one update and one prediction per tick, both
+  timed).
+* **Plausible range.** Bad measurements (wrong shape, NaN or inf anywhere, a non-finite ``y``)
+  raise ``ValueError`` naming the argument. Finite outliers are rejected too, so one sample can
+  never poison the model: a label with ``|y_j| > target_limit`` (default 1e4 in the units of ``u``;
+  the study passes the actuator force limit), a scaled input with ``|x_j| > input_limit`` (default
+  1000 length scales; the time entry only needs to be finite and >= 0), or a measured ``qdd``
+  outside that input range (scaled like the acceleration entry, so the filter, a convex
+  combination of accepted accelerations, stays inside it). A rejected sample raises
+  ``ValueError``, is counted in ``num_rejected`` and leaves the model and the filter untouched.
 """
 
 from __future__ import annotations
