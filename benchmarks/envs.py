@@ -81,9 +81,24 @@ def bench_mujoco(env_id: str, n: int) -> float:
     return n / (CLOCK() - t0)
 
 
+class _TimedPolicy(ObsPolicy):
+    """:class:`ObsPolicy` that reads the clocks once, after the first env reset (the timing starts there)."""
+
+    starts: tuple[float, float] | None = None
+
+    def reset(self, seed: int | None = None) -> None:
+        super().reset(seed)
+        if self.starts is None:
+            self.starts = (time.process_time(), time.perf_counter())
+
+    def elapsed(self) -> tuple[float, float]:
+        """``(CPU seconds, wall seconds)`` since the first reset."""
+        return time.process_time() - self.starts[0], time.perf_counter() - self.starts[1]  # type: ignore[index]
+
+
 def bench_env(env_id: str, n: int, policy: str | None) -> float:
     """Control steps per second of ``n`` steps through :func:`rehyb_torch.control.run_episode` (a new
-    episode, seeded with the steps so far, whenever one ends)."""
+    episode, seeded with the steps so far, whenever one ends; the first reset is not timed)."""
     env = gym.make(env_id)
     u = env.unwrapped
     ctrl = None
@@ -93,22 +108,22 @@ def bench_env(env_id: str, n: int, policy: str | None) -> float:
     elif policy == "fl":
         ctrl = FeedbackLinearization(u.dynamics, 400.0, 1.0, u_max=u.u_max)
     zero = np.zeros(env.action_space.shape, dtype=np.float32)
-    pol = ObsPolicy(ctrl if ctrl is not None else (lambda obs: zero))
-    steps, t0 = 0, CLOCK()
+    pol = _TimedPolicy(ctrl if ctrl is not None else (lambda obs: zero))
+    steps = 0
     while steps < n:
         steps += run_episode(env, pol, seed=steps, max_steps=n - steps).length
-    return steps / (CLOCK() - t0)
+    cpu, wall = pol.elapsed()
+    return steps / (cpu if CLOCK is time.process_time else wall)
 
 
 def manipulandum_rtf() -> tuple[float, float, float, bool]:
-    """(CPU-time RTF, wall-clock RTF, simulated seconds, failure) of one full five-lap run."""
+    """(CPU-time RTF, wall-clock RTF, simulated seconds, failure) of one full five-lap run (reset not timed)."""
     env = gym.make("rehyb/Manipulandum-v0", control_rate=200.0)
     u = env.unwrapped
     g = GAINS_TABLE_I["tuned"]
-    pol = ObsPolicy(CTCPD(u.dynamics, g.kp, g.kd, u_max=u.u_max))
-    t0, c0 = time.perf_counter(), time.process_time()
+    pol = _TimedPolicy(CTCPD(u.dynamics, g.kp, g.kd, u_max=u.u_max))
     res = run_episode(env, pol, seed=0)
-    cpu, wall = time.process_time() - c0, time.perf_counter() - t0
+    cpu, wall = pol.elapsed()
     return u.time / cpu, u.time / wall, u.time, bool(res.final_info["failure"])
 
 
