@@ -44,11 +44,9 @@ class TwoLinkArmEnv(RehybMujocoEnv):
         rad/s, rad/s^2, s).
 
     Rewards:
-        ``r = reward_alive + reward_tracking + reward_effort + reward_failure`` (all four in ``info``):
-        ``c_max = tracking_cap + effort_weight d`` for staying alive, minus the tracking error
-        ``min(||q - q_ref|| / error_scale, tracking_cap)``, minus ``effort_weight ||u / u_max||^2``,
-        and ``-(failure_penalty + N c_max)`` if the state turns non-finite (the arm has no safety
-        limits), so a failed run scores below every completed one (:mod:`rehyb_envs.base`).
+        ``r = reward_alive + reward_tracking + reward_effort + reward_failure`` (all four in ``info``;
+        equations in :mod:`rehyb_envs.base`; the failure term only when the state turns non-finite,
+        the arm has no safety limits): a failed run scores below every completed one.
 
     Episode end:
         ``terminated`` only when the state turns non-finite (no joint limits); ``truncated`` after
