@@ -100,8 +100,8 @@ class FourierReference(Reference):
         self.fit_error = float(np.max(np.linalg.norm(fit - x, axis=1)))
         """Largest distance between the Fourier curve and the given samples (same units as samples)."""
 
-    def curve(self, phi: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """``P(phi), P'(phi), P''(phi)``, each ``[d]``."""
+    def curve(self, phi: float | np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``P(phi), P'(phi), P''(phi)``, each ``[d]`` (``phi [T, 1]``: each ``[T, d]``)."""
         kp = self._k * phi
         c, s = np.cos(kp), np.sin(kp)
         p = self._a0 + c @ self._a + s @ self._b
@@ -130,11 +130,7 @@ class FourierReference(Reference):
     def sample(self, times: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Vectorised evaluation: ``times [T] -> q, qd, qdd`` each ``[T, d]``."""
         ph = np.array([self.phase(float(t)) for t in np.asarray(times, dtype=np.float64).ravel()])
-        kp = ph[:, :1] * self._k[None, :]
-        c, s = np.cos(kp), np.sin(kp)
-        p = self._a0 + c @ self._a + s @ self._b
-        dp = -s @ self._ka + c @ self._kb
-        ddp = -c @ self._kka - s @ self._kkb
+        p, dp, ddp = self.curve(ph[:, :1])
         dphi, ddphi = ph[:, 1:2], ph[:, 2:3]
         return p, dp * dphi, ddp * dphi * dphi + dp * ddphi
 
