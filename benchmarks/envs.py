@@ -4,7 +4,8 @@ Measures, in one run and on one core (``torch.set_num_threads(1)``):
 
 * ``mujoco_steps_per_s``: raw ``mujoco.mj_step`` device steps per second for each env's model;
 * ``env_steps_per_s``: ``gymnasium.make(id)`` control steps per second with a zero action (the
-  full env: participant, reference, reward, info, wrappers);
+  full env: participant, reference, reward, info, wrappers), driven by
+  ``rehyb_torch.control.run_episode`` (the driver of every experiment, its cost included);
 * ``policy_env_steps_per_s``: the same with the model-based policy in the loop (CTC+PD on the
   manipulandum and the two-link arm, feedback linearisation on the exo arm);
 * ``manipulandum_realtime_factor``: simulated seconds per wall-clock second of the manipulandum
@@ -53,7 +54,7 @@ import torch
 import rehyb_envs
 from rehyb_envs.base import ASSETS
 from rehyb_envs.two_link_arm import TWO_LINK_PARAMS
-from rehyb_torch.control import CTCPD, GAINS_TABLE_I, FeedbackLinearization
+from rehyb_torch.control import CTCPD, GAINS_TABLE_I, FeedbackLinearization, ObsPolicy, run_episode
 from rehyb_torch.dynamics import ChainDynamics, PlanarTwoLink
 
 CLOCK = time.process_time
@@ -80,10 +81,26 @@ def bench_mujoco(env_id: str, n: int) -> float:
     return n / (CLOCK() - t0)
 
 
+class _TimedPolicy(ObsPolicy):
+    """:class:`ObsPolicy` that reads the clocks once, after the first env reset (the timing starts there)."""
+
+    starts: tuple[float, float] | None = None
+
+    def reset(self, seed: int | None = None) -> None:
+        super().reset(seed)
+        if self.starts is None:
+            self.starts = (time.process_time(), time.perf_counter())
+
+    def elapsed(self) -> tuple[float, float]:
+        """``(CPU seconds, wall seconds)`` since the first reset."""
+        return time.process_time() - self.starts[0], time.perf_counter() - self.starts[1]  # type: ignore[index]
+
+
 def bench_env(env_id: str, n: int, policy: str | None) -> float:
+    """Control steps per second of ``n`` steps through :func:`rehyb_torch.control.run_episode` (a new
+    episode, seeded with the steps so far, whenever one ends; the first reset is not timed)."""
     env = gym.make(env_id)
     u = env.unwrapped
-    obs, _ = env.reset(seed=0)
     ctrl = None
     if policy == "ctc":
         g = GAINS_TABLE_I["tuned"]
@@ -91,28 +108,23 @@ def bench_env(env_id: str, n: int, policy: str | None) -> float:
     elif policy == "fl":
         ctrl = FeedbackLinearization(u.dynamics, 400.0, 1.0, u_max=u.u_max)
     zero = np.zeros(env.action_space.shape, dtype=np.float32)
-    steps, t0 = 0, CLOCK()
+    pol = _TimedPolicy(ctrl if ctrl is not None else (lambda obs: zero))
+    steps = 0
     while steps < n:
-        obs, _, term, trunc, _ = env.step(ctrl.act(obs) if ctrl is not None else zero)
-        steps += 1
-        if term or trunc:
-            obs, _ = env.reset(seed=steps)
-    return steps / (CLOCK() - t0)
+        steps += run_episode(env, pol, seed=steps, max_steps=n - steps).length
+    cpu, wall = pol.elapsed()
+    return steps / (cpu if CLOCK is time.process_time else wall)
 
 
 def manipulandum_rtf() -> tuple[float, float, float, bool]:
-    """(CPU-time RTF, wall-clock RTF, simulated seconds, failure) of one full five-lap run."""
+    """(CPU-time RTF, wall-clock RTF, simulated seconds, failure) of one full five-lap run (reset not timed)."""
     env = gym.make("rehyb/Manipulandum-v0", control_rate=200.0)
     u = env.unwrapped
     g = GAINS_TABLE_I["tuned"]
-    ctrl = CTCPD(u.dynamics, g.kp, g.kd, u_max=u.u_max)
-    obs, _ = env.reset(seed=0)
-    done, t0, c0 = False, time.perf_counter(), time.process_time()
-    while not done:
-        obs, _, term, trunc, info = env.step(ctrl.act(obs))
-        done = term or trunc
-    cpu, wall = time.process_time() - c0, time.perf_counter() - t0
-    return u.time / cpu, u.time / wall, u.time, bool(info["failure"])
+    pol = _TimedPolicy(CTCPD(u.dynamics, g.kp, g.kd, u_max=u.u_max))
+    res = run_episode(env, pol, seed=0)
+    cpu, wall = pol.elapsed()
+    return u.time / cpu, u.time / wall, u.time, bool(res.final_info["failure"])
 
 
 def bench_dynamics(batch: int, min_time: float) -> dict[str, float]:

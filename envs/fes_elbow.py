@@ -120,23 +120,11 @@ class FESElbowEnv(_NormalisedSpec, gym.Env):
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 25}
 
-    def __init__(
-        self,
-        muscle: MuscleParams | dict | None = None,
-        patient_seed: int | None = None,
-        control_rate: float = 50.0,
-        session_duration: float = 180.0,
-        stim_max: float = 60.0,
-        ref_center: float = 0.95,
-        ref_amplitude: float = 0.6,
-        ref_period: float = 6.0,
-        obs_noise: tuple[float, float] = (0.002, 0.01),
-        qdd_noise: float = 0.1,
-        effort_weight: float = 0.01,
-        error_scale: float = 0.1,
-        obs_dtype: Any = np.float64,
-        render_mode: str | None = None,
-    ) -> None:
+    def __init__(self, muscle: MuscleParams | dict | None = None, patient_seed: int | None = None,
+                 control_rate: float = 50.0, session_duration: float = 180.0, stim_max: float = 60.0,
+                 ref_center: float = 0.95, ref_amplitude: float = 0.6, ref_period: float = 6.0,
+                 obs_noise: tuple[float, float] = (0.002, 0.01), qdd_noise: float = 0.1, effort_weight: float = 0.01,
+                 error_scale: float = 0.1, obs_dtype: Any = np.float64, render_mode: str | None = None) -> None:
         super().__init__()
         if muscle is None:
             muscle = sample_muscle_params(patient_seed) if patient_seed is not None else MuscleParams()
@@ -161,10 +149,8 @@ class FESElbowEnv(_NormalisedSpec, gym.Env):
                 raise ValueError(f"{name} must be a positive finite number, got {v}")
         lo, hi = self.model.jnt_range[0]
         if not (ref_amplitude >= 0.0 and lo <= ref_center - ref_amplitude and ref_center + ref_amplitude <= hi):
-            raise ValueError(
-                f"reference ref_center +- ref_amplitude must lie in the joint range [{lo}, {hi}] rad, "
-                f"got {ref_center} +- {ref_amplitude}"
-            )
+            raise ValueError(f"reference ref_center +- ref_amplitude must lie in the joint range [{lo}, {hi}] rad, "
+                             f"got {ref_center} +- {ref_amplitude}")
         if len(obs_noise) != 2 or any((not math.isfinite(s)) or s < 0.0 for s in obs_noise):
             raise ValueError(f"obs_noise must be two finite stds >= 0 (angle, velocity), got {obs_noise}")
         if not (math.isfinite(qdd_noise) and qdd_noise >= 0.0):
@@ -308,23 +294,11 @@ class FESElbowEnv(_NormalisedSpec, gym.Env):
         t = self.time
         q_ref, qd_ref, qdd_ref = (float(v) for v in self.reference(t))
         err = float(self.data.qpos[0]) - q_ref
-        return {
-            "tracking_error": abs(err),
-            "control_norm": abs(stim),
-            "participant_id": self.participant_id,
-            "failure": False,
-            "q_ref": q_ref,
-            "qd_ref": qd_ref,
-            "qdd_ref": qdd_ref,
-            "qdd": qdd,
-            "reward_tracking": -abs(err) / self.error_scale,
-            "reward_effort": -self.effort_weight * (stim / self.stim_max) ** 2,
-            "reward_failure": 0.0,
-            "u": np.array([stim]),
-            "stimulation": stim,
-            "action_clipped": clipped,
-            "time": t,
-        }
+        return {"tracking_error": abs(err), "control_norm": abs(stim), "participant_id": self.participant_id,
+                "failure": False, "q_ref": q_ref, "qd_ref": qd_ref, "qdd_ref": qdd_ref, "qdd": qdd,
+                "reward_tracking": -abs(err) / self.error_scale,
+                "reward_effort": -self.effort_weight * (stim / self.stim_max) ** 2, "reward_failure": 0.0,
+                "u": np.array([stim]), "stimulation": stim, "action_clipped": clipped, "time": t}
 
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict]:
         """Hold the stimulation ``action`` [mA] for one control interval (``n_substeps`` x 1 ms)."""

@@ -38,17 +38,8 @@ from typing import Any
 
 import numpy as np
 
-__all__ = [
-    "INTERMITTENT_BAND_HZ",
-    "STIFFNESS_RANGE",
-    "TASK_BAND_HZ",
-    "acceptance_summary",
-    "force_vs_cocontraction",
-    "interaction_cost_us",
-    "low_gain_completion",
-    "stiffness_at_150ms",
-    "tracking_error_peak_hz",
-]
+__all__ = ["INTERMITTENT_BAND_HZ", "STIFFNESS_RANGE", "TASK_BAND_HZ", "acceptance_summary", "force_vs_cocontraction",
+           "interaction_cost_us", "low_gain_completion", "stiffness_at_150ms", "tracking_error_peak_hz"]
 
 STIFFNESS_RANGE = (100.0, 1500.0)
 """Documented endpoint stiffness range [N/m] for (a): a few hundred N/m along the weak and strong
@@ -122,17 +113,14 @@ def stiffness_at_150ms(p: Any, n_directions: int = 8, step: float = 0.01, hold_t
 
 
 def _rollout(env: Any, policy: Any, seed: int) -> dict:
-    obs, info = env.reset(seed=seed)
-    q, e, fh = [], [], []
-    done = False
-    while not done:
-        obs, _, term, trunc, info = env.step(policy(obs))
-        done = term or trunc
-        q.append(obs[:2].copy())
-        e.append(obs[:2] - obs[4:6])
-        fh.append(-info["human_force"])
-    return {"q": np.array(q), "e": np.array(e), "f_h": np.array(fh), "failure": bool(info["failure"]),
-            "t_end": float(info["time"]), "duration": float(env.unwrapped.reference.duration)}
+    from rehyb_torch.control import ObsPolicy, run_episode
+
+    res = run_episode(env, ObsPolicy(policy), seed=seed, keep_trace=True)
+    obs = [tr.next_obs for tr in res.transitions]  # type: ignore[union-attr]
+    return {"q": np.array([o[:2] for o in obs]), "e": np.array([o[:2] - o[4:6] for o in obs]),
+            "f_h": np.array([-tr.info["human_force"] for tr in res.transitions]),  # type: ignore[union-attr]
+            "failure": bool(res.final_info["failure"]), "t_end": float(res.final_info["time"]),
+            "duration": float(env.unwrapped.reference.duration)}
 
 
 def _welch(e: np.ndarray, dt: float, nseg: int) -> tuple[np.ndarray, np.ndarray]:

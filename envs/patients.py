@@ -185,19 +185,9 @@ from typing import ClassVar, Literal
 import numpy as np
 import torch
 
-__all__ = [
-    "MODELS",
-    "HumanState",
-    "IntermittentParticipant",
-    "IntermittentState",
-    "Participant",
-    "make_joint_participants",
-    "make_participants",
-    "no_participant",
-    "quintic",
-    "surrogate_participant",
-    "with_change",
-]
+__all__ = ["MODELS", "HumanState", "IntermittentParticipant", "IntermittentState", "Participant",
+           "make_joint_participants", "make_participants", "no_participant", "quintic", "surrogate_participant",
+           "with_change"]
 
 MODELS = ("intermittent", "legacy")
 """Participant models of :func:`make_participants` / :func:`surrogate_participant` (first: default)."""
@@ -217,8 +207,49 @@ class HumanState:
         return HumanState(self.f_vol.copy(), hist, None if self.drift is None else self.drift.copy())
 
 
+class _ParticipantBase:
+    """What both participant models share: range validation, ``dof``, ``as_dict``, ``describe``,
+    ``initial_state`` and the gradual fatigue ``a(t) = a_min + (1 - a_min) exp(-t / T_fat)``
+    (dataclass fields of the subclasses: ``participant_id``, ``rest_position``, ``feedback``,
+    ``fatigue_min``, ``fatigue_time``, ...)."""
+
+    _state_type: ClassVar[type] = HumanState
+
+    def _validate(self, checks: dict[str, bool]) -> None:
+        """Raise ``ValueError`` naming the first parameter whose check fails or that is not finite,
+        or a ``feedback`` other than ``"angle"`` / ``"full"``."""
+        for name, ok in checks.items():
+            v = getattr(self, name)
+            if not (ok and math.isfinite(v)):
+                raise ValueError(f"{name} out of range or not finite: {v}")
+        if self.feedback not in ("angle", "full"):  # type: ignore[attr-defined]
+            raise ValueError(f"feedback must be 'angle' or 'full', got {self.feedback!r}")  # type: ignore[attr-defined]
+
+    @property
+    def dof(self) -> int:
+        return len(self.rest_position)  # type: ignore[attr-defined]
+
+    def as_dict(self) -> dict:
+        """All parameters as a plain dict (JSON-serialisable)."""
+        d = asdict(self)  # type: ignore[call-overload]
+        d["rest_position"] = list(self.rest_position)  # type: ignore[attr-defined]
+        return d
+
+    def describe(self) -> str:
+        """One line per parameter, for printing each participant's parameters."""
+        return "\n".join(f"{k:>22s}: {v}" for k, v in self.as_dict().items())
+
+    def initial_state(self) -> HumanState:
+        """Zero volitional force ``[d]``, zero drift (``[1]`` radial for ``"angle"``, else ``[d]``)."""
+        return self._state_type(np.zeros(self.dof), drift=np.zeros(1 if self.feedback == "angle" else self.dof))  # type: ignore[attr-defined]
+
+    def fatigue(self, t: float) -> float:
+        """Volitional capacity ``a(t) in [a_min, 1]``."""
+        return self.fatigue_min + (1.0 - self.fatigue_min) * math.exp(-t / self.fatigue_time)  # type: ignore[attr-defined]
+
+
 @dataclass(frozen=True)
-class Participant:
+class Participant(_ParticipantBase):
     """The LEGACY participant model (``model = "legacy"``, unchanged; module docstring, last part).
 
     Units are SI in the env's joint coordinates (m and N for the manipulandum; rad and N m in
@@ -262,36 +293,10 @@ class Participant:
             "arm_mass": self.arm_mass >= 0, "drift_std": self.drift_std >= 0, "drift_time": self.drift_time > 0,
             "compensation": 0 <= self.compensation <= 1,
         }
-        for name, ok in checks.items():
-            v = getattr(self, name)
-            if not (ok and math.isfinite(v)):
-                raise ValueError(f"{name} out of range or not finite: {v}")
-        if self.feedback not in ("angle", "full"):
-            raise ValueError(f"feedback must be 'angle' or 'full', got {self.feedback!r}")
+        self._validate(checks)
         if self.feedback == "angle" and len(self.rest_position) != 2:
             raise ValueError("feedback='angle' needs a planar participant: rest_position must have 2 entries")
         object.__setattr__(self, "_rest", np.asarray(self.rest_position, dtype=np.float64))
-
-    @property
-    def dof(self) -> int:
-        return len(self.rest_position)
-
-    def as_dict(self) -> dict:
-        """All parameters as a plain dict (JSON-serialisable)."""
-        d = asdict(self)
-        d["rest_position"] = list(self.rest_position)
-        return d
-
-    def describe(self) -> str:
-        """One line per parameter, for printing each participant's parameters."""
-        return "\n".join(f"{k:>22s}: {v}" for k, v in self.as_dict().items())
-
-    def initial_state(self) -> HumanState:
-        return HumanState(np.zeros(self.dof), drift=np.zeros(1 if self.feedback == "angle" else self.dof))
-
-    def fatigue(self, t: float) -> float:
-        """Volitional capacity ``a(t) in [a_min, 1]``."""
-        return self.fatigue_min + (1.0 - self.fatigue_min) * math.exp(-t / self.fatigue_time)
 
     def perceived_position(self, q: np.ndarray, q_ref: np.ndarray, drift: np.ndarray | None = None) -> np.ndarray:
         """``p_hat``: what the participant believes their position is, ``[d]``.
@@ -406,7 +411,7 @@ def quintic(x0: float, v0: float, a0: float, x1: float, v1: float, a1: float, T:
 
 
 @dataclass(frozen=True)
-class IntermittentParticipant:
+class IntermittentParticipant(_ParticipantBase):
     """Intermittent-control participant with hand impedance (see the module docstring for the
     model, the equations and the parameter ranges). Planar (2 axes), SI units: m, N, s.
 
@@ -414,6 +419,7 @@ class IntermittentParticipant:
     """
 
     model: ClassVar[str] = "intermittent"
+    _state_type: ClassVar[type] = IntermittentState
 
     participant_id: str
     # perception and prediction
@@ -477,12 +483,7 @@ class IntermittentParticipant:
             "fatigue_min": 0 < self.fatigue_min <= 1, "fatigue_time": self.fatigue_time > 0,
             "arm_mass": self.arm_mass >= 0,
         }
-        for name, ok in checks.items():
-            v = getattr(self, name)
-            if not (ok and math.isfinite(v)):
-                raise ValueError(f"{name} out of range or not finite: {v}")
-        if self.feedback not in ("angle", "full"):
-            raise ValueError(f"feedback must be 'angle' or 'full', got {self.feedback!r}")
+        self._validate(checks)
         if len(self.rest_position) != 2 or not all(math.isfinite(float(v)) for v in self.rest_position):
             raise ValueError(f"rest_position must be 2 finite numbers [m] (planar participant), got {self.rest_position!r}")
         if self.change_kind is not None:
@@ -500,34 +501,22 @@ class IntermittentParticipant:
         object.__setattr__(self, "_rest", np.asarray(self.rest_position, dtype=np.float64))
 
     @property
-    def dof(self) -> int:
-        return 2
-
-    @property
     def stiffness_matrix(self) -> np.ndarray:
         """Baseline endpoint stiffness ``K [2, 2]`` [N/m] (no co-contraction, full capacity)."""
         kxx, kxy, kyy = self._K  # type: ignore[attr-defined]
         return np.array([[kxx, kxy], [kxy, kyy]])
 
     def as_dict(self) -> dict:
-        """All parameters as a plain dict (JSON-serialisable; ``change_time`` inf -> None)."""
-        d = asdict(self)
-        d["rest_position"] = list(self.rest_position)
+        """All parameters as a plain dict (JSON-serialisable; ``model`` added, ``change_time`` inf -> None)."""
+        d = super().as_dict()
         d["model"] = self.model
         if not math.isfinite(d["change_time"]):
             d["change_time"] = None
         return d
 
-    def describe(self) -> str:
-        """One line per parameter, for printing each participant's parameters."""
-        return "\n".join(f"{k:>22s}: {v}" for k, v in self.as_dict().items())
-
-    def initial_state(self) -> IntermittentState:
-        return IntermittentState(np.zeros(2), drift=np.zeros(1 if self.feedback == "angle" else 2))
-
     def fatigue(self, t: float) -> float:
         """Volitional capacity ``a(t)`` (gradual fatigue times a ``"fatigue_step"`` change)."""
-        a = self.fatigue_min + (1.0 - self.fatigue_min) * math.exp(-t / self.fatigue_time)
+        a = super().fatigue(t)
         if self.change_kind == "fatigue_step" and t >= self.change_time:
             a *= 1.0 - self.change_magnitude
         return a
@@ -765,41 +754,24 @@ def make_participants(n: int, seed: int = 0, population: Literal["healthy", "imp
             ks, vth = _u(g, 0.0, 2.0), _u(g, 0.10, 0.20)
         else:
             ks, vth = _u(g, 10.0, 40.0), _u(g, 0.03, 0.08)
-        out.append(IntermittentParticipant(
-            participant_id=f"P{i + 1:02d}",
-            visual_delay=_u(g, 0.12, 0.20),
-            radial_gain=_n(g, 1.0, 0.15, 0.6, 1.4),
-            proprio_weight=_u(g, 0.3, 1.0),
-            drift_std=_u(g, 0.01, 0.04),
-            drift_time=_u(g, 30.0, 120.0),
-            refractory=_u(g, 0.17, 0.55),
-            deadzone=_u(g, 0.005, 0.009),
-            submovement_time=_u(g, 0.25, 0.45),
-            estimate_time=_u(g, 0.3, 0.7),
-            stiffness=_u(g, 300.0, 700.0),
-            stiffness_ratio=_u(g, 1.5, 3.0),
-            stiffness_angle=math.radians(_u(g, 60.0, 120.0)),
-            damping_ratio=_u(g, 0.03, 0.08),
-            cocontraction_max=_u(g, 0.5, 1.5),
-            cocontraction_error=_u(g, 0.01, 0.03),
-            cocontraction_force=_u(g, 10.0, 30.0),
-            cocontraction_time=_u(g, 0.10, 0.30),
-            yield_rate=_u(g, 0.2, 2.0),
-            max_force=_u(g, 20.0, 40.0),
-            activation_time=_u(g, 0.04, 0.08),
-            noise_base=_u(g, 0.1, 0.5),
-            noise_cv=_u(g, 0.02, 0.05),
-            compensation=_u(g, 0.5, 1.0),
-            passive_stiffness=_u(g, 10.0, 50.0),
-            passive_damping=_u(g, 2.0, 8.0),
-            rest_position=(_n(g, 0.0, 0.02, -0.06, 0.06), _n(g, 0.0, 0.02, -0.06, 0.06)),
-            spasticity_gain=ks,
-            spasticity_threshold=vth,
-            fatigue_min=_u(g, 0.6, 0.9),
-            fatigue_time=_u(g, 60.0, 300.0),
-            arm_mass=_u(g, 1.0, 2.5),
-            feedback=feedback,
-        ))
+        out.append(IntermittentParticipant(participant_id=f"P{i + 1:02d}", visual_delay=_u(g, 0.12, 0.20),
+                                           radial_gain=_n(g, 1.0, 0.15, 0.6, 1.4), proprio_weight=_u(g, 0.3, 1.0),
+                                           drift_std=_u(g, 0.01, 0.04), drift_time=_u(g, 30.0, 120.0),
+                                           refractory=_u(g, 0.17, 0.55), deadzone=_u(g, 0.005, 0.009),
+                                           submovement_time=_u(g, 0.25, 0.45), estimate_time=_u(g, 0.3, 0.7),
+                                           stiffness=_u(g, 300.0, 700.0), stiffness_ratio=_u(g, 1.5, 3.0),
+                                           stiffness_angle=math.radians(_u(g, 60.0, 120.0)),
+                                           damping_ratio=_u(g, 0.03, 0.08), cocontraction_max=_u(g, 0.5, 1.5),
+                                           cocontraction_error=_u(g, 0.01, 0.03), cocontraction_force=_u(g, 10.0, 30.0),
+                                           cocontraction_time=_u(g, 0.10, 0.30), yield_rate=_u(g, 0.2, 2.0),
+                                           max_force=_u(g, 20.0, 40.0), activation_time=_u(g, 0.04, 0.08),
+                                           noise_base=_u(g, 0.1, 0.5), noise_cv=_u(g, 0.02, 0.05),
+                                           compensation=_u(g, 0.5, 1.0), passive_stiffness=_u(g, 10.0, 50.0),
+                                           passive_damping=_u(g, 2.0, 8.0),
+                                           rest_position=(_n(g, 0.0, 0.02, -0.06, 0.06), _n(g, 0.0, 0.02, -0.06, 0.06)),
+                                           spasticity_gain=ks, spasticity_threshold=vth, fatigue_min=_u(g, 0.6, 0.9),
+                                           fatigue_time=_u(g, 60.0, 300.0), arm_mass=_u(g, 1.0, 2.5),
+                                           feedback=feedback))
     return out
 
 
@@ -813,29 +785,15 @@ def _make_legacy(n: int, seed: int, population: str, dof: int, feedback: str) ->
             ks, vth = _u(g, 0.0, 2.0), _u(g, 0.10, 0.20)
         else:
             ks, vth = _u(g, 10.0, 40.0), _u(g, 0.03, 0.08)
-        out.append(Participant(
-            participant_id=f"P{i + 1:02d}",
-            vol_stiffness=kv,
-            vol_damping=_u(g, 0.15, 0.30) * kv,
-            radial_gain=_n(g, 1.0, 0.15, 0.6, 1.4),
-            proprio_weight=_u(g, 0.3, 1.0),
-            passive_stiffness=_u(g, 10.0, 50.0),
-            passive_damping=_u(g, 2.0, 8.0),
-            rest_position=tuple(_n(g, 0.0, 0.02, -0.06, 0.06) for _ in range(dof)),
-            spasticity_gain=ks,
-            spasticity_threshold=vth,
-            fatigue_min=_u(g, 0.6, 0.9),
-            fatigue_time=_u(g, 60.0, 300.0),
-            max_force=_u(g, 20.0, 40.0),
-            activation_time=_u(g, 0.04, 0.08),
-            noise_std=_u(g, 0.2, 1.0),
-            delay=_u(g, 0.04, 0.10),
-            drift_std=_u(g, 0.01, 0.04),
-            drift_time=_u(g, 30.0, 120.0),
-            arm_mass=_u(g, 1.0, 2.5),
-            compensation=_u(g, 0.5, 1.0),
-            feedback=feedback,
-        ))
+        out.append(Participant(participant_id=f"P{i + 1:02d}", vol_stiffness=kv, vol_damping=_u(g, 0.15, 0.30) * kv,
+                               radial_gain=_n(g, 1.0, 0.15, 0.6, 1.4), proprio_weight=_u(g, 0.3, 1.0),
+                               passive_stiffness=_u(g, 10.0, 50.0), passive_damping=_u(g, 2.0, 8.0),
+                               rest_position=tuple(_n(g, 0.0, 0.02, -0.06, 0.06) for _ in range(dof)),
+                               spasticity_gain=ks, spasticity_threshold=vth, fatigue_min=_u(g, 0.6, 0.9),
+                               fatigue_time=_u(g, 60.0, 300.0), max_force=_u(g, 20.0, 40.0),
+                               activation_time=_u(g, 0.04, 0.08), noise_std=_u(g, 0.2, 1.0), delay=_u(g, 0.04, 0.10),
+                               drift_std=_u(g, 0.01, 0.04), drift_time=_u(g, 30.0, 120.0), arm_mass=_u(g, 1.0, 2.5),
+                               compensation=_u(g, 0.5, 1.0), feedback=feedback))
     return out
 
 

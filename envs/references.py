@@ -27,14 +27,8 @@ from typing import Sequence
 
 import numpy as np
 
-__all__ = [
-    "Reference",
-    "FourierReference",
-    "SineReference",
-    "rounded_rectangle",
-    "rounded_rectangle_path",
-    "ellipse_joint_reference",
-]
+__all__ = ["Reference", "FourierReference", "SineReference", "rounded_rectangle", "rounded_rectangle_path",
+           "ellipse_joint_reference"]
 
 
 class Reference:
@@ -106,8 +100,8 @@ class FourierReference(Reference):
         self.fit_error = float(np.max(np.linalg.norm(fit - x, axis=1)))
         """Largest distance between the Fourier curve and the given samples (same units as samples)."""
 
-    def curve(self, phi: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """``P(phi), P'(phi), P''(phi)``, each ``[d]``."""
+    def curve(self, phi: float | np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``P(phi), P'(phi), P''(phi)``, each ``[d]`` (``phi [T, 1]``: each ``[T, d]``)."""
         kp = self._k * phi
         c, s = np.cos(kp), np.sin(kp)
         p = self._a0 + c @ self._a + s @ self._b
@@ -136,11 +130,7 @@ class FourierReference(Reference):
     def sample(self, times: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Vectorised evaluation: ``times [T] -> q, qd, qdd`` each ``[T, d]``."""
         ph = np.array([self.phase(float(t)) for t in np.asarray(times, dtype=np.float64).ravel()])
-        kp = ph[:, :1] * self._k[None, :]
-        c, s = np.cos(kp), np.sin(kp)
-        p = self._a0 + c @ self._a + s @ self._b
-        dp = -s @ self._ka + c @ self._kb
-        ddp = -c @ self._kka - s @ self._kkb
+        p, dp, ddp = self.curve(ph[:, :1])
         dphi, ddphi = ph[:, 1:2], ph[:, 2:3]
         return p, dp * dphi, ddp * dphi * dphi + dp * ddphi
 
@@ -156,17 +146,11 @@ def rounded_rectangle_path(half_width: float = 0.15, half_height: float = 0.10, 
         raise ValueError(f"corner_radius must be in (0, min(half_width, half_height)], got {r}")
     sx, sy, arc = 2 * (a - r), 2 * (b - r), 0.5 * math.pi * r
     # segments (counter-clockwise from the middle of the right edge)
-    segs = [
-        ("line", (a, 0.0), (0.0, 1.0), b - r),
-        ("arc", (a - r, b - r), 0.0, arc),
-        ("line", (a - r, b), (-1.0, 0.0), sx),
-        ("arc", (-a + r, b - r), 0.5 * math.pi, arc),
-        ("line", (-a, b - r), (0.0, -1.0), sy),
-        ("arc", (-a + r, -b + r), math.pi, arc),
-        ("line", (-a + r, -b), (1.0, 0.0), sx),
-        ("arc", (a - r, -b + r), 1.5 * math.pi, arc),
-        ("line", (a, -b + r), (0.0, 1.0), b - r),
-    ]
+    segs = [("line", (a, 0.0), (0.0, 1.0), b - r), ("arc", (a - r, b - r), 0.0, arc),
+            ("line", (a - r, b), (-1.0, 0.0), sx), ("arc", (-a + r, b - r), 0.5 * math.pi, arc),
+            ("line", (-a, b - r), (0.0, -1.0), sy), ("arc", (-a + r, -b + r), math.pi, arc),
+            ("line", (-a + r, -b), (1.0, 0.0), sx), ("arc", (a - r, -b + r), 1.5 * math.pi, arc),
+            ("line", (a, -b + r), (0.0, 1.0), b - r)]
     total = sum(s[3] for s in segs)
     out = np.empty((n, 2))
     for i, s in enumerate(np.arange(n) * total / n):

@@ -43,20 +43,8 @@ from typing import Any
 
 import numpy as np
 
-__all__ = [
-    "ALGOS",
-    "EVAL_POOL_SEED",
-    "STUDY_SEED",
-    "TRAIN_POOL_SEED",
-    "LoadedPolicy",
-    "TrainResult",
-    "crash_policy",
-    "evaluate_controller",
-    "load_policy",
-    "make_training_env",
-    "plot_learning_curve",
-    "train_policy",
-]
+__all__ = ["ALGOS", "EVAL_POOL_SEED", "STUDY_SEED", "TRAIN_POOL_SEED", "LoadedPolicy", "TrainResult", "crash_policy",
+           "evaluate_controller", "load_policy", "make_training_env", "plot_learning_curve", "train_policy"]
 
 TRAIN_POOL_SEED = 200
 """Seed of the RL training participant pools (``make_participants(n, seed=200)``)."""
@@ -195,17 +183,9 @@ def train_policy(algo: str, residual: bool, train_participants: Sequence[Any], e
     """
     import torch
     from stable_baselines3 import PPO, SAC
-    from stable_baselines3.common.callbacks import (
-        CallbackList,
-        CheckpointCallback,
-        EvalCallback,
-    )
+    from stable_baselines3.common.callbacks import CallbackList, CheckpointCallback, EvalCallback
     from stable_baselines3.common.logger import configure
-    from stable_baselines3.common.vec_env import (
-        DummyVecEnv,
-        SubprocVecEnv,
-        VecNormalize,
-    )
+    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecNormalize
 
     if algo not in ALGOS:
         raise ValueError(f"algo must be one of {ALGOS}, got {algo!r}")
@@ -409,22 +389,6 @@ def crash_policy(env: Any) -> Callable[[np.ndarray], np.ndarray]:
     return lambda obs: high.copy()
 
 
-class _ObsPolicy:
-    """``act(obs)`` (or a callable ``obs -> action``) with an optional ``reset()`` as a
-    :class:`rehyb_torch.control.Policy`."""
-
-    def __init__(self, controller: Any) -> None:
-        self.controller = controller
-        self._act = getattr(controller, "act", None) or controller
-
-    def reset(self, seed: int | None = None) -> None:
-        if callable(getattr(self.controller, "reset", None)):
-            self.controller.reset()
-
-    def act(self, obs: np.ndarray, info: Mapping[str, Any]) -> np.ndarray:
-        return self._act(obs)
-
-
 def evaluate_controller(controller: Any, participants: Sequence[Any], seeds: Sequence[int], env_id: str = DEFAULT_ENV,
                         env_kwargs: Mapping[str, Any] | None = None) -> dict[str, Any]:
     """Run ``controller`` (``act(obs)`` or a callable; optional ``reset()``) once per participant and
@@ -435,9 +399,9 @@ def evaluate_controller(controller: Any, participants: Sequence[Any], seeds: Seq
 
     SAE is ``sum_k ||q_k - q_ref,k||`` over the control ticks of the run (as in the study)."""
     import rehyb_envs
-    from rehyb_torch.control import evaluate_policy
+    from rehyb_torch.control import ObsPolicy, evaluate_policy
 
-    policy = _ObsPolicy(controller)
+    policy = ObsPolicy(controller)
     kw = dict({"repetitions": 1} if env_kwargs is None else env_kwargs)
     runs = []
     for pi, part in enumerate(participants):

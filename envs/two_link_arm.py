@@ -44,21 +44,17 @@ class TwoLinkArmEnv(RehybMujocoEnv):
         rad/s, rad/s^2, s).
 
     Rewards:
-        ``r = reward_alive + reward_tracking + reward_effort + reward_failure`` (all four in ``info``):
-        ``c_max = tracking_cap + effort_weight d`` for staying alive, minus the tracking error
-        ``min(||q - q_ref|| / error_scale, tracking_cap)``, minus ``effort_weight ||u / u_max||^2``,
-        and ``-(failure_penalty + N c_max)`` if the state turns non-finite (the arm has no safety
-        limits), so a failed run scores below every completed one (:mod:`rehyb_envs.base`).
+        ``r = reward_alive + reward_tracking + reward_effort + reward_failure`` (all four in ``info``;
+        equations in :mod:`rehyb_envs.base`; the failure term only when the state turns non-finite,
+        the arm has no safety limits): a failed run scores below every completed one.
 
     Episode end:
         ``terminated`` only when the state turns non-finite (no joint limits); ``truncated`` after
         ``duration`` seconds (4 pi s: 12,566 steps at 1 kHz).
 
     Transition info:
-        Every ``step``'s ``info`` holds the finished transition (:mod:`rehyb_envs.base`): ``q_prev``,
-        ``qd_prev`` ``[2]`` the state the step started from, ``u`` ``[2]`` the torque applied over it
-        (after clipping) and ``qdd`` ``[2]`` the mean acceleration over it; the label of paper 1
-        eq. (12) is ``u - u_hat(q_prev, qd_prev, qdd)``.
+        ``q_prev``, ``qd_prev``, ``u`` (torque, after clipping), ``qdd`` ``[2]`` of the finished step, as
+        in :mod:`rehyb_envs.base` (paper 1 eq. (12) label ``u - u_hat(q_prev, qd_prev, qdd)``).
 
     Arguments:
         participant: ``None`` (no human) or a 2-DoF joint-space participant, or the JSON forms

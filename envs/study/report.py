@@ -24,30 +24,13 @@ from .metrics import ControllerSummary, moving_average
 
 __all__ = ["findings", "fmt", "plot_all", "write_json", "write_rows_csv", "write_summary_md"]
 
-LABELS = {
-    "low_gain": "low gain",
-    "high_gain": "high gain",
-    "gp": "GP",
-    "gp_fixed": "GP fixed hyp.",
-    "tuned_pd": "tuned PD",
-    "ppo": "PPO",
-    "sac": "SAC",
-    "ppo_residual": "PPO residual",
-    "sac_residual": "SAC residual",
-}
+LABELS = {"low_gain": "low gain", "high_gain": "high gain", "gp": "GP", "gp_fixed": "GP fixed hyp.",
+          "tuned_pd": "tuned PD", "ppo": "PPO", "sac": "SAC", "ppo_residual": "PPO residual",
+          "sac_residual": "SAC residual"}
 
 
-COLORS = {
-    "low_gain": "#1f77b4",
-    "high_gain": "#d62728",
-    "gp": "#2ca02c",
-    "gp_fixed": "#98df8a",
-    "tuned_pd": "#9467bd",
-    "ppo": "#ff7f0e",
-    "sac": "#8c564b",
-    "ppo_residual": "#ffbb78",
-    "sac_residual": "#c49c94",
-}
+COLORS = {"low_gain": "#1f77b4", "high_gain": "#d62728", "gp": "#2ca02c", "gp_fixed": "#98df8a", "tuned_pd": "#9467bd",
+          "ppo": "#ff7f0e", "sac": "#8c564b", "ppo_residual": "#ffbb78", "sac_residual": "#c49c94"}
 """One colour per controller, shared by every figure of the report."""
 
 SAE_DEFINITION = ("SAE (summed absolute error) = sum over the run's 200 Hz control ticks of the Cartesian position "
@@ -127,15 +110,9 @@ def _counts(s: ControllerSummary) -> str:
     return f"n={done}" + (f", {s.failures} failed" if s.failures else "")
 
 
-def plot_all(
-    out: Path,
-    study: Mapping[str, ControllerSummary],
-    surrogate: Mapping[str, ControllerSummary],
-    learning_curves: Mapping[str, Mapping[str, Sequence[float]]],
-    tuning: Sequence[Mapping[str, Any]],
-    traces: Mapping[str, Mapping[str, np.ndarray]],
-    rows: Sequence[Mapping[str, Any]],
-) -> list[str]:
+def plot_all(out: Path, study: Mapping[str, ControllerSummary], surrogate: Mapping[str, ControllerSummary],
+             learning_curves: Mapping[str, Mapping[str, Sequence[float]]], tuning: Sequence[Mapping[str, Any]],
+             traces: Mapping[str, Mapping[str, np.ndarray]], rows: Sequence[Mapping[str, Any]]) -> list[str]:
     """Write every PNG figure into ``out``; returns the file names."""
     files = []
     names = list(study.keys())
@@ -267,30 +244,18 @@ def findings(study: Mapping[str, ControllerSummary], gp_frac: float, gp_name: st
             f"max force {lab} {fmt(gp.max_force_mean)} N vs high gain {fmt(hi.max_force_mean)} N (ratio {fmt(ratio)})",
         ))
     if tu and gp:
-        out.append((
-            f"{lab}'s inter-subject spread is smaller than the tuned PD's",
-            bool(gp.inter_subject_std < tu.inter_subject_std),
-            f"inter-subject std {lab} {fmt(gp.inter_subject_std)} vs tuned PD {fmt(tu.inter_subject_std)}; "
-            f"intra-subject std {lab} {fmt(gp.intra_subject_std)} vs tuned PD {fmt(tu.intra_subject_std)}",
-        ))
+        out.append((f"{lab}'s inter-subject spread is smaller than the tuned PD's",
+                    bool(gp.inter_subject_std < tu.inter_subject_std),
+                    f"inter-subject std {lab} {fmt(gp.inter_subject_std)} vs tuned PD {fmt(tu.inter_subject_std)}; "
+                    f"intra-subject std {lab} {fmt(gp.intra_subject_std)} vs tuned PD {fmt(tu.intra_subject_std)}"))
     return out
 
 
-def write_summary_md(
-    path: Path,
-    *,
-    config: Mapping[str, Any],
-    study: Mapping[str, ControllerSummary],
-    surrogate: Mapping[str, ControllerSummary],
-    gp_frac: float,
-    gp_timing: Mapping[str, float],
-    rl_info: Mapping[str, Mapping[str, Any]],
-    tuning: Sequence[Mapping[str, Any]],
-    figures: Sequence[str],
-    notes: Sequence[str],
-    wall_s: float,
-    extra: Mapping[str, Any] | None = None,
-) -> None:
+def write_summary_md(path: Path, *, config: Mapping[str, Any], study: Mapping[str, ControllerSummary],
+                     surrogate: Mapping[str, ControllerSummary], gp_frac: float, gp_timing: Mapping[str, float],
+                     rl_info: Mapping[str, Mapping[str, Any]], tuning: Sequence[Mapping[str, Any]],
+                     figures: Sequence[str], notes: Sequence[str], wall_s: float,
+                     extra: Mapping[str, Any] | None = None) -> None:
     """Markdown summary: comparison table, surrogate table, findings, adaptation protocol, safety
     claim, learner diagnostics, RL and timing details (``extra``: the results dict of the run)."""
     extra = extra or {}
@@ -385,11 +350,9 @@ def write_summary_md(
     L += ["", "## LoG-GP timing per control tick", ""]
     L.append("| update+predict mean [us] | p50 [us] | p99 [us] | max [us] | ticks | 200 Hz budget [us] |")
     L.append("|---|---|---|---|---|---|")
-    L.append(
-        f"| {fmt(gp_timing.get('mean_us', float('nan')), 1)} | {fmt(gp_timing.get('p50_us', float('nan')), 1)} | "
-        f"{fmt(gp_timing.get('p99_us', float('nan')), 1)} | {fmt(gp_timing.get('max_us', float('nan')), 1)} | "
-        f"{gp_timing.get('ticks', 0)} | 5000 |"
-    )
+    L.append(f"| {fmt(gp_timing.get('mean_us', float('nan')), 1)} | {fmt(gp_timing.get('p50_us', float('nan')), 1)} | "
+             f"{fmt(gp_timing.get('p99_us', float('nan')), 1)} | {fmt(gp_timing.get('max_us', float('nan')), 1)} | "
+             f"{gp_timing.get('ticks', 0)} | 5000 |")
     L.append("")
     L.append("Timed with `time.perf_counter` around the LoG-GP update and prediction inside the loop, on a shared "
              "2-core CPU under load from other processes.")

@@ -84,19 +84,10 @@ class ExactGP(TransactionalLoad, nn.Module):
     _resizable_buffers = {"train_X": (0,), "train_Y": (0,)}  # [N, d], [N, p]: N follows the data
     _optional_state = ("checksum",)  # checkpoints written before the checksum existed still load
 
-    def __init__(
-        self,
-        input_dim: int,
-        output_dim: int = 1,
-        kernel: StationaryKernel | None = None,
-        noise_std: float | Tensor = 0.1,
-        mean: nn.Module | MeanFunction | None = None,
-        dtype: torch.dtype = torch.float64,
-        device: torch.device | str | None = None,
-        jitter: float | None = None,
-        max_jitter_tries: int = 6,
-        max_condition: float | None = None,
-    ) -> None:
+    def __init__(self, input_dim: int, output_dim: int = 1, kernel: StationaryKernel | None = None,
+                 noise_std: float | Tensor = 0.1, mean: nn.Module | MeanFunction | None = None,
+                 dtype: torch.dtype = torch.float64, device: torch.device | str | None = None,
+                 jitter: float | None = None, max_jitter_tries: int = 6, max_condition: float | None = None) -> None:
         super().__init__()
         if not isinstance(input_dim, int) or input_dim < 1:
             raise ValueError(f"input_dim must be a positive int, got {input_dim!r}")
@@ -197,9 +188,7 @@ class ExactGP(TransactionalLoad, nn.Module):
         if m.dim() == 1 and self.output_dim == 1:
             m = m.unsqueeze(-1)
         if m.shape != (X.shape[0], self.output_dim):
-            raise ValueError(
-                f"mean function must return shape [{X.shape[0]}, {self.output_dim}], got {tuple(m.shape)}"
-            )
+            raise ValueError(f"mean function must return shape [{X.shape[0]}, {self.output_dim}], got {tuple(m.shape)}")
         check_finite(m, "mean function output")
         return m.to(X.dtype)
 
@@ -260,13 +249,10 @@ class ExactGP(TransactionalLoad, nn.Module):
                     raise CholeskyError(f"K + noise_std^2 I of size {n}x{n} is not positive definite after jitter")
         if bool((added > 0).any()):
             self.jitter_events += 1
-            warnings.warn(
-                f"ExactGP: added diagonal jitter up to {float(added.max()):.1e} (noise variance "
-                f"{float(noise_var.min()):.1e}) to K + noise_std^2 I of size {n}x{n}: the matrix is "
-                f"ill-conditioned (condition bound > {self.max_condition:.0e}) or not positive definite",
-                NumericalWarning,
-                stacklevel=3,
-            )
+            warnings.warn(f"ExactGP: added diagonal jitter up to {float(added.max()):.1e} (noise variance "
+                          f"{float(noise_var.min()):.1e}) to K + noise_std^2 I of size {n}x{n}: the matrix is "
+                          f"ill-conditioned (condition bound > {self.max_condition:.0e}) or not positive definite",
+                          NumericalWarning, stacklevel=3)
         alpha = solve_cholesky(L, R)
         if not torch.isfinite(alpha).all():
             raise ValueError("posterior weights alpha are not finite: the regularised Gram matrix is too ill-conditioned")
@@ -341,16 +327,8 @@ class ExactGP(TransactionalLoad, nn.Module):
         self.checksum.fill_(self._crc_of(entries))
         super()._save_to_state_dict(destination, prefix, keep_vars)
 
-    def _load_from_state_dict(
-        self,
-        state_dict: Mapping[str, Any],
-        prefix: str,
-        local_metadata: dict,
-        strict: bool,
-        missing_keys: list[str],
-        unexpected_keys: list[str],
-        error_msgs: list[str],
-    ) -> None:
+    def _load_from_state_dict(self, state_dict: Mapping[str, Any], prefix: str, local_metadata: dict, strict: bool,
+                              missing_keys: list[str], unexpected_keys: list[str], error_msgs: list[str]) -> None:
         # The data buffers change size with the data set (``_resizable_buffers``: re-allocated by
         # TransactionalLoad). Everything is validated before any buffer is touched.
         for key, v in state_dict.items():
@@ -374,10 +352,8 @@ class ExactGP(TransactionalLoad, nn.Module):
                     raise ValueError(f"state_dict[{key!r}] must be a finite tensor of shape [N, {cols}]")
                 new_shapes[name] = v.shape
         if len(new_shapes) == 2 and new_shapes["train_X"][0] != new_shapes["train_Y"][0]:
-            raise ValueError(
-                f"state_dict train_X and train_Y must have the same number of rows, got "
-                f"{tuple(new_shapes['train_X'])} and {tuple(new_shapes['train_Y'])}"
-            )
+            raise ValueError(f"state_dict train_X and train_Y must have the same number of rows, got "
+                             f"{tuple(new_shapes['train_X'])} and {tuple(new_shapes['train_Y'])}")
         super()._load_from_state_dict(
             state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs
         )
@@ -609,11 +585,9 @@ class ExactGP(TransactionalLoad, nn.Module):
     def _check_lml(self, lml: Tensor) -> None:
         if not bool(torch.isfinite(lml).all()):
             r = float(self.train_Y.abs().max())
-            raise ValueError(
-                f"log marginal likelihood is not finite ({lml.detach().tolist()}): with targets up to "
-                f"|y| = {r:.3g} the quadratic term r^T (K + noise_std^2 I)^-1 r overflows "
-                f"{self.dtype}; standardise Y (or give a prior mean) before evaluating the likelihood"
-            )
+            raise ValueError(f"log marginal likelihood is not finite ({lml.detach().tolist()}): with targets up to "
+                             f"|y| = {r:.3g} the quadratic term r^T (K + noise_std^2 I)^-1 r overflows "
+                             f"{self.dtype}; standardise Y (or give a prior mean) before evaluating the likelihood")
 
     def lml_grad(self) -> dict[str, Tensor]:
         """Analytic gradient eq. (7) of ``sum_p log p(y_p)`` w.r.t. the raw parameters (see :meth:`lml_and_grad`)."""

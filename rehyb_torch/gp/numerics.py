@@ -13,19 +13,8 @@ from typing import Sequence
 import torch
 from torch import Tensor
 
-__all__ = [
-    "psd_cholesky",
-    "solve_cholesky",
-    "pivot_condition",
-    "default_max_condition",
-    "NumericalWarning",
-    "CholeskyError",
-    "check_finite",
-    "check_matrix",
-    "check_positive",
-    "default_jitter",
-    "jitter_events",
-]
+__all__ = ["psd_cholesky", "solve_cholesky", "pivot_condition", "default_max_condition", "NumericalWarning",
+           "CholeskyError", "check_finite", "check_matrix", "check_positive", "default_jitter", "jitter_events"]
 
 #: Number of :func:`psd_cholesky` calls, process-wide, that needed jitter beyond the regulariser.
 jitter_events = 0
@@ -87,17 +76,9 @@ def default_jitter(dtype: torch.dtype) -> float:
     return 1e-10 if dtype == torch.float64 else 1e-6
 
 
-def psd_cholesky(
-    A: Tensor,
-    *,
-    jitter: float | None = None,
-    max_tries: int = 6,
-    growth: float = 10.0,
-    name: str = "matrix",
-    check_finite: bool = True,
-    regulariser: float = 0.0,
-    warn: bool = False,
-) -> tuple[Tensor, Tensor]:
+def psd_cholesky(A: Tensor, *, jitter: float | None = None, max_tries: int = 6, growth: float = 10.0,
+                 name: str = "matrix", check_finite: bool = True, regulariser: float = 0.0,
+                 warn: bool = False) -> tuple[Tensor, Tensor]:
     """Lower Cholesky factor of a (batch of) symmetric positive (semi-)definite matrices.
 
     The one Cholesky entry point of the package (exact GP, GP-SSM, Lyapunov functions). A fixed
@@ -175,11 +156,9 @@ def psd_cholesky(
         sym = 0.5 * (A + A.transpose(-1, -2))
         lam_min = torch.linalg.eigvalsh(sym.to(torch.float64))[..., 0]
         worst = float(lam_min[failed].min()) if failed.dim() > 0 else float(lam_min)
-    raise CholeskyError(
-        f"{name} of size {n}x{n} (batch {tuple(batch)}) is not positive definite after "
-        f"{max_tries} jitter tries up to {eps0 * growth ** (max_tries - 1):.1e} x mean diagonal; "
-        f"smallest eigenvalue estimate {worst:.3e}"
-    )
+    raise CholeskyError(f"{name} of size {n}x{n} (batch {tuple(batch)}) is not positive definite after "
+                        f"{max_tries} jitter tries up to {eps0 * growth ** (max_tries - 1):.1e} x mean diagonal; "
+                        f"smallest eigenvalue estimate {worst:.3e}")
 
 
 def check_finite(x: Tensor, name: str) -> None:
@@ -196,9 +175,7 @@ def check_matrix(x: Tensor, name: str, cols: int | None = None, min_rows: int = 
     if not isinstance(x, Tensor):
         raise ValueError(f"{name} must be a torch.Tensor of shape [n, {cols if cols is not None else 'd'}], got {type(x).__name__}")
     if x.dim() != 2 or (cols is not None and x.shape[1] != cols):
-        raise ValueError(
-            f"{name} must have shape [n, {cols if cols is not None else 'd'}], got {tuple(x.shape)}"
-        )
+        raise ValueError(f"{name} must have shape [n, {cols if cols is not None else 'd'}], got {tuple(x.shape)}")
     if x.shape[0] < min_rows:
         raise ValueError(f"{name} must have at least {min_rows} rows, got shape {tuple(x.shape)}")
     if not x.is_floating_point():

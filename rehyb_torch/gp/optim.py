@@ -33,18 +33,9 @@ __all__ = ["fit_hyperparameters", "FitResult", "rprop_step", "RPROPState", "RPRO
 RPROP_ETA_PLUS, RPROP_ETA_MINUS = 1.2, 0.5
 
 
-def rprop_step(
-    theta: Tensor,
-    grad: Tensor,
-    prev_grad: Tensor,
-    step_size: Tensor,
-    *,
-    eta_plus: float = RPROP_ETA_PLUS,
-    eta_minus: float = RPROP_ETA_MINUS,
-    step_min: float = 1e-6,
-    step_max: float = 50.0,
-    maximize: bool = True,
-) -> tuple[Tensor, Tensor, Tensor]:
+def rprop_step(theta: Tensor, grad: Tensor, prev_grad: Tensor, step_size: Tensor, *, eta_plus: float = RPROP_ETA_PLUS,
+               eta_minus: float = RPROP_ETA_MINUS, step_min: float = 1e-6, step_max: float = 50.0,
+               maximize: bool = True) -> tuple[Tensor, Tensor, Tensor]:
     """One RPROP update, elementwise and batched (paper 1 eq. (8) with ``psi`` = RPROP).
 
     For each element: if ``grad * prev_grad > 0`` the step grows by ``eta_plus``; if ``< 0`` it
@@ -84,17 +75,9 @@ class RPROPState(TransactionalLoad, nn.Module):
     prev_grad: Tensor
     step_size: Tensor
 
-    def __init__(
-        self,
-        shape: torch.Size | tuple[int, ...],
-        step_init: float = 0.1,
-        eta_plus: float = RPROP_ETA_PLUS,
-        eta_minus: float = RPROP_ETA_MINUS,
-        step_min: float = 1e-6,
-        step_max: float = 50.0,
-        dtype: torch.dtype = torch.float64,
-        device: torch.device | str | None = None,
-    ) -> None:
+    def __init__(self, shape: torch.Size | tuple[int, ...], step_init: float = 0.1, eta_plus: float = RPROP_ETA_PLUS,
+                 eta_minus: float = RPROP_ETA_MINUS, step_min: float = 1e-6, step_max: float = 50.0,
+                 dtype: torch.dtype = torch.float64, device: torch.device | str | None = None) -> None:
         super().__init__()
         if not (step_min <= step_init <= step_max):
             raise ValueError(f"step_init must lie in [step_min, step_max] = [{step_min}, {step_max}], got {step_init}")
@@ -194,16 +177,9 @@ def _flat_params(gp: ExactGP) -> list[tuple[str, nn.Parameter]]:
     return [(n, p) for n, p in gp.named_parameters() if p.requires_grad]
 
 
-def fit_hyperparameters(
-    gp: ExactGP,
-    method: Literal["lbfgs", "adam", "rprop"] = "lbfgs",
-    steps: int = 100,
-    lr: float | None = None,
-    min_noise_std: float = 1e-6,
-    max_abs_log: float = 25.0,
-    tol: float = 1e-9,
-    progress: bool = False,
-) -> FitResult:
+def fit_hyperparameters(gp: ExactGP, method: Literal["lbfgs", "adam", "rprop"] = "lbfgs", steps: int = 100,
+                        lr: float | None = None, min_noise_std: float = 1e-6, max_abs_log: float = 25.0,
+                        tol: float = 1e-9, progress: bool = False) -> FitResult:
     """Maximise the log marginal likelihood eq. (3) of ``gp`` over its hyperparameters.
 
     Args:
@@ -266,10 +242,8 @@ def fit_hyperparameters(
 
     initial = evaluate()
     if not math.isfinite(initial):
-        raise ValueError(
-            "the initial hyperparameters give a non positive-definite Gram matrix or non-finite LML: "
-            f"{state.get('last_error', '')}"
-        )
+        raise ValueError("the initial hyperparameters give a non positive-definite Gram matrix or non-finite LML: "
+                         f"{state.get('last_error', '')}")
     initial_lml = -initial * n
 
     log_params = [p for nm, p in named if nm.split(".")[-1].startswith("raw_log_") and not nm.startswith("mean.")]
@@ -279,6 +253,11 @@ def fit_hyperparameters(
             for p in log_params:
                 p.clamp_(-max_abs_log, max_abs_log)
             gp.raw_log_noise_std.clamp_(min=log_min_noise)
+
+    def restore_best() -> None:
+        with torch.no_grad():
+            for p, b in zip(params, state["best_params"]):
+                p.copy_(b)
 
     if progress:
         from tqdm.auto import tqdm
@@ -302,46 +281,41 @@ def fit_hyperparameters(
         opt.step(closure)
         done = int(opt.state[opt._params[0]].get("n_iter", steps))
         bar.update(done)
-    elif method == "adam" and steps > 0:
-        opt = _Adam(params, lr=0.05 if lr is None else lr)
-        for _ in range(steps):
-            opt.step()
-            clamp_noise()
-            loss = evaluate()
-            done += 1
-            bar.update(1)
-            if not math.isfinite(loss):
-                # step back to the best point and halve the step
-                with torch.no_grad():
-                    for p, b in zip(params, state["best_params"]):
-                        p.copy_(b)
+    elif steps > 0:  # adam / rprop: a rejected step goes back to the best point with a halved step
+        if method == "adam":
+            opt = _Adam(params, lr=0.05 if lr is None else lr)
+            step = opt.step
+
+            def halve() -> None:
                 for g in opt.param_groups:
                     g["lr"] *= 0.5
-                evaluate()
-    elif method == "rprop" and steps > 0:
-        rstate = [RPROPState(p.shape, step_init=0.1 if lr is None else lr, dtype=p.dtype, device=p.device) for p in params]
-        for _ in range(steps):
-            with torch.no_grad():
-                for p, s in zip(params, rstate):
-                    p.copy_(s.step(p.detach(), -p.grad))  # p.grad holds the loss gradient
-            clamp_noise()
-            loss = evaluate()
-            done += 1
-            bar.update(1)
-            if not math.isfinite(loss):
+        else:
+            rstate = [RPROPState(p.shape, step_init=0.1 if lr is None else lr, dtype=p.dtype, device=p.device)
+                      for p in params]
+
+            def step() -> None:
                 with torch.no_grad():
-                    for p, b in zip(params, state["best_params"]):
-                        p.copy_(b)
+                    for p, s in zip(params, rstate):
+                        p.copy_(s.step(p.detach(), -p.grad))  # p.grad holds the loss gradient
+
+            def halve() -> None:
                 for s in rstate:
                     s.step_size.mul_(0.5)
                     s.prev_grad.zero_()
+        for _ in range(steps):
+            step()
+            clamp_noise()
+            loss = evaluate()
+            done += 1
+            bar.update(1)
+            if not math.isfinite(loss):
+                restore_best()
+                halve()
                 evaluate()
     bar.close()
-    with torch.no_grad():
-        for p, b in zip(params, state["best_params"]):
-            p.copy_(b)
-        for p in params:
-            p.grad = None
+    restore_best()
+    for p in params:
+        p.grad = None
     gp.refresh()
     return FitResult(
         best_lml=float(state["best"]), initial_lml=float(initial_lml), steps=done, evaluations=int(state["evals"]),

@@ -35,13 +35,7 @@ from rehyb_torch.stable.evaluation import (
     make_lyapunov,
 )
 from rehyb_torch.stable.gpssm import GPSSM
-from rehyb_torch.stable.lyapunov import (
-    LyapunovFunction,
-    NonparametricLyapunov,
-    PDMatrix,
-    SOSLyapunov,
-    WSAQFLyapunov,
-)
+from rehyb_torch.stable.lyapunov import LyapunovFunction, NonparametricLyapunov, PDMatrix, SOSLyapunov, WSAQFLyapunov
 from rehyb_torch.stable.metrics import (
     area_between_curves,
     closed_polygon,
@@ -51,37 +45,9 @@ from rehyb_torch.stable.metrics import (
     winding_area,
 )
 
-__all__ = [
-    "GPSSM",
-    "LyapunovFunction",
-    "NonparametricLyapunov",
-    "WSAQFLyapunov",
-    "SOSLyapunov",
-    "PDMatrix",
-    "StabilisedModel",
-    "ControlInfo",
-    "area_between_curves",
-    "closed_polygon",
-    "winding_area",
-    "truncate_at_ball",
-    "LasaShape",
-    "lasa_names",
-    "single_pattern_names",
-    "load_lasa_shape",
-    "make_pairs",
-    "thin_trajectories",
-    "pairs_from_trajectories",
-    "METHODS",
-    "MethodResult",
-    "ShapeResult",
-    "evaluate_shape",
-    "make_lyapunov",
-    "PROTOCOLS",
-    "Protocol",
-    "get_protocol",
-    "PAPER_POINTS_PER_DEMO",
-    "downsample_indices",
-    "perturbed_starts",
-    "steps_to_ball",
-    "converged_fraction",
-]
+__all__ = ["GPSSM", "LyapunovFunction", "NonparametricLyapunov", "WSAQFLyapunov", "SOSLyapunov", "PDMatrix",
+           "StabilisedModel", "ControlInfo", "area_between_curves", "closed_polygon", "winding_area",
+           "truncate_at_ball", "LasaShape", "lasa_names", "single_pattern_names", "load_lasa_shape", "make_pairs",
+           "thin_trajectories", "pairs_from_trajectories", "METHODS", "MethodResult", "ShapeResult", "evaluate_shape",
+           "make_lyapunov", "PROTOCOLS", "Protocol", "get_protocol", "PAPER_POINTS_PER_DEMO", "downsample_indices",
+           "perturbed_starts", "steps_to_ball", "converged_fraction"]
