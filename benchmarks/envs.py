@@ -4,8 +4,7 @@ Measures, in one run and on one core (``torch.set_num_threads(1)``):
 
 * ``mujoco_steps_per_s``: raw ``mujoco.mj_step`` device steps per second for each env's model;
 * ``env_steps_per_s``: ``gymnasium.make(id)`` control steps per second with a zero action (the
-  full env: participant, reference, reward, info, wrappers), driven by
-  ``rehyb_torch.control.run_episode`` (the driver of every experiment, its cost included);
+  full env: participant, reference, reward, info, wrappers), bare ``env.step`` calls;
 * ``policy_env_steps_per_s``: the same with the model-based policy in the loop (CTC+PD on the
   manipulandum and the two-link arm, feedback linearisation on the exo arm);
 * ``manipulandum_realtime_factor``: simulated seconds per wall-clock second of the manipulandum
@@ -97,10 +96,12 @@ class _TimedPolicy(ObsPolicy):
 
 
 def bench_env(env_id: str, n: int, policy: str | None) -> float:
-    """Control steps per second of ``n`` steps through :func:`rehyb_torch.control.run_episode` (a new
-    episode, seeded with the steps so far, whenever one ends; the first reset is not timed)."""
+    """Control steps per second of the env itself: ``n`` bare ``env.step`` calls (a new episode
+    whenever one ends), the action a zero or the controller's ``act(obs)``.  The experiments'
+    closed loop (:func:`rehyb_torch.control.run_episode`) is timed by :func:`manipulandum_rtf`."""
     env = gym.make(env_id)
     u = env.unwrapped
+    obs, _ = env.reset(seed=0)
     ctrl = None
     if policy == "ctc":
         g = GAINS_TABLE_I["tuned"]
@@ -108,12 +109,13 @@ def bench_env(env_id: str, n: int, policy: str | None) -> float:
     elif policy == "fl":
         ctrl = FeedbackLinearization(u.dynamics, 400.0, 1.0, u_max=u.u_max)
     zero = np.zeros(env.action_space.shape, dtype=np.float32)
-    pol = _TimedPolicy(ctrl if ctrl is not None else (lambda obs: zero))
-    steps = 0
+    steps, t0 = 0, CLOCK()
     while steps < n:
-        steps += run_episode(env, pol, seed=steps, max_steps=n - steps).length
-    cpu, wall = pol.elapsed()
-    return steps / (cpu if CLOCK is time.process_time else wall)
+        obs, _, term, trunc, _ = env.step(ctrl.act(obs) if ctrl is not None else zero)
+        steps += 1
+        if term or trunc:
+            obs, _ = env.reset(seed=steps)
+    return steps / (CLOCK() - t0)
 
 
 def manipulandum_rtf() -> tuple[float, float, float, bool]:

@@ -170,23 +170,26 @@ def run_episode(env: Any, policy: Any, *, seed: int | None, max_steps: int | Non
     policy.reset(seed)
     trace: list[Transition] | None = [] if keep_trace else None
     ret, k, term, trunc = 0.0, 0, False, False
+    wants = observe is not None or callback is not None or trace is not None
     while max_steps is None or k < max_steps:
         action = policy.act(obs, info)
         _check_finite(action, policy, k)
         t = float(info["time"]) if "time" in info else math.nan
         next_obs, r, term, trunc, next_info = env.step(action)
-        qdd = next_info.get("qdd")
-        tr = Transition(obs=obs, action=_applied(action, next_info), next_obs=next_obs,
-                        qdd=None if qdd is None else np.asarray(qdd, dtype=np.float64).reshape(-1),
-                        reward=float(r), terminated=bool(term), truncated=bool(trunc), info=next_info, time=t, step=k)
         ret += float(r)
+        if wants:  # the Transition is built only for someone who reads it
+            qdd = next_info.get("qdd")
+            tr = Transition(obs=obs, action=_applied(action, next_info), next_obs=next_obs,
+                            qdd=None if qdd is None else np.asarray(qdd, dtype=np.float64).reshape(-1),
+                            reward=float(r), terminated=bool(term), truncated=bool(trunc), info=next_info, time=t,
+                            step=k)
+            if observe is not None:
+                observe(tr)
+            if callback is not None:
+                callback(tr)
+            if trace is not None:
+                trace.append(tr)
         k += 1
-        if observe is not None:
-            observe(tr)
-        if callback is not None:
-            callback(tr)
-        if trace is not None:
-            trace.append(tr)
         obs, info = next_obs, next_info
         if term or trunc:
             break
