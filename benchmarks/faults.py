@@ -314,7 +314,7 @@ def net_zmq_service(args: argparse.Namespace) -> Iterator[Row]:
     import shutil
     import tempfile
 
-    from rehyb_torch.networked import ShapedLink
+    from rehyb_torch.networked import GPHyper, ShapedLink
     from rehyb_torch.networked.remote import (
         FaultProxy,
         MessageCodec,
@@ -323,7 +323,6 @@ def net_zmq_service(args: argparse.Namespace) -> Iterator[Row]:
         ZmqLink,
         ZmqRemoteStore,
     )
-    from rehyb_torch.networked.tree import GPHyper
 
     tmp = tempfile.mkdtemp(prefix="rehyb-faults-")
     srv = ServerProcess(os.path.join(tmp, "cloud.sqlite")).start()

@@ -148,28 +148,9 @@ class StateMixin:
         sdim = b["split_dim"][:nn_].cpu().tolist()
         ov = b["overlap"][:nn_].cpu().tolist()
         cnt = b["count"][:ns].cpu().tolist()
-        seen = [False] * nn_
-        stack = [0]
-        leaves = []
-        while stack:
-            v = stack.pop()
-            if seen[v]:
-                raise ValueError(f"corrupted LoGGP checkpoint: tree pointers form a cycle or a shared child at node {v}")
-            seen[v] = True
-            lc, rc = ch[v]
-            if lc < 0 and rc < 0:
-                leaves.append(v)
-                continue
-            if not (0 < lc < nn_ and 0 < rc < nn_ and lc != rc):
-                raise ValueError(f"corrupted LoGGP checkpoint: node {v} has invalid children {ch[v]}")
-            if par[lc] != v or par[rc] != v:
-                raise ValueError(f"corrupted LoGGP checkpoint: parent pointers of the children of node {v} are inconsistent")
-            if not (0 <= sdim[v] < d) or not ov[v] >= 0.0 or nslot[v] != -1:
-                raise ValueError(f"corrupted LoGGP checkpoint: inner node {v} has split_dim={sdim[v]}, overlap={ov[v]}, slot={nslot[v]}")
-            stack.append(lc)
-            stack.append(rc)
-        if not all(seen):
-            raise ValueError("corrupted LoGGP checkpoint: nodes unreachable from the root")
+        leaves = self._check_pointers([c[0] for c in ch], [c[1] for c in ch], par, sdim, ov, d, "corrupted LoGGP checkpoint")
+        if any(ch[v][0] >= 0 and nslot[v] != -1 for v in range(nn_)):
+            raise ValueError("corrupted LoGGP checkpoint: an inner node has a slot")
         if len(leaves) != ns:
             raise ValueError(f"corrupted LoGGP checkpoint: {len(leaves)} leaves but {ns} slots in use")
         used = set()

@@ -11,19 +11,156 @@ lists for fast scalar access.  Mixed into :class:`rehyb_torch.loggp.LoGGP`.
 from __future__ import annotations
 
 import heapq
-from collections.abc import Iterable
+import math
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 import torch
 from torch import Tensor
 
-__all__ = ["TreeMixin"]
+from .leaf import GPHyper, LeafGP
+
+__all__ = ["Routing", "TreeMixin", "TreeStructure"]
 
 _POOL = 1024  # uniforms drawn from the generator at a time (buffer rng_pool)
 
 
-class TreeMixin:
+class Routing:
+    """Eq. (6) ramps and eq. (9) weights on Python-list node arrays ``_cl``/``_cr`` (children,
+    -1 at a leaf), ``_sd``, ``_sv``, ``_ov`` (split dimension, value, overlap width); a subclass
+    supplies them and ``_uniform()`` (one U(0, 1) draw for the Bernoulli routing of step 1)).
+    Shared by :class:`LoGGP` (through :class:`TreeMixin`) and :class:`TreeStructure`."""
+
+    _cl: list[int]
+    _cr: list[int]
+    _sd: list[int]
+    _sv: list[float]
+    _ov: list[float]
+    _uniform: Callable[[], float]
+
+    def _prob_right(self, node: int, xj: float) -> float:
+        """p_n(x) of eq. (6): continuous ramp clamp(0.5 + (x_j - s)/o, 0, 1) toward the right child."""
+        s = self._sv[node]
+        o = self._ov[node]
+        if o > 0.0:
+            v = 0.5 + (xj - s) / o
+            return 0.0 if v <= 0.0 else (min(1.0, v))
+        return 1.0 if xj > s else (0.0 if xj < s else 0.5)
+
+    def _route_from(self, node: int, x: Any) -> int:
+        """Step 1): descend by Bernoulli draws from p_n(x) until a leaf is reached."""
+        cl, cr, sd, sv, ov = self._cl, self._cr, self._sd, self._sv, self._ov
+        while True:
+            left = cl[node]
+            if left < 0:
+                return node
+            o = ov[node]
+            xj = float(x[sd[node]])
+            if o > 0.0:
+                pr = 0.5 + (xj - sv[node]) / o
+            else:
+                s_ = sv[node]
+                pr = 1.0 if xj > s_ else (0.0 if xj < s_ else 0.5)
+            if pr >= 1.0:
+                node = cr[node]
+            elif pr <= 0.0:
+                node = left
+            else:
+                node = cr[node] if self._uniform() < pr else left
+
+    def _leaf_weights(self, x: Any, leaves: set[int] | None = None) -> list[tuple[int, float]]:
+        """Leaves with positive weight w_m(x) = product of p_n along the path (eq. (9))."""
+        cl, cr, sd = self._cl, self._cr, self._sd
+        out: list[tuple[int, float]] = []
+        stack = [(0, 1.0)]
+        while stack:
+            node, w = stack.pop()
+            left = cl[node]
+            if left < 0:
+                if leaves is None or node in leaves:
+                    out.append((node, w))
+                continue
+            pr = self._prob_right(node, float(x[sd[node]]))
+            if pr < 1.0:
+                stack.append((left, w * (1.0 - pr)))
+            if pr > 0.0:
+                stack.append((cr[node], w * pr))
+        return out
+
+    @staticmethod
+    def _check_pointers(cl: list[int], cr: list[int], par: list[int], sd: list[int], ov: list[float], d: int,
+                        what: str) -> list[int]:
+        """Leaves reached from the root (node 0) of node lists of length ``N``, after checking
+        that they form one tree: every node reached once (no cycle, no shared child), children in
+        ``(0, N)`` with ``par`` pointing back, inner nodes with ``0 <= sd < d`` and ``ov >= 0``.
+        A violation raises ValueError starting with ``what``."""
+        n = len(cl)
+        seen = [False] * n
+        stack = [0]
+        leaves = []
+        while stack:
+            v = stack.pop()
+            if seen[v]:
+                raise ValueError(f"{what}: tree pointers form a cycle or a shared child at node {v}")
+            seen[v] = True
+            lc, rc = cl[v], cr[v]
+            if lc < 0 and rc < 0:
+                leaves.append(v)
+                continue
+            if not (0 < lc < n and 0 < rc < n and lc != rc):
+                raise ValueError(f"{what}: tree node {v} has invalid children {[lc, rc]}")
+            if par[lc] != v or par[rc] != v:
+                raise ValueError(f"{what}: parent pointers of the children of node {v} are inconsistent")
+            if not (0 <= sd[v] < d) or not ov[v] >= 0.0:
+                raise ValueError(f"{what}: inner node {v} has split_dim={sd[v]}, overlap={ov[v]}")
+            stack.append(lc)
+            stack.append(rc)
+        if not all(seen):
+            raise ValueError(f"{what}: nodes unreachable from the root")
+        return leaves
+
+    @staticmethod
+    def _route_arrays(ch: np.ndarray, sd: np.ndarray, sv: np.ndarray, ov: np.ndarray,
+                      xq: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Eq. (9) vectorised over the queries ``xq [M, d]`` on node arrays ``child [N, 2]``,
+        ``split_dim``, ``split_val``, ``overlap`` ``[N]``: every (query, leaf, weight) triple with
+        positive path weight, as ``P [T]`` (query index), ``Nd [T]`` (leaf id), ``W [T]``."""
+        M = xq.shape[0]
+        pts = np.arange(M)
+        nodes = np.zeros(M, dtype=np.int64)
+        w = np.ones(M)
+        done_p, done_n, done_w = [], [], []
+        while pts.size:
+            left = ch[nodes, 0]
+            leaf = left < 0
+            if leaf.any():
+                done_p.append(pts[leaf])
+                done_n.append(nodes[leaf])
+                done_w.append(w[leaf])
+            inner = ~leaf
+            pts, nodes, w, left = pts[inner], nodes[inner], w[inner], left[inner]
+            if not pts.size:
+                break
+            xj = xq[pts, sd[nodes]]
+            o = ov[nodes]
+            s = sv[nodes]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                ramp = np.clip(0.5 + (xj - s) / o, 0.0, 1.0)
+            pr = np.where(o > 0, ramp, np.where(xj > s, 1.0, np.where(xj < s, 0.0, 0.5)))
+            right = ch[nodes, 1]
+            gl, gr = pr < 1.0, pr > 0.0
+            pts = np.concatenate([pts[gl], pts[gr]])
+            nodes = np.concatenate([left[gl], right[gr]])
+            w = np.concatenate([w[gl] * (1.0 - pr[gl]), w[gr] * pr[gr]])
+        P = np.concatenate(done_p) if done_p else np.zeros(0, dtype=np.int64)
+        Nd = np.concatenate(done_n) if done_n else np.zeros(0, dtype=np.int64)
+        W = np.concatenate(done_w) if done_w else np.zeros(0)
+        return P, Nd, W
+
+
+class TreeMixin(Routing):
     """Tree structure, routing (eq. (6)), leaf weights (eq. (9)) and rotations of :class:`LoGGP`."""
 
     # ------------------------------------------------------------------------------------------
@@ -125,55 +262,6 @@ class TreeMixin:
             nl[nd] = 1 if self._cl[nd] < 0 else nl[self._cl[nd]] + nl[self._cr[nd]]
         self._nl = nl
 
-    def _prob_right(self, node: int, xj: float) -> float:
-        """p_n(x) of eq. (6): continuous ramp clamp(0.5 + (x_j - s)/o, 0, 1) toward the right child."""
-        s = self._sv[node]
-        o = self._ov[node]
-        if o > 0.0:
-            v = 0.5 + (xj - s) / o
-            return 0.0 if v <= 0.0 else (min(1.0, v))
-        return 1.0 if xj > s else (0.0 if xj < s else 0.5)
-
-    def _route_from(self, node: int, x: Any) -> int:
-        """Step 1): descend by Bernoulli draws from p_n(x) until a leaf is reached."""
-        cl, cr, sd, sv, ov = self._cl, self._cr, self._sd, self._sv, self._ov
-        while True:
-            left = cl[node]
-            if left < 0:
-                return node
-            o = ov[node]
-            xj = float(x[sd[node]])
-            if o > 0.0:
-                pr = 0.5 + (xj - sv[node]) / o
-            else:
-                s_ = sv[node]
-                pr = 1.0 if xj > s_ else (0.0 if xj < s_ else 0.5)
-            if pr >= 1.0:
-                node = cr[node]
-            elif pr <= 0.0:
-                node = left
-            else:
-                node = cr[node] if self._uniform() < pr else left
-
-    def _leaf_weights(self, x: Any, leaves: set[int] | None = None) -> list[tuple[int, float]]:
-        """Leaves with positive weight w_m(x) = product of p_n along the path (eq. (9))."""
-        cl, cr, sd = self._cl, self._cr, self._sd
-        out: list[tuple[int, float]] = []
-        stack = [(0, 1.0)]
-        while stack:
-            node, w = stack.pop()
-            left = cl[node]
-            if left < 0:
-                if leaves is None or node in leaves:
-                    out.append((node, w))
-                continue
-            pr = self._prob_right(node, float(x[sd[node]]))
-            if pr < 1.0:
-                stack.append((left, w * (1.0 - pr)))
-            if pr > 0.0:
-                stack.append((cr[node], w * pr))
-        return out
-
     def _pred_weights(self, x: Any, leaves: set[int] | None = None) -> list[tuple[int, float]]:
         """Aggregation weights of a prediction at ``x``: all of :meth:`_leaf_weights`, or with
         ``max_active_leaves = K`` the K largest, each minus the (K+1)-th largest weight.
@@ -247,36 +335,8 @@ class TreeMixin:
             ch, sd, sv, ov = t["child"], t["split_dim"], t["split_val"], t["overlap"]
         else:
             ch, sd, sv, ov = (t[k].cpu().numpy() for k in ("child", "split_dim", "split_val", "overlap"))
+        P, Nd, W = self._route_arrays(ch, sd, sv, ov, xq)
         M = xq.shape[0]
-        pts = np.arange(M)
-        nodes = np.zeros(M, dtype=np.int64)
-        w = np.ones(M)
-        done_p, done_n, done_w = [], [], []
-        while pts.size:
-            left = ch[nodes, 0]
-            leaf = left < 0
-            if leaf.any():
-                done_p.append(pts[leaf])
-                done_n.append(nodes[leaf])
-                done_w.append(w[leaf])
-            inner = ~leaf
-            pts, nodes, w, left = pts[inner], nodes[inner], w[inner], left[inner]
-            if not pts.size:
-                break
-            xj = xq[pts, sd[nodes]]
-            o = ov[nodes]
-            s = sv[nodes]
-            with np.errstate(divide="ignore", invalid="ignore"):
-                ramp = np.clip(0.5 + (xj - s) / o, 0.0, 1.0)
-            pr = np.where(o > 0, ramp, np.where(xj > s, 1.0, np.where(xj < s, 0.0, 0.5)))
-            right = ch[nodes, 1]
-            gl, gr = pr < 1.0, pr > 0.0
-            pts = np.concatenate([pts[gl], pts[gr]])
-            nodes = np.concatenate([left[gl], right[gr]])
-            w = np.concatenate([w[gl] * (1.0 - pr[gl]), w[gr] * pr[gr]])
-        P = np.concatenate(done_p) if done_p else np.zeros(0, dtype=np.int64)
-        Nd = np.concatenate(done_n) if done_n else np.zeros(0, dtype=np.int64)
-        W = np.concatenate(done_w) if done_w else np.zeros(0)
         if sub is not None:
             keep = np.isin(Nd, np.fromiter(sub, dtype=np.int64, count=len(sub)))
             P, Nd, W = P[keep], Nd[keep], W[keep]
@@ -367,3 +427,168 @@ class TreeMixin:
                 else:
                     break
             nd = self._par[nd]
+
+
+@dataclass
+class TreeStructure(Routing):
+    """Routing part of a LoG-GP whose leaves live elsewhere (paper 3 Sec. III-B): binary tree,
+    node 0 the root, leaf ids are node ids, leaf data in :class:`~rehyb_torch.loggp.leaf.LeafGP`
+    objects held by their owners.
+
+    Per node ``i``: ``dim[i]``, ``val[i]``, ``ovl[i]`` (cut dimension, split value, overlap width of
+    the eq. (6) ramp ``p_right = clamp(0.5 + (x_j - s) / o, 0, 1)``), ``left[i]``, ``right[i]``
+    (children, -1 for a leaf), ``parent[i]``.  Weights and routing are :class:`Routing`'s, the
+    same code as :class:`LoGGP`'s; the leaf weight omega_l(x) is the product of the ramps along
+    the path (eq. (9)).
+    """
+
+    overlap_ratio: float = 0.01
+    dim: list[int] = field(default_factory=lambda: [-1])
+    val: list[float] = field(default_factory=lambda: [0.0])
+    ovl: list[float] = field(default_factory=lambda: [1.0])
+    left: list[int] = field(default_factory=lambda: [-1])
+    right: list[int] = field(default_factory=lambda: [-1])
+    parent: list[int] = field(default_factory=lambda: [-1])
+
+    # the node lists under the names :class:`Routing` reads
+    _cl = property(lambda self: self.left)
+    _cr = property(lambda self: self.right)
+    _sd = property(lambda self: self.dim)
+    _sv = property(lambda self: self.val)
+    _ov = property(lambda self: self.ovl)
+
+    @property
+    def num_nodes(self) -> int:
+        return len(self.dim)
+
+    def is_leaf(self, i: int) -> bool:
+        return self.left[i] < 0
+
+    def leaf_ids(self) -> list[int]:
+        """Ids of all current leaves, ascending."""
+        return [i for i in range(self.num_nodes) if self.left[i] < 0]
+
+    def p_right(self, i: int, xj: float) -> float:
+        """Routing ramp of node ``i``, eq. (6): clamp(0.5 + (x_j - s) / o, 0, 1)."""
+        return self._prob_right(i, xj)
+
+    def weights(self, x: Sequence[float]) -> dict[int, float]:
+        """Leaf weights omega_l(x) > 0 for one input (``d`` floats), leaves from left to right."""
+        return dict(reversed(self._leaf_weights(x)))
+
+    def _uniform(self) -> float:
+        return float(torch.rand((), generator=self.__dict__["_gen"], dtype=torch.float64))
+
+    def route_sample(self, x: Sequence[float], gen: torch.Generator) -> int:
+        """Assign one new data point to a leaf by Bernoulli draws from the ramps (step 1); a draw
+        from ``gen`` only where ``0 < p_right < 1``."""
+        self.__dict__["_gen"] = gen
+        try:
+            return self._route_from(0, x)
+        finally:
+            del self.__dict__["_gen"]
+
+    def _triples(self, X: Tensor) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        ch = np.array([self.left, self.right], dtype=np.int64).T
+        sd = np.array(self.dim, dtype=np.int64)
+        return self._route_arrays(ch, sd, np.array(self.val), np.array(self.ovl),
+                                  X.detach().cpu().numpy().astype(np.float64, copy=False))
+
+    def weights_batch(self, X: Tensor) -> tuple[list[int], Tensor]:
+        """Leaf weights for a batch ``X [m, d]``: (leaf ids from left to right, ``W [m, n_leaves]``)."""
+        P, Nd, W = self._triples(X)
+        leaves: list[int] = []
+        stack = [0]
+        while stack:
+            i = stack.pop()
+            if self.left[i] < 0:
+                leaves.append(i)
+            else:
+                stack += (self.right[i], self.left[i])
+        col = np.zeros(self.num_nodes, dtype=np.int64)
+        col[leaves] = np.arange(len(leaves))
+        dense = np.zeros((X.shape[0], len(leaves)))
+        dense[P, col[Nd]] = W
+        return leaves, torch.from_numpy(dense).to(dtype=X.dtype, device=X.device)
+
+    def active_leaves_batch(self, X: Tensor) -> set[int]:
+        """Union over ``X [m, d]`` of A_x = {l : omega_l(x) > 0} (Algorithm 1, lines 6-7)."""
+        return set(self._triples(X)[1].tolist())
+
+    def split(self, i: int, leaf: LeafGP, hyp: GPHyper, gen: torch.Generator) -> tuple[int, int, LeafGP, LeafGP]:
+        """Split leaf ``i`` along its widest dimension at the mean (overlap = extent * ratio).
+
+        Returns ``(left_id, right_id, left_leaf, right_leaf)``; children are refactorised.
+        """
+        n = leaf.n
+        X = leaf.X[:n]
+        ext = X.max(0).values - X.min(0).values
+        j = int(torch.argmax(ext))
+        s = float(X[:, j].mean())
+        o = max(float(ext[j]) * self.overlap_ratio, 1e-9)
+        pr = (0.5 + (X[:, j] - s) / o).clamp(0.0, 1.0)
+        u = torch.rand(n, generator=gen, dtype=torch.float64).to(pr.dtype)
+        go_right = u < pr
+        lid, rid = self.num_nodes, self.num_nodes + 1
+        self.dim[i], self.val[i], self.ovl[i], self.left[i], self.right[i] = j, s, o, lid, rid
+        for _ in range(2):
+            self.dim.append(-1)
+            self.val.append(0.0)
+            self.ovl.append(1.0)
+            self.left.append(-1)
+            self.right.append(-1)
+            self.parent.append(i)
+        p = leaf.Y.shape[1]
+        children = []
+        for mask in (~go_right, go_right):
+            c = LeafGP.empty(leaf.capacity, X.shape[1], p, X.dtype, X.device)
+            k = int(mask.sum())
+            c.X[:k] = X[mask]
+            c.Y[:k] = leaf.Y[:n][mask]
+            c.ids[:k] = leaf.ids[:n][mask]
+            c.n = k
+            c.refactor(hyp)
+            children.append(c)
+        return lid, rid, children[0], children[1]
+
+    def is_descendant(self, i: int, ancestor: int | set[int]) -> bool:
+        """True if node ``i`` equals ``ancestor`` (or one node of a set) or lies below it."""
+        anc = {ancestor} if isinstance(ancestor, int) else ancestor
+        while i >= 0:
+            if i in anc:
+                return True
+            i = self.parent[i]
+        return False
+
+    def to_dict(self) -> dict[str, Tensor]:
+        """Tensor-only state (loads with ``torch.load(..., weights_only=True)``)."""
+        return {
+            "dim": torch.tensor(self.dim, dtype=torch.int64),
+            "val": torch.tensor(self.val, dtype=torch.float64),
+            "ovl": torch.tensor(self.ovl, dtype=torch.float64),
+            "left": torch.tensor(self.left, dtype=torch.int64),
+            "right": torch.tensor(self.right, dtype=torch.int64),
+            "parent": torch.tensor(self.parent, dtype=torch.int64),
+            "overlap_ratio": torch.tensor(self.overlap_ratio, dtype=torch.float64),
+        }
+
+    @staticmethod
+    def from_dict(d: dict[str, Tensor], input_dim: int) -> TreeStructure:
+        """Inverse of :meth:`to_dict` for inputs of dimension ``input_dim``; an inconsistent record
+        (array lengths, root, pointers, a split that is not finite with overlap > 0) raises ValueError."""
+        tree = TreeStructure(
+            overlap_ratio=float(d["overlap_ratio"]),
+            dim=[int(v) for v in d["dim"]],
+            val=[float(v) for v in d["val"]],
+            ovl=[float(v) for v in d["ovl"]],
+            left=[int(v) for v in d["left"]],
+            right=[int(v) for v in d["right"]],
+            parent=[int(v) for v in d["parent"]],
+        )
+        n, what = tree.num_nodes, "invalid checkpoint"
+        if n < 1 or not all(len(a) == n for a in (tree.val, tree.ovl, tree.left, tree.right, tree.parent)) or tree.parent[0] != -1:
+            raise ValueError(f"{what}: tree arrays must have one length and node 0 must be the root without parent")
+        tree._check_pointers(tree.left, tree.right, tree.parent, tree.dim, tree.ovl, input_dim, what)
+        if any(c >= 0 and not (math.isfinite(v) and 0 < o < math.inf) for c, v, o in zip(tree.left, tree.val, tree.ovl)):
+            raise ValueError(f"{what}: an inner node has a non-finite split value or an overlap that is not finite and > 0")
+        return tree

@@ -17,9 +17,9 @@ from typing import Any
 # Lazy exports: ``python -m rehyb_torch.networked.server`` (and its ``--help``) must not import torch.
 _EXPORTS: dict[str, str] = {
     "FaultyLink": "store",
-    "GPHyper": "tree",
+    "GPHyper": "rehyb_torch.loggp.leaf",
     "InvariantError": "scheme",
-    "LeafGP": "tree",
+    "LeafGP": "rehyb_torch.loggp.leaf",
     "LocalStore": "store",
     "MemoryBudgetError": "store",
     "Message": "store",
@@ -33,10 +33,10 @@ _EXPORTS: dict[str, str] = {
     "TrackingErrorBound": "bounds",
     "Transport": "store",
     "TransportError": "store",
-    "TreeStructure": "tree",
+    "TreeStructure": "rehyb_torch.loggp.tree",
     "active_models": "scheme",
-    "aggregate": "tree",
-    "aggregate_batch": "tree",
+    "aggregate": "rehyb_torch.loggp.leaf",
+    "aggregate_batch": "rehyb_torch.loggp.leaf",
     "ball_radius": "bounds",
     "certified_mean_lipschitz": "bounds",
     "reference_box_width": "bounds",
@@ -52,7 +52,7 @@ def __getattr__(name: str) -> Any:
     mod = _EXPORTS.get(name)
     if mod is None:
         raise AttributeError(f"module 'rehyb_torch.networked' has no attribute {name!r}")
-    value = getattr(importlib.import_module(f"rehyb_torch.networked.{mod}"), name)
+    value = getattr(importlib.import_module(mod if "." in mod else f"rehyb_torch.networked.{mod}"), name)
     globals()[name] = value
     return value
 

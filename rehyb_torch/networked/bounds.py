@@ -24,7 +24,8 @@ import torch
 from torch import Tensor
 
 if TYPE_CHECKING:
-    from rehyb_torch.networked.tree import GPHyper, LeafGP, TreeStructure
+    from rehyb_torch.loggp.leaf import GPHyper, LeafGP
+    from rehyb_torch.loggp.tree import TreeStructure
 
 __all__ = [
     "TrackingErrorBound",

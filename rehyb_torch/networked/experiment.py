@@ -30,9 +30,9 @@ from typing import Any
 import numpy as np
 import torch
 
+from rehyb_torch.loggp.leaf import GPHyper
 from rehyb_torch.networked.bounds import TrackingErrorBound
 from rehyb_torch.networked.scheme import NetworkConfig, NetworkedLoGGP
-from rehyb_torch.networked.tree import GPHyper
 from rehyb_torch.threads import experiment_threads
 
 __all__ = [

@@ -35,8 +35,8 @@ from typing import Any, Self
 
 import torch
 
+from rehyb_torch.loggp.leaf import GPHyper, LeafGP
 from rehyb_torch.networked.store import Message, RemoteStore, TransportError
-from rehyb_torch.networked.tree import GPHyper, LeafGP
 
 __all__ = ["FaultProxy", "MessageCodec", "ServerProcess", "ZmqClient", "ZmqLink", "ZmqRemoteStore", "free_port"]
 

@@ -48,6 +48,8 @@ import torch
 from torch import Tensor, nn
 
 from rehyb_torch.gp import bounds as gp_bounds
+from rehyb_torch.loggp.leaf import GPHyper, LeafGP, aggregate, aggregate_batch
+from rehyb_torch.loggp.tree import TreeStructure
 from rehyb_torch.networked.bounds import (
     TrackingErrorBound,
     ball_radius,
@@ -65,13 +67,6 @@ from rehyb_torch.networked.store import (
     SimulatedLink,
     Transport,
     TransportError,
-)
-from rehyb_torch.networked.tree import (
-    GPHyper,
-    LeafGP,
-    TreeStructure,
-    aggregate,
-    aggregate_batch,
 )
 from rehyb_torch.threads import scoped
 
@@ -536,11 +531,7 @@ class NetworkedLoGGP(nn.Module):
 
     def _insert(self, where: dict[int, LeafGP], lid: int, x: Tensor, y: Tensor, sid: int) -> None:
         """Add one sample to leaf ``lid`` of ``where`` (re-routing below it if it has been split)."""
-        while not self.tree.is_leaf(lid):
-            i = lid
-            pr = self.tree.p_right(i, float(x[self.tree.dim[i]]))
-            u = float(torch.rand((), generator=self._gen_route, dtype=torch.float64))
-            lid = self.tree.right[i] if u < pr else self.tree.left[i]
+        lid = self._descend(lid, x)
         leaf = where[lid]
         leaf.add(x, y, sid, self.hyp)
         while leaf.n >= self.cfg.n_bar:
@@ -675,15 +666,8 @@ class NetworkedLoGGP(nn.Module):
 
     def _kept(self, lid: int, j: int) -> bool:
         """True if leaf ``lid`` stays local in W_j: it or an ancestor is in the retain set A-hat_j."""
-        plan = self._retain_plans.get(j)
-        if plan is None:
-            return True  # no plan for this interval (first interval, late or lost download): keep all
-        i = lid
-        while i >= 0:
-            if i in plan:
-                return True
-            i = self.tree.parent[i]
-        return False
+        plan = self._retain_plans.get(j)  # None for the first interval or after a late or lost download: keep all
+        return plan is None or self.tree.is_descendant(lid, plan)
 
     def _boundary(self, tb: float) -> None:
         """Local side at t_j = j Delta_T (Algorithm 3 lines 5-9) and the stopping rule (Theorem 2)."""
@@ -961,8 +945,7 @@ class NetworkedLoGGP(nn.Module):
         body = {k: v for k, v in state.items() if k != "digest"}
         if digest != _digest(body):
             raise ValueError("NetworkedLoGGP checkpoint is corrupted: SHA-256 digest mismatch")
-        tree = TreeStructure.from_dict(state["tree"])  # type: ignore[arg-type]
-        _validate_tree(tree, self.d)
+        tree = TreeStructure.from_dict(state["tree"], self.d)  # type: ignore[arg-type]
         leaf = lambda d: _leaf_from(d, self.cfg.n_bar, self.d, self.p, self.hyp, self.dtype)
         buf = lambda d: _buf_from(d, self.d, self.p, self.dtype)
         msg = lambda d: _msg_from(d, leaf, buf)
@@ -1063,31 +1046,6 @@ def _leaf_from(d: dict[str, Tensor], n_bar: int, dim: int, p: int, hyp: GPHyper,
     if X.ndim != 2 or X.shape[1] != dim or d["Y"].shape != (X.shape[0], p):
         raise ValueError(f"invalid checkpoint: leaf shapes X{tuple(X.shape)} Y{tuple(d['Y'].shape)}, expected [n, {dim}], [n, {p}]")
     return LeafGP.from_dict({k: v.to(dtype) if v.is_floating_point() else v for k, v in d.items()}, n_bar, hyp)
-
-
-def _validate_tree(tree: TreeStructure, dim: int) -> None:
-    n = tree.num_nodes
-    if not all(len(a) == n for a in (tree.val, tree.ovl, tree.left, tree.right, tree.parent)):
-        raise ValueError("invalid checkpoint: tree arrays have different lengths")
-    if n < 1 or tree.parent[0] != -1:
-        raise ValueError("invalid checkpoint: tree root must be node 0 without parent")
-    seen = {0}
-    stack = [0]
-    while stack:
-        i = stack.pop()
-        l, r = tree.left[i], tree.right[i]
-        if (l < 0) != (r < 0):
-            raise ValueError(f"invalid checkpoint: node {i} has one child")
-        if l >= 0:
-            if not (0 <= tree.dim[i] < dim) or not math.isfinite(tree.val[i]) or not (tree.ovl[i] > 0 and math.isfinite(tree.ovl[i])):
-                raise ValueError(f"invalid checkpoint: node {i} has an invalid split (dim, value or overlap)")
-            for c in (l, r):
-                if not (0 < c < n) or c in seen or tree.parent[c] != i:
-                    raise ValueError(f"invalid checkpoint: tree pointers at node {i} are inconsistent or cyclic")
-                seen.add(c)
-                stack.append(c)
-    if len(seen) != n:
-        raise ValueError("invalid checkpoint: tree has unreachable nodes")
 
 
 def _digest(obj: object) -> str:

@@ -29,7 +29,7 @@ from typing import Protocol, runtime_checkable
 import torch
 from torch import Tensor
 
-from rehyb_torch.networked.tree import LeafGP
+from rehyb_torch.loggp.leaf import LeafGP
 
 __all__ = [
     "FaultyLink",

@@ -90,7 +90,7 @@ def test_loggp_numpy_hot_path_is_the_same_kernel() -> None:
 
 
 def test_networked_leaf_fast_path_is_the_same_kernel() -> None:
-    from rehyb_torch.networked.tree import GPHyper, LeafGP
+    from rehyb_torch.loggp.leaf import GPHyper, LeafGP
 
     hyp = GPHyper((0.7, 1.3, 2.0), signal_std=1.2, noise_std=0.1)
     g = torch.Generator().manual_seed(3)

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 
+from rehyb_torch.loggp.leaf import LeafGP
 from rehyb_torch.networked import (
     LocalStore,
     MemoryBudgetError,
@@ -21,7 +22,6 @@ from rehyb_torch.networked import (
     sample_ball,
     theorem2_threshold,
 )
-from rehyb_torch.networked.tree import LeafGP
 
 
 def test_lyapunov_solution_closed_form_and_block_structure():

@@ -59,8 +59,8 @@ def zmq_model(endpoint, seed=0, **client_kw):
 
 
 def test_server_persists_commits_across_kill_and_is_idempotent(server):
+    from rehyb_torch.loggp.leaf import LeafGP
     from rehyb_torch.networked import GPHyper
-    from rehyb_torch.networked.tree import LeafGP
 
     hyp = GPHyper((0.5, 0.5), 1.0, 0.05)
     codec = MessageCodec(20, 2, 1, hyp)

@@ -6,6 +6,7 @@ period 3 s, control law (19) with k_c = 400, lambda = 1, data at 100 Hz with noi
 
 from __future__ import annotations
 
+import io
 import math
 import os
 
@@ -13,7 +14,7 @@ import numpy as np
 import pytest
 import torch
 
-from rehyb_torch.networked import NetworkConfig, SimulatedLink, TrackingErrorBound
+from rehyb_torch.networked import GPHyper, NetworkConfig, NetworkedLoGGP, SimulatedLink, TrackingErrorBound
 from rehyb_torch.networked.experiment import (
     MujocoPlant,
     estimate_lipschitz_f,
@@ -159,3 +160,55 @@ def test_theorem2_stopping_rule_and_forced_stop(consts):
         NetworkConfig(m_bar=4000, bandwidth=1500, delay=0.1, interval=1.0)
     with pytest.raises(ValueError, match="m_growth"):  # M_bar <= 2 m-bar: Theorem 2 cannot hold
         NetworkedLoGGP(GPHyper(LS, 1.0, 0.05), 2, NetworkConfig(m_bar=500, period=PERIOD), reference=xref)
+
+
+def test_state_dict_round_trip_and_bad_input():
+    hyp = GPHyper((1.0, 2.0), 1.0, 0.05)
+    cfg = NetworkConfig(m_bar=math.inf, n_bar=15, seed=0)
+    m = NetworkedLoGGP(hyp, 2, cfg)
+    g = torch.Generator().manual_seed(4)
+    X = torch.rand(60, 2, generator=g, dtype=torch.float64)
+    for i in range(60):
+        m.observe(X[i], torch.stack([X[i, 0] ** 2, X[i, 1]]), 0.01 * i)
+    buf = io.BytesIO()
+    torch.save(m.state_dict(), buf)
+    buf.seek(0)
+    sd = torch.load(buf, weights_only=True)
+    m2 = NetworkedLoGGP(hyp, 2, cfg)
+    m2.load_state_dict(sd)
+    xq = torch.tensor([0.3, 0.6], dtype=torch.float64)
+    a, va = m.predict(xq)
+    b, vb = m2.predict(xq)
+    torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12)
+    torch.testing.assert_close(va, vb, rtol=1e-10, atol=1e-12)
+    assert m2.n_samples == 60
+    # bad input: ValueError naming the argument, nothing learned is lost
+    for bad_x, bad_y, name in [
+        (torch.tensor([float("nan"), 0.0], dtype=torch.float64), torch.zeros(2, dtype=torch.float64), "x"),
+        (xq, torch.tensor([0.0, float("inf")], dtype=torch.float64), "y"),
+        (torch.zeros(3, dtype=torch.float64), torch.zeros(2, dtype=torch.float64), "x"),
+        (xq, torch.zeros(1, dtype=torch.float64), "y"),
+    ]:
+        with pytest.raises(ValueError, match=name):
+            m.observe(bad_x, bad_y, 1.0)
+    assert m.n_samples == 60
+    torch.testing.assert_close(m.predict(xq)[0], a, rtol=0, atol=0)
+    with pytest.raises(ValueError, match="t must"):
+        m.observe(xq, torch.zeros(2, dtype=torch.float64), float("nan"))
+    # no data yet: the prior, with the right output shape
+    m0, v0 = NetworkedLoGGP(hyp, 2, cfg).predict(xq)
+    assert m0.shape == (2,) and float(m0.abs().max()) == 0.0 and float(v0) == pytest.approx(1.0)
+    with pytest.raises(ValueError, match="lengthscale"):
+        GPHyper((1.0, -1.0))
+    with pytest.raises(ValueError, match="m_bar"):
+        NetworkConfig(m_bar=50, n_bar=100)
+
+
+def test_float32_and_dtype_agnostic_predict():
+    hyp = GPHyper((1.0,), 1.0, 0.1)
+    m = NetworkedLoGGP(hyp, 1, NetworkConfig(m_bar=math.inf, n_bar=10), dtype=torch.float32)
+    for i in range(25):
+        x = torch.tensor([i / 25.0])
+        m.observe(x, torch.sin(x), 0.01 * i)
+    mean, var = m.predict(torch.tensor([0.5]))
+    assert mean.dtype == torch.float32 and abs(float(mean[0]) - math.sin(0.5)) < 0.05

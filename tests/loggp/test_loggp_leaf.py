@@ -1,23 +1,14 @@
-"""Leaf GP maths (eqs. (6)-(7)), routing weights and aggregation (eqs. (8), (13)) against numpy oracles."""
+"""Movable-leaf parts of the LoG-GP (``rehyb_torch.loggp.leaf``, ``rehyb_torch.loggp.tree.TreeStructure``):
+leaf GP maths (eqs. (6)-(7)), routing weights and aggregation (eqs. (8), (13)) against numpy oracles."""
 
 from __future__ import annotations
-
-import io
-import math
 
 import numpy as np
 import pytest
 import torch
 
-from rehyb_torch.networked import (
-    GPHyper,
-    LeafGP,
-    NetworkConfig,
-    NetworkedLoGGP,
-    TreeStructure,
-    aggregate,
-    aggregate_batch,
-)
+from rehyb_torch.loggp.leaf import GPHyper, LeafGP, aggregate, aggregate_batch
+from rehyb_torch.loggp.tree import TreeStructure
 
 HYP = GPHyper((0.7, 1.3, 2.0), signal_std=1.2, noise_std=0.1)
 
@@ -32,6 +23,27 @@ def np_gp(X, Y, Xs, ls, sf, sn):
     mean = ks.T @ np.linalg.solve(K, Y)
     var = sf**2 - np.einsum("nm,nm->m", ks, np.linalg.solve(K, ks))
     return mean, var
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    """Leaves of <= 100 points: single-threaded torch (thread wake-ups cost ms on a loaded machine)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def grow(tree: TreeStructure, X, Y, hyp: GPHyper, n_bar: int, gen: torch.Generator) -> dict[int, LeafGP]:
+    """The LoG-GP update loop on movable leaves: route (step 1), rank-one add, split when full."""
+    leaves = {0: LeafGP.empty(n_bar, X.shape[1], Y.shape[1], X.dtype)}
+    for i in range(X.shape[0]):
+        lid = tree.route_sample(X[i].tolist(), gen)
+        leaves[lid].add(X[i], Y[i], i, hyp)
+        if leaves[lid].n >= n_bar:
+            a, b, la, lb = tree.split(lid, leaves.pop(lid), hyp, gen)
+            leaves[a], leaves[b] = la, lb
+    return leaves
 
 
 def test_leaf_rank_one_matches_numpy_and_refactor():
@@ -67,13 +79,10 @@ def test_leaf_rank_one_matches_numpy_and_refactor():
 def test_routing_weights_and_aggregation_match_numpy():
     g = torch.Generator().manual_seed(1)
     hyp = GPHyper((1.0, 1.0), 1.0, 0.05)
-    m = NetworkedLoGGP(hyp, 1, NetworkConfig(m_bar=math.inf, n_bar=20, overlap_ratio=0.3, seed=3))
+    tree = TreeStructure(overlap_ratio=0.3)
     X = torch.rand(200, 2, generator=g, dtype=torch.float64) * 4
     Y = torch.sin(X[:, :1]) * torch.cos(X[:, 1:])
-    for i in range(200):
-        m.observe(X[i], Y[i], 0.01 * i)
-    tree = m.tree
-    leaves = m.local.resident
+    leaves = grow(tree, X, Y, hyp, 20, torch.Generator().manual_seed(3))
     assert sum(l.n for l in leaves.values()) == 200 and len(leaves) >= 8
     ids = sorted(int(i) for l in leaves.values() for i in l.ids[: l.n])
     assert ids == list(range(200))
@@ -95,6 +104,12 @@ def test_routing_weights_and_aggregation_match_numpy():
                 w_hand[lid] = w
         w_tree = tree.weights(Xs[r].tolist())
         assert w_tree.keys() == w_hand.keys()
+        assert {leaf_ids[c]: float(W[r, c]) for c in range(len(leaf_ids)) if W[r, c] > 0} == w_tree  # batched == scalar
+        assert tree.active_leaves_batch(Xs[r : r + 1]) == set(w_hand)
+        gen = torch.Generator().manual_seed(9)
+        state = gen.get_state()
+        assert tree.route_sample(Xs[r].tolist(), gen) in w_hand
+        assert torch.equal(gen.get_state(), state) == (len(w_hand) == 1)  # a draw only inside an overlap
         n_overlap += len(w_hand) > 1
         for k in w_hand:
             assert abs(w_tree[k] - w_hand[k]) < 1e-12
@@ -111,6 +126,7 @@ def test_routing_weights_and_aggregation_match_numpy():
         mb, s2b, _, _ = aggregate_batch(Xs[r : r + 1], tree, leaves, hyp, 1)
         assert abs(float(mb[0, 0]) - num / prec) < 1e-8 and abs(float(s2b[0]) - 1 / prec) < 1e-10
     assert n_overlap > 0  # the overlap regions were exercised
+    assert tree.active_leaves_batch(Xs) == {leaf_ids[c] for c in range(len(leaf_ids)) if bool((W[:, c] > 0).any())}
     # eq. (13): dropping a leaf changes exactly the predictions where it is active
     drop = leaf_ids[0]
     sub = {k: v for k, v in leaves.items() if k != drop}
@@ -141,78 +157,26 @@ def test_split_keeps_every_sample_once():
     np.testing.assert_allclose(m.numpy(), m_np, rtol=1e-8, atol=1e-10)
 
 
-def test_state_dict_round_trip_and_bad_input():
-    hyp = GPHyper((1.0, 2.0), 1.0, 0.05)
-    cfg = NetworkConfig(m_bar=math.inf, n_bar=15, seed=0)
-    m = NetworkedLoGGP(hyp, 2, cfg)
-    g = torch.Generator().manual_seed(4)
-    X = torch.rand(60, 2, generator=g, dtype=torch.float64)
-    for i in range(60):
-        m.observe(X[i], torch.stack([X[i, 0] ** 2, X[i, 1]]), 0.01 * i)
-    buf = io.BytesIO()
-    torch.save(m.state_dict(), buf)
-    buf.seek(0)
-    sd = torch.load(buf, weights_only=True)
-    m2 = NetworkedLoGGP(hyp, 2, cfg)
-    m2.load_state_dict(sd)
-    xq = torch.tensor([0.3, 0.6], dtype=torch.float64)
-    a, va = m.predict(xq)
-    b, vb = m2.predict(xq)
-    torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12)
-    torch.testing.assert_close(va, vb, rtol=1e-10, atol=1e-12)
-    assert m2.n_samples == 60
-    # bad input: ValueError naming the argument, nothing learned is lost
-    for bad_x, bad_y, name in [
-        (torch.tensor([float("nan"), 0.0], dtype=torch.float64), torch.zeros(2, dtype=torch.float64), "x"),
-        (xq, torch.tensor([0.0, float("inf")], dtype=torch.float64), "y"),
-        (torch.zeros(3, dtype=torch.float64), torch.zeros(2, dtype=torch.float64), "x"),
-        (xq, torch.zeros(1, dtype=torch.float64), "y"),
-    ]:
-        with pytest.raises(ValueError, match=name):
-            m.observe(bad_x, bad_y, 1.0)
-    assert m.n_samples == 60
-    torch.testing.assert_close(m.predict(xq)[0], a, rtol=0, atol=0)
-    with pytest.raises(ValueError, match="t must"):
-        m.observe(xq, torch.zeros(2, dtype=torch.float64), float("nan"))
-    # no data yet: the prior, with the right output shape
-    m0, v0 = NetworkedLoGGP(hyp, 2, cfg).predict(xq)
-    assert m0.shape == (2,) and float(m0.abs().max()) == 0.0 and float(v0) == pytest.approx(1.0)
-    with pytest.raises(ValueError, match="lengthscale"):
-        GPHyper((1.0, -1.0))
-    with pytest.raises(ValueError, match="m_bar"):
-        NetworkConfig(m_bar=50, n_bar=100)
-
-
-def test_float32_and_dtype_agnostic_predict():
-    hyp = GPHyper((1.0,), 1.0, 0.1)
-    m = NetworkedLoGGP(hyp, 1, NetworkConfig(m_bar=math.inf, n_bar=10), dtype=torch.float32)
-    for i in range(25):
-        x = torch.tensor([i / 25.0])
-        m.observe(x, torch.sin(x), 0.01 * i)
-    mean, var = m.predict(torch.tensor([0.5]))
-    assert mean.dtype == torch.float32 and abs(float(mean[0]) - math.sin(0.5)) < 0.05
-
-
-def test_single_leaf_matches_issue3_loggp_and_exact_gp():
-    """Below N_bar samples both trees are one exact GP: our leaf == rehyb_torch.loggp.LoGGP (gPoE) == ExactGP."""
+def test_single_leaf_matches_loggp_and_exact_gp():
+    """Below N_bar samples both LoG-GPs are one exact GP: the movable leaf == LoGGP (gPoE) == ExactGP."""
     from rehyb_torch.gp import ExactGP, SEARDKernel
     from rehyb_torch.loggp import LoGGP
 
     g = torch.Generator().manual_seed(5)
     X = torch.rand(60, 3, generator=g, dtype=torch.float64) * 2
     Y = torch.stack([torch.sin(X[:, 0]) * X[:, 2], X[:, 1] ** 2], -1)
-    ours = NetworkedLoGGP(HYP, 2, NetworkConfig(m_bar=math.inf, n_bar=100))
+    tree, leaves = TreeStructure(), {0: LeafGP.empty(100, 3, 2)}
     peer = LoGGP(3, 2, n_bar=100, lengthscale=list(HYP.lengthscale), signal_std=1.2, noise_std=0.1,
                  hyper_update=None, aggregation="gpoe")
     for i in range(60):
-        ours.observe(X[i], Y[i], 0.0)
+        leaves[tree.route_sample(X[i].tolist(), g)].add(X[i], Y[i], i, HYP)
         peer.update(X[i], Y[i])
     exact = ExactGP(3, 2, kernel=SEARDKernel(3, lengthscale=torch.tensor(HYP.lengthscale), signal_std=1.2), noise_std=0.1)
     exact.set_data(X, Y)
     Xs = torch.rand(5, 3, generator=g, dtype=torch.float64) * 2
     me, ve = exact.predict(Xs)
     for r in range(5):
-        m_o, v_o = ours.predict(Xs[r])
+        m_o, v_o, _ = aggregate(Xs[r], tree.weights(Xs[r].tolist()), leaves, HYP)
         m_p, v_p = peer.predict(Xs[r])
         torch.testing.assert_close(m_o, m_p, rtol=1e-8, atol=1e-10)
         torch.testing.assert_close(m_o, me[r], rtol=1e-6, atol=1e-7)  # ExactGP factorises with bounded jitter

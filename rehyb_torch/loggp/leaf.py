@@ -1,33 +1,27 @@
-"""Locally growing tree of GPs with *movable* leaves (paper 3 Sec. III-B, eqs. (6)-(8), (13)).
+"""Movable leaf GPs of a LoG-GP and their aggregation (paper 3 Sec. III-B, eqs. (6)-(8), (13)).
 
-The networked scheme of paper 3 needs a LoG-GP whose leaf models can live in different places
-(local memory, cloud, network). This module therefore separates
-
-* :class:`TreeStructure` -- the routing part of a LoG-GP (split dimension, split value, overlap
-  width per internal node; a few floats per node, shared by the local system and the cloud), and
-* :class:`LeafGP` -- the data of one leaf: inputs ``X [n, d]``, targets ``Y [n, p]``, the global
-  sample ids ``ids [n]``, the Cholesky factor ``L`` of ``K + sigma_y^2 I`` and ``z = L^{-1} Y``.
-
-The aggregation of eq. (8) over *all* leaves (full tree) and of eq. (13) over a subset of leaves
-(the locally available ones) are the same function, :func:`aggregate`, called with different leaf
-maps. The routing probability of a node cutting dimension ``j`` at ``s`` with overlap ``o`` is the
-continuous ramp ``p_right(x) = clamp(0.5 + (x_j - s) / o, 0, 1)`` (Lipschitz, as required by the
-LoG-GP); the leaf weight ``omega_l(x)`` is the product of the probabilities along the path.
+The networked scheme of paper 3 needs leaf models that live in different places (local memory,
+cloud, a message in flight) while the routing tree (:class:`rehyb_torch.loggp.tree.TreeStructure`)
+is shared.  A :class:`LeafGP` is one such leaf: inputs ``X [n, d]``, targets ``Y [n, p]``, the
+global sample ids ``ids [n]``, the Cholesky factor ``L`` of ``K + sigma_y^2 I`` and
+``z = L^{-1} Y``; :func:`aggregate` / :func:`aggregate_batch` are the generalised product of
+experts of eq. (8) over whichever leaves a leaf map holds -- over a subset of the active leaves
+this is eq. (13).
 
 Leaf GP maths (eqs. (6)-(7)), all outputs share one kernel (the paper's hyperparameters are equal
 for all outputs), so one Cholesky factor serves the ``p`` outputs:
 
     v = L^{-1} k(X, x),   mu_l(x) = v^T z,   sigma_l^2(x) = sigma_f^2 - v^T v.
 
-Adding a point is a rank-one extension of ``L`` (O(n^2)); a leaf with ``n_bar`` points is split
-along its widest dimension at the mean, points being assigned to the children by sampling the
-routing probability with an explicit :class:`torch.Generator`.
+Adding a point is a rank-one extension of ``L`` (O(n^2)); a full leaf is split by
+:meth:`TreeStructure.split`.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import torch
 from torch import Tensor
@@ -35,7 +29,10 @@ from torch import Tensor
 from rehyb_torch.gp import bounds as gp_bounds
 from rehyb_torch.gp.kernels import se_ard_kernel
 
-__all__ = ["GPHyper", "LeafGP", "TreeStructure", "aggregate", "aggregate_batch"]
+if TYPE_CHECKING:
+    from .tree import TreeStructure
+
+__all__ = ["GPHyper", "LeafGP", "aggregate", "aggregate_batch"]
 
 
 @dataclass(frozen=True)
@@ -253,173 +250,6 @@ class LeafGP:
         else:
             leaf.refactor(hyp)
         return leaf
-
-
-@dataclass
-class TreeStructure:
-    """Routing part of a LoG-GP: binary tree, node 0 the root (paper 3 Sec. III-B).
-
-    Per node ``i``: ``dim[i]``, ``val[i]``, ``ovl[i]`` (cut dimension, split value, overlap width),
-    ``left[i]``, ``right[i]`` (children, -1 for a leaf), ``parent[i]``. Leaf ids are node ids.
-    """
-
-    overlap_ratio: float = 0.01
-    dim: list[int] = field(default_factory=lambda: [-1])
-    val: list[float] = field(default_factory=lambda: [0.0])
-    ovl: list[float] = field(default_factory=lambda: [1.0])
-    left: list[int] = field(default_factory=lambda: [-1])
-    right: list[int] = field(default_factory=lambda: [-1])
-    parent: list[int] = field(default_factory=lambda: [-1])
-
-    @property
-    def num_nodes(self) -> int:
-        return len(self.dim)
-
-    def is_leaf(self, i: int) -> bool:
-        return self.left[i] < 0
-
-    def leaf_ids(self) -> list[int]:
-        """Ids of all current leaves, ascending."""
-        return [i for i in range(self.num_nodes) if self.left[i] < 0]
-
-    def p_right(self, i: int, xj: float) -> float:
-        """Routing ramp of node ``i``: clamp(0.5 + (x_j - s) / o, 0, 1)."""
-        return min(1.0, max(0.0, 0.5 + (xj - self.val[i]) / self.ovl[i]))
-
-    def weights(self, x: list[float]) -> dict[int, float]:
-        """Leaf weights omega_l(x) > 0 for one input (Python list of ``d`` floats)."""
-        out: dict[int, float] = {}
-        stack = [(0, 1.0)]
-        while stack:
-            i, w = stack.pop()
-            if self.left[i] < 0:
-                out[i] = w
-                continue
-            pr = self.p_right(i, x[self.dim[i]])
-            if pr > 0.0:
-                stack.append((self.right[i], w * pr))
-            if pr < 1.0:
-                stack.append((self.left[i], w * (1.0 - pr)))
-        return out
-
-    def weights_batch(self, X: Tensor) -> tuple[list[int], Tensor]:
-        """Leaf weights for a batch ``X [m, d]``: returns (leaf ids, ``W [m, n_leaves]``)."""
-        m = X.shape[0]
-        node_w = {0: torch.ones(m, dtype=X.dtype, device=X.device)}
-        leaves: list[int] = []
-        cols: list[Tensor] = []
-        order = [0]
-        while order:
-            i = order.pop()
-            w = node_w.pop(i)
-            if self.left[i] < 0:
-                leaves.append(i)
-                cols.append(w)
-                continue
-            pr = (0.5 + (X[:, self.dim[i]] - self.val[i]) / self.ovl[i]).clamp(0.0, 1.0)
-            node_w[self.right[i]] = w * pr
-            node_w[self.left[i]] = w * (1.0 - pr)
-            order.append(self.right[i])
-            order.append(self.left[i])
-        return leaves, torch.stack(cols, -1)
-
-    def active_leaves_batch(self, X: Tensor) -> set[int]:
-        """Union over ``X [m, d]`` of A_x = {l : omega_l(x) > 0} (Algorithm 1, lines 6-7)."""
-        out: set[int] = set()
-        stack: list[tuple[int, Tensor]] = [(0, X)]
-        while stack:
-            i, Xi = stack.pop()
-            if Xi.shape[0] == 0:
-                continue
-            if self.left[i] < 0:
-                out.add(i)
-                continue
-            pr = 0.5 + (Xi[:, self.dim[i]] - self.val[i]) / self.ovl[i]
-            stack.append((self.right[i], Xi[pr > 0.0]))
-            stack.append((self.left[i], Xi[pr < 1.0]))
-        return out
-
-    def route_sample(self, x: list[float], gen: torch.Generator) -> int:
-        """Assign one new data point to a leaf by sampling the routing probabilities."""
-        i = 0
-        while self.left[i] >= 0:
-            pr = self.p_right(i, x[self.dim[i]])
-            if pr >= 1.0:
-                i = self.right[i]
-            elif pr <= 0.0:
-                i = self.left[i]
-            else:
-                u = float(torch.rand((), generator=gen, dtype=torch.float64))
-                i = self.right[i] if u < pr else self.left[i]
-        return i
-
-    def split(self, i: int, leaf: LeafGP, hyp: GPHyper, gen: torch.Generator) -> tuple[int, int, LeafGP, LeafGP]:
-        """Split leaf ``i`` along its widest dimension at the mean (overlap = extent * ratio).
-
-        Returns ``(left_id, right_id, left_leaf, right_leaf)``; children are refactorised.
-        """
-        n = leaf.n
-        X = leaf.X[:n]
-        ext = X.max(0).values - X.min(0).values
-        j = int(torch.argmax(ext))
-        s = float(X[:, j].mean())
-        o = max(float(ext[j]) * self.overlap_ratio, 1e-9)
-        pr = (0.5 + (X[:, j] - s) / o).clamp(0.0, 1.0)
-        u = torch.rand(n, generator=gen, dtype=torch.float64).to(pr.dtype)
-        go_right = u < pr
-        lid, rid = self.num_nodes, self.num_nodes + 1
-        self.dim[i], self.val[i], self.ovl[i], self.left[i], self.right[i] = j, s, o, lid, rid
-        for _ in range(2):
-            self.dim.append(-1)
-            self.val.append(0.0)
-            self.ovl.append(1.0)
-            self.left.append(-1)
-            self.right.append(-1)
-            self.parent.append(i)
-        p = leaf.Y.shape[1]
-        children = []
-        for mask in (~go_right, go_right):
-            c = LeafGP.empty(leaf.capacity, X.shape[1], p, X.dtype, X.device)
-            k = int(mask.sum())
-            c.X[:k] = X[mask]
-            c.Y[:k] = leaf.Y[:n][mask]
-            c.ids[:k] = leaf.ids[:n][mask]
-            c.n = k
-            c.refactor(hyp)
-            children.append(c)
-        return lid, rid, children[0], children[1]
-
-    def is_descendant(self, i: int, ancestor: int) -> bool:
-        """True if node ``i`` equals ``ancestor`` or lies below it."""
-        while i >= 0:
-            if i == ancestor:
-                return True
-            i = self.parent[i]
-        return False
-
-    def to_dict(self) -> dict[str, Tensor]:
-        """Tensor-only state (loads with ``torch.load(..., weights_only=True)``)."""
-        return {
-            "dim": torch.tensor(self.dim, dtype=torch.int64),
-            "val": torch.tensor(self.val, dtype=torch.float64),
-            "ovl": torch.tensor(self.ovl, dtype=torch.float64),
-            "left": torch.tensor(self.left, dtype=torch.int64),
-            "right": torch.tensor(self.right, dtype=torch.int64),
-            "parent": torch.tensor(self.parent, dtype=torch.int64),
-            "overlap_ratio": torch.tensor(self.overlap_ratio, dtype=torch.float64),
-        }
-
-    @staticmethod
-    def from_dict(d: dict[str, Tensor]) -> TreeStructure:
-        return TreeStructure(
-            overlap_ratio=float(d["overlap_ratio"]),
-            dim=[int(v) for v in d["dim"]],
-            val=[float(v) for v in d["val"]],
-            ovl=[float(v) for v in d["ovl"]],
-            left=[int(v) for v in d["left"]],
-            right=[int(v) for v in d["right"]],
-            parent=[int(v) for v in d["parent"]],
-        )
 
 
 def aggregate(x: Tensor, weights: dict[int, float], leaves: dict[int, LeafGP], hyp: GPHyper,
