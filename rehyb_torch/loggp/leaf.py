@@ -217,13 +217,19 @@ class LeafGP:
         return out
 
     @staticmethod
-    def from_dict(data: dict[str, Tensor], n_bar: int, hyp: GPHyper) -> LeafGP:
-        """Rebuild a leaf from :meth:`to_dict` output: refactorised, or with the given ``L``, ``z``
-        after checking them (finite, lower triangular, ``L L^T = K + sigma_y^2 I`` and ``L z = Y``
-        to 1e-8 relative) -- a corrupted factor raises ValueError."""
+    def from_dict(data: dict[str, Tensor], n_bar: int, hyp: GPHyper, output_dim: int | None = None,
+                  dtype: torch.dtype | None = None) -> LeafGP:
+        """Rebuild a leaf from :meth:`to_dict` output (floating entries cast to ``dtype`` if given;
+        with ``output_dim`` the record must be ``X [n, hyp.input_dim]``, ``Y [n, output_dim]``):
+        refactorised, or with the given ``L``, ``z`` after checking them (finite, lower triangular,
+        ``L L^T = K + sigma_y^2 I`` and ``L z = Y`` to 1e-8 relative) -- a corrupted record raises ValueError."""
+        if dtype is not None:
+            data = {k: v.to(dtype) if v.is_floating_point() else v for k, v in data.items()}
         X, Y, ids = data["X"], data["Y"], data["ids"]
-        if X.ndim != 2 or Y.ndim != 2 or ids.ndim != 1 or not (X.shape[0] == Y.shape[0] == ids.shape[0]):
-            raise ValueError(f"leaf data must be X [n, d], Y [n, p], ids [n], got {tuple(X.shape)}, {tuple(Y.shape)}, {tuple(ids.shape)}")
+        if (X.ndim != 2 or Y.ndim != 2 or ids.ndim != 1 or not (X.shape[0] == Y.shape[0] == ids.shape[0])
+                or (output_dim is not None and (X.shape[1] != hyp.input_dim or Y.shape[1] != output_dim))):
+            raise ValueError(f"leaf data must be X [n, {hyp.input_dim if output_dim else 'd'}], Y [n, {output_dim or 'p'}], ids [n], "
+                             f"got {tuple(X.shape)}, {tuple(Y.shape)}, {tuple(ids.shape)}")
         n = int(X.shape[0])
         if n > n_bar:
             raise ValueError(f"leaf data has {n} samples, more than n_bar={n_bar}")

@@ -56,11 +56,11 @@ class MessageCodec:
 
     def __init__(self, n_bar: int, d: int, p: int, hyp: GPHyper, dtype: torch.dtype = torch.float64) -> None:
         self.n_bar, self.d, self.p, self.hyp, self.dtype = int(n_bar), int(d), int(p), hyp, dtype
+        if hyp.input_dim != self.d:
+            raise ValueError(f"d ({self.d}) must equal hyp.input_dim ({hyp.input_dim})")
 
     def leaf(self, rec: dict[str, torch.Tensor]) -> LeafGP:
-        from rehyb_torch.networked.scheme import _leaf_from
-
-        return _leaf_from(rec, self.n_bar, self.d, self.p, self.hyp, self.dtype)
+        return LeafGP.from_dict(rec, self.n_bar, self.hyp, self.p, self.dtype)
 
     def encode_leaf(self, leaf: LeafGP) -> bytes:
         return _dumps(leaf.to_dict(full=True))

@@ -946,7 +946,7 @@ class NetworkedLoGGP(nn.Module):
         if digest != _digest(body):
             raise ValueError("NetworkedLoGGP checkpoint is corrupted: SHA-256 digest mismatch")
         tree = TreeStructure.from_dict(state["tree"], self.d)  # type: ignore[arg-type]
-        leaf = lambda d: _leaf_from(d, self.cfg.n_bar, self.d, self.p, self.hyp, self.dtype)
+        leaf = lambda d: LeafGP.from_dict(d, self.cfg.n_bar, self.hyp, self.p, self.dtype)
         buf = lambda d: _buf_from(d, self.d, self.p, self.dtype)
         msg = lambda d: _msg_from(d, leaf, buf)
         local = LocalStore(self.cfg.m_bar)
@@ -1039,13 +1039,6 @@ def _msg_from(d: dict[str, object], leaf: Callable[[dict[str, Tensor]], LeafGP],
     leaves = {int(k): leaf(v) for k, v in d["leaves"].items()}  # type: ignore[union-attr]
     return Message(kind, leaves, buf(d["samples"]), dict(d["meta"]), float(d["sent_at"]), float(d["arrives_at"]),  # type: ignore[arg-type]
                    int(d["msg_id"]))  # type: ignore[call-overload]
-
-
-def _leaf_from(d: dict[str, Tensor], n_bar: int, dim: int, p: int, hyp: GPHyper, dtype: torch.dtype) -> LeafGP:
-    X = d["X"]
-    if X.ndim != 2 or X.shape[1] != dim or d["Y"].shape != (X.shape[0], p):
-        raise ValueError(f"invalid checkpoint: leaf shapes X{tuple(X.shape)} Y{tuple(d['Y'].shape)}, expected [n, {dim}], [n, {p}]")
-    return LeafGP.from_dict({k: v.to(dtype) if v.is_floating_point() else v for k, v in d.items()}, n_bar, hyp)
 
 
 def _digest(obj: object) -> str:

@@ -151,6 +151,16 @@ def test_split_keeps_every_sample_once():
     assert abs(tree.val[0] - float(X[:, 1].mean())) < 1e-12
     got = sorted(int(i) for l in (lleaf, rleaf) for i in l.ids[: l.n])
     assert got == list(range(100, 130)) and lleaf.n > 0 and rleaf.n > 0
+    # the wire record: bit-identical rebuild (float32 cast on request); wrong shapes are refused
+    rec = lleaf.to_dict(full=True)
+    back = LeafGP.from_dict(rec, 30, HYP, 1)
+    assert back.n == lleaf.n and torch.equal(back.L, lleaf.L) and torch.equal(back.z, lleaf.z)
+    f32 = LeafGP.from_dict(lleaf.to_dict(), 30, HYP, 1, torch.float32)  # data only: refactorised
+    assert f32.L.dtype == torch.float32 and torch.allclose(f32.L.double(), lleaf.L, atol=1e-5)
+    with pytest.raises(ValueError, match=r"Y \[n, 2\]"):
+        LeafGP.from_dict(rec, 30, HYP, 2)
+    with pytest.raises(ValueError, match="inconsistent"):
+        LeafGP.from_dict({**rec, "Y": rec["Y"] + 1.0}, 30, HYP, 1)
     # children are exact GPs of their data
     m, v = lleaf.predict(X[:3], HYP)
     m_np, v_np = np_gp(lleaf.X[: lleaf.n].numpy(), lleaf.Y[: lleaf.n].numpy(), X[:3].numpy(), np.array(HYP.lengthscale), 1.2, 0.1)
