@@ -4,6 +4,8 @@ paper 3 Sec. III-B/C).  See ``docs/loggp.md``.
 * :class:`LoGGP` -- the model (rank-one leaf updates, eq. (6) routing, RPROP step, MoE/gPoE,
   error bound, leaf export/import, restricted prediction).
 * :class:`BlasThreadLimit` -- context manager pinning numpy's/scipy's OpenBLAS to one thread.
+* :class:`.tree.TreeStructure` + :mod:`.leaf` (``GPHyper``, ``LeafGP``, ``aggregate``) -- the same
+  routing with movable leaves, the parts ``rehyb_torch.networked.NetworkedLoGGP`` is built from.
 * :mod:`rehyb_torch.loggp.data` -- ``TwoLinkResidualStream``, the 7-D two-link residual stream,
   and ``MujocoResidualStream`` (residual streams of MuJoCo models: gymnasium's 7-DoF pusher arm,
   the project's exo_arm and two_link_arm MJCF), used by the tests and ``benchmarks/loggp.py``.

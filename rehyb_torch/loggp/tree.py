@@ -450,12 +450,9 @@ class TreeStructure(Routing):
     right: list[int] = field(default_factory=lambda: [-1])
     parent: list[int] = field(default_factory=lambda: [-1])
 
-    # the node lists under the names :class:`Routing` reads
-    _cl = property(lambda self: self.left)
-    _cr = property(lambda self: self.right)
-    _sd = property(lambda self: self.dim)
-    _sv = property(lambda self: self.val)
-    _ov = property(lambda self: self.ovl)
+    def __post_init__(self) -> None:
+        # the same list objects under the names :class:`Routing` reads (lists are only mutated in place)
+        self._cl, self._cr, self._sd, self._sv, self._ov = self.left, self.right, self.dim, self.val, self.ovl
 
     @property
     def num_nodes(self) -> int:

@@ -3,6 +3,9 @@ leaf GP maths (eqs. (6)-(7)), routing weights and aggregation (eqs. (8), (13)) a
 
 from __future__ import annotations
 
+import copy
+import pickle
+
 import numpy as np
 import pytest
 import torch
@@ -11,6 +14,7 @@ from rehyb_torch.loggp.leaf import GPHyper, LeafGP, aggregate, aggregate_batch
 from rehyb_torch.loggp.tree import TreeStructure
 
 HYP = GPHyper((0.7, 1.3, 2.0), signal_std=1.2, noise_std=0.1)
+HYP2 = GPHyper((0.3, 0.3), 1.0, 0.05)
 
 
 def np_gp(X, Y, Xs, ls, sf, sn):
@@ -34,9 +38,10 @@ def _one_thread():
     torch.set_num_threads(n)
 
 
-def grow(tree: TreeStructure, X, Y, hyp: GPHyper, n_bar: int, gen: torch.Generator) -> dict[int, LeafGP]:
+def grow(tree: TreeStructure, X, Y, hyp: GPHyper, n_bar: int, gen: torch.Generator,
+         leaves: dict[int, LeafGP] | None = None) -> dict[int, LeafGP]:
     """The LoG-GP update loop on movable leaves: route (step 1), rank-one add, split when full."""
-    leaves = {0: LeafGP.empty(n_bar, X.shape[1], Y.shape[1], X.dtype)}
+    leaves = {0: LeafGP.empty(n_bar, X.shape[1], Y.shape[1], X.dtype)} if leaves is None else leaves
     for i in range(X.shape[0]):
         lid = tree.route_sample(X[i].tolist(), gen)
         leaves[lid].add(X[i], Y[i], i, hyp)
@@ -137,6 +142,22 @@ def test_routing_weights_and_aggregation_match_numpy():
         assert (drop in w) == (miss == [drop])
         if drop not in w:
             assert torch.equal(m_full, m_sub)
+
+
+def test_tree_copies_keep_routing_in_step_with_their_node_lists():
+    """A deep copy / pickle of a tree grows like the original (routing reads the copied lists)."""
+    g = torch.Generator().manual_seed(6)
+    X = torch.rand(120, 2, generator=g, dtype=torch.float64)
+    tree = TreeStructure(overlap_ratio=0.2)
+    leaves = grow(tree, X[:60], X[:60, :1], HYP2, 10, torch.Generator().manual_seed(1))
+    for other in (copy.deepcopy(tree), pickle.loads(pickle.dumps(tree))):
+        a, b = copy.deepcopy(tree), other
+        la = grow(a, X[60:], X[60:, :1], HYP2, 10, torch.Generator().manual_seed(2), {k: v.clone() for k, v in leaves.items()})
+        lb = grow(b, X[60:], X[60:, :1], HYP2, 10, torch.Generator().manual_seed(2), {k: v.clone() for k, v in leaves.items()})
+        assert a == b and a.num_nodes > tree.num_nodes and la.keys() == lb.keys()
+        for x in X[::7]:
+            assert a.weights(x.tolist()) == b.weights(x.tolist())
+        assert tree.num_nodes < a.num_nodes  # the original is untouched
 
 
 def test_split_keeps_every_sample_once():
