@@ -5,7 +5,9 @@ the weights ``omega_l(x)`` of eq. (9) (products of ``p_n`` along the path), thei
 truncation (``max_active_leaves``), and weight-preserving rotations that keep the tree shallow
 on monotone inputs.  The tree lives in the node buffers ``split_dim``, ``split_val``,
 ``overlap``, ``child [2S, 2]``, ``parent``, ``node_slot`` (see :mod:`.store`), mirrored in Python
-lists for fast scalar access.  Mixed into :class:`rehyb_torch.loggp.LoGGP`.
+lists for fast scalar access.  :class:`Routing` holds the routing code itself;
+:class:`TreeMixin` (mixed into :class:`rehyb_torch.loggp.LoGGP`) and :class:`TreeStructure` (the
+tree of the networked scheme, whose leaves live outside it) both run it.
 """
 
 from __future__ import annotations
