@@ -222,7 +222,8 @@ class LeafGP:
         """Rebuild a leaf from :meth:`to_dict` output (floating entries cast to ``dtype`` if given;
         with ``output_dim`` the record must be ``X [n, hyp.input_dim]``, ``Y [n, output_dim]``):
         refactorised, or with the given ``L``, ``z`` after checking them (finite, lower triangular,
-        ``L L^T = K + sigma_y^2 I`` and ``L z = Y`` to 1e-8 relative) -- a corrupted record raises ValueError."""
+        ``L L^T = K + sigma_y^2 I`` and ``L z = Y`` to 1e-8 relative; below float64 to ``50 n eps``, ``L z = Y``
+        relative to ``|L| |z|``) -- a corrupted record raises ValueError."""
         if dtype is not None:
             data = {k: v.to(dtype) if v.is_floating_point() else v for k, v in data.items()}
         X, Y, ids = data["X"], data["Y"], data["ids"]
@@ -246,9 +247,14 @@ class LeafGP:
                 raise ValueError(f"leaf factor must be finite L [{n}, {n}] and z [{n}, {Y.shape[1]}]")
             K = hyp.kernel(X, X) + hyp.noise_std**2 * torch.eye(n, dtype=X.dtype, device=X.device)
             scale = float(K.abs().max())
+            if X.dtype == torch.float64:
+                tol, zscale = 1e-8, max(1.0, float(Y.abs().max()))
+            else:  # rounding level of the lower precision; L z = Y in backward-error form
+                tol = 50 * n * torch.finfo(X.dtype).eps
+                zscale = max(1.0, float(Y.abs().max()), float(L.abs().max()) * float(z.abs().max()))
             if (bool((L.triu(1) != 0).any()) or bool((L.diagonal() <= 0).any())
-                    or float((L @ L.T - K).abs().max()) > 1e-8 * scale
-                    or float((L @ z - Y).abs().max()) > 1e-8 * max(1.0, float(Y.abs().max()))):
+                    or float((L @ L.T - K).abs().max()) > tol * scale
+                    or float((L @ z - Y).abs().max()) > tol * zscale):
                 raise ValueError("leaf factor L, z is inconsistent with X, Y (corrupted leaf record)")
             leaf.L[:n, :n] = L
             leaf.z[:n] = z

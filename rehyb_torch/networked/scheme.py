@@ -658,7 +658,7 @@ class NetworkedLoGGP(nn.Module):
             self.counters["duplicates_ignored"] += 1
             return
         self._seen_down.add(msg.msg_id)
-        self._staged.append(msg)  # memory stays reserved; usable from the next boundary on (Fig. 3)
+        self._staged.append(self._in_dtype(msg))  # memory stays reserved; usable from the next boundary on (Fig. 3)
         self._retain_plans[int(msg.meta["interval"])] = set(msg.meta["retain"])  # type: ignore[arg-type]
         if float(msg.arrives_at) > float(msg.meta["needed_at"]) + 1e-9:  # type: ignore[arg-type]
             self.stats.late_downloads += 1
@@ -745,6 +745,7 @@ class NetworkedLoGGP(nn.Module):
             return
         if msg.kind != "upload":
             raise ValueError(f"unexpected message kind {msg.kind!r} on the uplink")
+        msg = self._in_dtype(msg)
         if msg.msg_id in self._cloud_applied:
             self.counters["duplicates_ignored"] += 1
             self._send_ack(self.down, [msg.msg_id], t)
@@ -888,6 +889,42 @@ class NetworkedLoGGP(nn.Module):
         return 1e3 * sum(u) / len(u) if u else float("nan")
 
     # ------------------------------------------------------------------ persistence
+    def _apply(self, fn: Callable[..., Tensor], recurse: bool = True) -> NetworkedLoGGP:  # type: ignore[override]
+        """``.to(dtype)``, ``.double()``, ``.float()``: the state outside the module tree (leaves
+        at every owner, sample buffers, outboxes) follows, re-decoded at the new dtype from
+        :meth:`get_extra_state` with every leaf refactorised (all checks of a load apply; on
+        failure nothing changes).  Retransmission timers are kept (nothing is resent); a transfer
+        still in a link is converted when it arrives."""
+        super()._apply(fn, recurse)
+        new = fn(torch.zeros(1, dtype=self.dtype)).dtype
+        if new != self.dtype and new.is_floating_point:
+            st = self.get_extra_state()
+            # every leaf is refactorised at the new precision (a factor carried over from a lower
+            # one would not meet the higher one's consistency check)
+            msgs = [*st["staged"], *st["outbox"].values(), *st["cloud_outbox"].values()]  # type: ignore[attr-defined]
+            for leaves in (st["resident"], st["remote"], *(m["leaves"] for m in msgs)):
+                for rec in leaves.values():  # type: ignore[attr-defined]
+                    rec.pop("L", None)
+                    rec.pop("z", None)
+            st["digest"] = _digest({k: v for k, v in st.items() if k != "digest"})
+            old, self.dtype = self.dtype, new
+            retry = ({k: list(v) for k, v in self._up_retry.items()}, {k: list(v) for k, v in self._down_retry.items()})
+            try:
+                self.set_extra_state(st)
+            except BaseException:
+                self.dtype = old
+                raise
+            self._up_retry, self._down_retry = retry  # same transfers, same timers: nothing is resent
+        return self
+
+    def _in_dtype(self, msg: Message) -> Message:
+        """``msg`` with its leaves and samples in the model's dtype (a transfer sent before ``.to``)."""
+        leaves_ok = all(lf.X.dtype == self.dtype for lf in msg.leaves.values())
+        if leaves_ok and all(x.dtype == self.dtype for x in msg.samples.X):
+            return msg
+        return _msg_from(_msg_to_dict(msg), lambda d: LeafGP.from_dict(d, self.cfg.n_bar, self.hyp, self.p, self.dtype),
+                         lambda d: _buf_from(d, self.d, self.p, self.dtype))
+
     def get_extra_state(self) -> dict[str, object]:
         """Complete state: tree, every leaf at its owner, pending/parked samples, both outboxes,
         reservations, de-duplication sets, learning/stop state, schedule position, generators and

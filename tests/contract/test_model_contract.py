@@ -11,7 +11,7 @@ import math
 
 import pytest
 import torch
-from model_contract import F64, ModelContract
+from model_contract import F32, F64, ModelContract
 
 from rehyb_torch.control.online_learning import OnlineResidualLearner
 from rehyb_torch.dynamics.planar_two_link import PlanarTwoLink, PlanarTwoLinkParams
@@ -126,8 +126,8 @@ class _Circle:
 
 
 class TestNetworkedLoGGP(ModelContract):
-    # the leaves are plain tensors held by the scheme's stores, outside the module tree, and
-    # the scheme's dtype is fixed at construction: .to(dtype) moves none of them
+    # the leaves are plain tensors held by the scheme's stores, outside the module tree; .to(dtype)
+    # re-decodes them at the new dtype (NetworkedLoGGP._apply)
 
     def _make(self, dtype):
         cfg = NetworkConfig(m_bar=300, bandwidth=2000.0, delay=0.05, n_bar=20, period=3.0, n_s=50, stop_rule="none", seed=0)
@@ -164,6 +164,24 @@ class TestNetworkedLoGGP(ModelContract):
         k = round(model._t_last / 0.01) + 1
         self._drive(model, k, k + 5, 3)
 
+    def test_to_dtype_with_transfers_in_the_links(self):
+        """``.to(float32)`` while uploads/downloads are in flight: those arrive in float64 and are
+        converted on receipt; afterwards every leaf at every owner is float32, no sample is lost or
+        duplicated, and the model keeps learning (its predictions stay within float32 rounding of
+        the float64 twin's)."""
+        m32, m64 = self.make_model(F64), self.make_model(F64)
+        k = round(m32._t_last / 0.01) + 1
+        in_flight = [msg for link in (m32.up, m32.down) for msg in link.in_transit()]
+        m32.to(F32)
+        for m in (m32, m64):
+            self._drive(m, k, k + 400, 5)
+        assert in_flight, "the scenario must have transfers in the links at the .to() call"
+        assert {lf.X.dtype for lf in m32.all_leaves().values()} == {F32}
+        assert m32.audit() == {"lost_samples": 0, "duplicated_samples": 0}
+        assert m32.n_samples == m64.n_samples
+        a32, a64 = self.predict(m32, self.make_inputs(m32)), self.predict(m64, self.make_inputs(m64))
+        torch.testing.assert_close(a32[0].double(), a64[0], rtol=1e-3, atol=1e-3)
+
     def bad_calls(self, model):
         x = torch.zeros(2, dtype=model.dtype)
         y = torch.zeros(1, dtype=model.dtype)
@@ -195,8 +213,6 @@ class TestNetworkedLoGGP(ModelContract):
             "missing": ({k: v for k, v in sd.items() if k != "_extra_state"}, "_extra_state"),
         }
 
-    def test_to_dtype_moves_all_state(self):
-        pytest.xfail("NetworkedLoGGP keeps its leaves outside the module tree; .to(dtype) does not move them")
 
 
 # ------------------------------------------------------------------------------ residual learner
