@@ -127,14 +127,15 @@ def op_table(n: int, reps: int, thread_counts: list[int]) -> dict[str, dict[str,
 # ---------------------------------------------------------------------------------------------
 ROOT = Path(__file__).resolve().parents[1]
 
-# sizes per scale: "default" (the full run), "quick" (--quick), "tiny" (the test)
+# sizes per scale: "default" (the full run), "quick" (--quick), "tiny" (the test). A library path's call is
+# kept short (about 0.05-0.5 s on one core) so that every child can time several calls.
 SIZES: dict[str, dict[str, int]] = {
-    "default": {"n": 2000, "nq": 2000, "lml": 3, "ticks": 1500, "nq_loggp": 20000, "net": 1200, "lgp_fit": 15,
-                "lgp_batch": 1000, "fes": 600, "res": 600, "sb3": 1000},
-    "quick": {"n": 1000, "nq": 1000, "lml": 2, "ticks": 500, "nq_loggp": 5000, "net": 400, "lgp_fit": 5,
-              "lgp_batch": 300, "fes": 200, "res": 200, "sb3": 300},
+    "default": {"n": 2000, "nq": 1000, "lml": 1, "ticks": 400, "nq_loggp": 20000, "net": 400, "lgp_fit": 5,
+                "lgp_batch": 1000, "stable_steps": 300, "fes": 200, "res": 200, "sb3": 300},
+    "quick": {"n": 1000, "nq": 1000, "lml": 1, "ticks": 300, "nq_loggp": 5000, "net": 300, "lgp_fit": 3,
+              "lgp_batch": 300, "stable_steps": 200, "fes": 150, "res": 150, "sb3": 200},
     "tiny": {"n": 200, "nq": 200, "lml": 1, "ticks": 100, "nq_loggp": 200, "net": 100, "lgp_fit": 2,
-             "lgp_batch": 20, "fes": 50, "res": 50, "sb3": 50},
+             "lgp_batch": 20, "stable_steps": 100, "fes": 50, "res": 50, "sb3": 50},
 }
 
 
@@ -249,8 +250,7 @@ def _w_lgp(s: dict[str, int], what: str) -> Callable[[], object]:
 def _w_stable(s: dict[str, int]) -> Callable[[], object]:
     from rehyb_torch.stable import evaluate_shape
 
-    kw: dict[str, Any] = {"max_steps": 300} if s is SIZES["tiny"] else {}
-    return lambda: evaluate_shape("Sshape", methods=("wsaqf",), time_grid=False, perturbed=0, **kw)
+    return lambda: evaluate_shape("Sshape", methods=("wsaqf",), time_grid=False, perturbed=0, max_steps=s["stable_steps"])
 
 
 def _w_fes_map(s: dict[str, int]) -> Callable[[], object]:
@@ -338,20 +338,18 @@ def _w_experiment(script: str, argv: list[str], out: str, threads_flag: bool) ->
     return run
 
 
-# experiment name -> (script, argv per scale, has --threads)
+# experiment name -> (script, argv per scale, has --threads); one run of a few seconds per child
 EXPERIMENTS: dict[str, tuple[str, dict[str, list[str]], bool]] = {
-    "exp_study": ("study", {sc: ["--participants", "1", "--repetitions", "1", "--test-runs", "1", "--train-runs", rr,
+    "exp_study": ("study", {sc: ["--participants", "1", "--repetitions", "1", "--test-runs", "1", "--train-runs", "0",
                                  "--controllers", "gp", "--no-surrogate", "--no-adaptation", "--workers", "1",
-                                 "--no-progress"] for sc, rr in (("default", "1"), ("quick", "0"), ("tiny", "0"))}, False),
-    "exp_fes": ("fes", {"default": ["--duration", "40", "--controllers", "online"],
-                        "quick": ["--duration", "20", "--controllers", "online"],
-                        "tiny": ["--duration", "20", "--controllers", "online"]}, False),
+                                 "--no-progress"] for sc in SIZES}, False),
+    "exp_fes": ("fes", {sc: ["--duration", "20", "--controllers", "online"] for sc in SIZES}, False),
     "exp_lasa": ("lasa", {sc: ["--shapes", "Sshape", "--no-plots", "--perturbed", "0", "--t-test-shapes", "Sshape",
-                               "--grid", g] for sc, g in (("default", "40"), ("quick", "20"), ("tiny", "10"))}, True),
+                               "--grid", g] for sc, g in (("default", "20"), ("quick", "10"), ("tiny", "10"))}, True),
     "exp_networked": ("networked", {sc: ["--horizon", h, "--settings", "low_bandwidth"]
-                                    for sc, h in (("default", "6"), ("quick", "2"), ("tiny", "1"))}, True),
+                                    for sc, h in (("default", "2"), ("quick", "1"), ("tiny", "1"))}, True),
     "exp_lgp": ("lgp", {sc: ["--seeds", "0", "--t-end", te, "--grid", "11", "--fit-steps", fs, "--delan-steps", "0",
-                             "--pd-samples", "10"] for sc, te, fs in (("default", "2", "10"), ("quick", "1", "5"),
+                             "--pd-samples", "10"] for sc, te, fs in (("default", "1", "5"), ("quick", "0.5", "2"),
                                                                      ("tiny", "0.5", "2"))}, True),
 }
 
@@ -371,6 +369,151 @@ PATHS: dict[str, Callable[[dict[str, int]], Callable[[], object]]] = {
 ALL_ITEMS = (*PATHS, *EXPERIMENTS)
 
 
+# ---------------------------------------------------------------------------------------------
+# statistics of the idle comparison (pure functions: no torch, tested on synthetic timings)
+# ---------------------------------------------------------------------------------------------
+CONFIDENCE = 0.95
+"""One-sided confidence level of the bounds on a ratio."""
+IDLE_TOLERANCE = 0.05
+"""Smallest margin of the idle rule "not slower": a 2/1 upper bound up to 1.05 passes even when
+the item's 1-vs-1 noise floor is below 5 %."""
+
+
+def _t_quantile(p: float, df: int) -> float:
+    from scipy.stats import t as student_t
+
+    return float(student_t.ppf(p, df))
+
+
+def log_ratio_summary(x: Sequence[float], confidence: float = CONFIDENCE) -> dict[str, Any]:
+    """Ratio ``exp(mean(x))`` of per-round log ratios ``x`` with one-sided Student-t bounds.
+
+    ``lower`` / ``upper`` are each a one-sided ``confidence`` bound (``nan``-free: with fewer than
+    two values they are 0 and ``inf``). ``p_above_1``: one-sided p-value of the paired t-test of
+    ``mean(x) > 0`` (ratio above 1), ``nan`` with fewer than two values.
+    """
+    import numpy as np
+
+    v = np.asarray(list(x), dtype=float)
+    n = int(v.size)
+    if n == 0:
+        return {"ratio": math.nan, "lower": 0.0, "upper": math.inf, "n": 0, "p_above_1": math.nan}
+    m = float(v.mean())
+    if n < 2:
+        return {"ratio": math.exp(m), "lower": 0.0, "upper": math.inf, "n": n, "p_above_1": math.nan}
+    se = float(v.std(ddof=1)) / math.sqrt(n)
+    h = _t_quantile(confidence, n - 1) * se
+    if se > 0:
+        from scipy.stats import t as student_t
+
+        p = float(student_t.sf(m / se, n - 1))
+    else:
+        p = 0.0 if m > 0 else (1.0 if m < 0 else 0.5)
+    return {"ratio": math.exp(m), "lower": math.exp(m - h), "upper": math.exp(m + h), "n": n, "p_above_1": p}
+
+
+def bracket_comparison(ref: Sequence[float], test: Sequence[float], confidence: float = CONFIDENCE) -> dict[str, Any]:
+    """Compare per-child times run in the order ``ref[0], test[0], ref[1], test[1], ..., ref[R]``.
+
+    Each ``test[r]`` is set against the geometric mean of the two reference children around it,
+    ``d_r = log test[r] - (log ref[r] + log ref[r+1]) / 2`` (a linear drift of the machine cancels),
+    and the ratio is ``exp(mean d)`` with its one-sided bounds (:func:`log_ratio_summary`).
+
+    The noise floor is the same estimator on a comparison whose true ratio is 1: each inner
+    reference child against the geometric mean of its two reference neighbours,
+    ``e_r = log ref[r] - (log ref[r-1] + log ref[r+1]) / 2`` for ``r = 1 .. R-1``. With
+    independent children of equal spread, ``e_r`` and ``d_r`` have the same variance
+    (1.5 times that of one child's log time). ``noise`` is ``max(q, 1/q)`` of its ratio ``q``.
+    """
+    import numpy as np
+
+    la = np.log(np.asarray(list(ref), dtype=float))
+    lb = np.log(np.asarray(list(test), dtype=float))
+    if la.size != lb.size + 1 or lb.size < 1:
+        raise ValueError(f"need R >= 1 test children and R + 1 reference children, got {lb.size} and {la.size}")
+    d = lb - 0.5 * (la[:-1] + la[1:])
+    e = la[1:-1] - 0.5 * (la[:-2] + la[2:])
+    r = log_ratio_summary(d, confidence)
+    q = log_ratio_summary(e, confidence)
+    noise = max(q["ratio"], 1.0 / q["ratio"]) if e.size else math.nan
+    return {**r, "noise": noise, "noise_lower": q["lower"], "noise_upper": q["upper"], "rounds": int(lb.size)}
+
+
+def idle_verdict(cmp: dict[str, Any], tolerance: float = IDLE_TOLERANCE) -> tuple[str, float]:
+    """Verdict of the idle rule "2 threads not slower than 1" on a :func:`bracket_comparison`.
+
+    ``margin = max(tolerance, noise - 1)`` (the item's 1-vs-1 noise floor, at least ``tolerance``).
+    Returns ``(verdict, margin)`` with verdict ``"faster"`` (upper bound < 1), ``"not_slower"``
+    (upper bound <= 1 + margin), ``"slower"`` (lower bound > 1 + margin: slower beyond the noise,
+    at the confidence level) or ``"inconclusive"`` (the bounds straddle 1 + margin).
+    """
+    noise = cmp.get("noise", math.nan)
+    margin = max(tolerance, noise - 1.0) if math.isfinite(noise) else tolerance
+    if cmp["upper"] < 1.0:
+        return "faster", margin
+    if cmp["upper"] <= 1.0 + margin:
+        return "not_slower", margin
+    if cmp["lower"] > 1.0 + margin:
+        return "slower", margin
+    return "inconclusive", margin
+
+
+# ---------------------------------------------------------------------------------------------
+# structural check: the torch thread count each op of an item ran with
+# ---------------------------------------------------------------------------------------------
+GRAIN_SIZE = 32768
+"""torch's ``at::internal::GRAIN_SIZE``: elementwise / reduction ops below it never fork the pool."""
+_BLAS_LAPACK_OPS = ("mm", "bmm", "addmm", "addbmm", "baddbmm", "mv", "addmv", "dot", "matmul", "linalg_", "cholesky",
+                    "triangular_solve", "lu", "geqrf", "ormqr", "svd", "eig", "potr", "inverse", "solve", "lstsq", "_convolution")
+
+
+def _could_use_pool(name: str, out: Any, is_view: bool = False) -> bool:
+    """Whether an aten op may run on more than one thread: every BLAS / LAPACK op, and any op that
+    is not a view with a tensor output of at least :data:`GRAIN_SIZE` elements."""
+    import torch
+
+    base = name.split("::")[-1].split(".")[0]
+    if is_view or base in ("detach", "alias", "lift_fresh", "_local_scalar_dense"):
+        return False
+    if any(base == k or base.startswith(k) for k in _BLAS_LAPACK_OPS):
+        return True
+    outs = out if isinstance(out, (tuple, list)) else (out,)
+    return any(isinstance(o, torch.Tensor) and o.numel() >= GRAIN_SIZE for o in outs)
+
+
+def trace_threads(fn: Callable[[], object]) -> dict[str, Any]:
+    """Run ``fn`` once under a torch dispatch mode recording ``torch.get_num_threads()`` at every
+    aten op; return op counts per thread count, for all ops and for those that could use the pool."""
+    import torch
+    from torch.utils._python_dispatch import TorchDispatchMode
+
+    all_ops: dict[int, int] = {}
+    pool_ops: dict[int, int] = {}
+    examples: dict[str, int] = {}
+
+    class _Trace(TorchDispatchMode):
+        def __torch_dispatch__(self, func: Any, types: Any, args: tuple = (), kwargs: dict | None = None) -> Any:
+            out = func(*args, **(kwargs or {}))
+            n = torch.get_num_threads()
+            all_ops[n] = all_ops.get(n, 0) + 1
+            name = func._schema.name
+            if _could_use_pool(name, out, bool(getattr(func, "is_view", False))):
+                pool_ops[n] = pool_ops.get(n, 0) + 1
+                if n > 1:
+                    examples[name] = examples.get(name, 0) + 1
+            return out
+
+    with _Trace():
+        fn()
+    top = dict(sorted(examples.items(), key=lambda kv: -kv[1])[:5])
+    return {"ops": {str(k): v for k, v in sorted(all_ops.items())},
+            "pool_ops": {str(k): v for k, v in sorted(pool_ops.items())},
+            "pool_ops_multi_thread": sum(v for k, v in pool_ops.items() if k > 1), "multi_thread_examples": top}
+
+
+# ---------------------------------------------------------------------------------------------
+# children: one fresh process per (group of items, thread count, position in the sequence)
+# ---------------------------------------------------------------------------------------------
 def _child_env(threads: int, hot_path_match: bool) -> dict[str, str]:
     """Environment of a child: the thread count set the way a user sets it in the shell."""
     env = dict(os.environ)
@@ -378,141 +521,203 @@ def _child_env(threads: int, hot_path_match: bool) -> dict[str, str]:
         env[k] = str(threads)
     if hot_path_match:
         env["REHYB_TORCH_NUM_THREADS"] = str(threads)
+    env["PYTHONHASHSEED"] = "0"  # the same set / dict orders in every child
     env["PYTHONPATH"] = os.pathsep.join([str(ROOT), *([env["PYTHONPATH"]] if env.get("PYTHONPATH") else [])])
     return env
 
 
-def child_main(names: list[str], threads: int, reps: int, scale: str) -> dict[str, Any]:
-    """Run in a fresh process: set up each item (untimed), time it ``reps`` times, return the times."""
+def child_main(names: list[str], threads: int, calls: int, scale: str, trace: bool = False) -> dict[str, Any]:
+    """Run in a fresh process: set up each item (untimed) and time it.
+
+    Library paths: one untimed warm-up call, then ``calls`` timed calls (the child's value is
+    their median). Experiments: one run, as a user starts it (first-call costs included, the
+    same at every thread count). ``trace=True``: no timing, one call (after the warm-up) under
+    :func:`trace_threads` instead.
+    """
+    import statistics
     import tempfile
     import warnings
 
     import torch
+    from threadpoolctl import threadpool_limits
 
     from rehyb_torch import threads as rt
 
     warnings.simplefilter("ignore")
     s = SIZES[scale]
-    out: dict[str, Any] = {"times": {}, "cpu_s": {}, "setup_s": {}, "hot_path_threads": {}, "torch_threads": {},
+    out: dict[str, Any] = {"times": {}, "median": {}, "cpu_s": {}, "hot_path_threads": {}, "trace": {},
                            "load_avg_1min": round(os.getloadavg()[0], 2), "other_runnable_tasks": rt.other_runnable_tasks()}
     with tempfile.TemporaryDirectory(prefix="rehyb_threads_") as tmp:
         for name in names:
-            torch.set_num_threads(threads)  # as a user would, before each item (an experiment may change it)
-            t0 = time.perf_counter()
+            # as a user would start this item alone: an earlier item (an experiment) may have changed these
+            torch.set_num_threads(threads)
+            rt.set_thread_budget(None)
+            threadpool_limits(limits=threads, user_api="blas")
             if name in PATHS:
-                f = PATHS[name](s)
-                run: Callable[[], object] = f
+                run: Callable[[], object] = PATHS[name](s)
+                run()  # warm-up, untimed
+                n_calls = calls
             else:
                 script, argv, flag = EXPERIMENTS[name]
                 g = _w_experiment(script, argv[scale], os.path.join(tmp, name), flag)
                 run = lambda g=g: g(threads)
-            out["setup_s"][name] = round(time.perf_counter() - t0, 3)
+                n_calls = 1
+            if trace:
+                torch.set_num_threads(threads)
+                out["trace"][name] = trace_threads(run)
+                continue
             ts, cs = [], []
-            for _ in range(reps):
+            for _ in range(n_calls):
                 torch.set_num_threads(threads)
                 c0, t0 = time.process_time(), time.perf_counter()
                 run()
                 ts.append(time.perf_counter() - t0)
                 cs.append(time.process_time() - c0)
             out["times"][name] = ts
+            out["median"][name] = statistics.median(ts)
             out["cpu_s"][name] = cs
             out["hot_path_threads"][name] = rt.last_choice()
-            out["torch_threads"][name] = torch.get_num_threads()
     return out
 
 
-def _spawn_child(names: list[str], threads: int, reps: int, scale: str, hot_path_match: bool,
-                 timeout: float) -> dict[str, Any]:
+def _spawn_child(names: list[str], threads: int, calls: int, scale: str, hot_path_match: bool,
+                 timeout: float, trace: bool = False) -> dict[str, Any]:
     cmd = [sys.executable, str(Path(__file__).resolve()), "--child", ",".join(names), "--child-threads", str(threads),
-           "--child-reps", str(reps), "--scale", scale]
-    p = subprocess.run(cmd, env=_child_env(threads, hot_path_match), capture_output=True, text=True, timeout=timeout, check=False)
+           "--child-reps", str(calls), "--scale", scale, *(["--child-trace"] if trace else [])]
+    p = subprocess.run(cmd, env=_child_env(threads, hot_path_match), capture_output=True, text=True, timeout=timeout,
+                       check=False, cwd=str(ROOT))
     if p.returncode != 0:
         raise RuntimeError(f"child {names} threads={threads} failed (rc {p.returncode}):\n{p.stderr[-3000:]}")
     return json.loads(p.stdout.strip().splitlines()[-1])
 
 
+# calls per child of a library path (after one warm-up) and rounds per scale
+CALLS = {"default": 5, "quick": 3, "tiny": 2}
+ROUNDS = {"default": (5, 2), "quick": (2, 1), "tiny": (2, 1)}  # (idle, loaded)
+
+
 def run_experiments(
     items: Sequence[str] = ALL_ITEMS,
     thread_counts: Sequence[int] = (1, 2),
-    reps: int = 2,
     scale: str = "default",
-    rounds: int = 1,
-    conditions: Sequence[str] = ("idle", "loaded"),
-    group: bool = False,
+    rounds: int | None = None,
+    loaded_rounds: int | None = None,
+    calls: int | None = None,
+    group: bool = True,
+    trace: bool = True,
     hot_path_match: bool = False,
+    tolerance: float = IDLE_TOLERANCE,
     busy_cpu: int | None = None,
-    timeout: float = 600.0,
+    timeout: float = 900.0,
     log: Callable[[str], None] = print,
 ) -> dict[str, Any]:
-    """Time every item of ``items`` (keys of ``PATHS`` / ``EXPERIMENTS``) per thread count and
-    condition, each in a fresh subprocess; best over ``reps`` calls and ``rounds`` rounds.
+    """Time every item of ``items`` (keys of ``PATHS`` / ``EXPERIMENTS``) at two thread counts,
+    idle and with one core busy, each child a fresh subprocess.
 
-    ``group=True`` runs all library paths in one child and all experiments in another (per
-    thread count and condition) instead of one child per item (the ``--quick`` mode).
-    Returns ``{"experiments": {name: {"1": s, "2": s, "1_loaded": s, "2_loaded": s}}, "ratios":
-    {name: {"idle": r, "loaded": r}}, "blocks": [...], "hot_path_threads": {...}}``.
+    Per group of items (``group=True``: the library paths in one child, the experiments in another;
+    else one child per item) and condition, the children alternate between the thread counts,
+    ``lo, hi, lo, hi, ..., lo`` (``rounds`` ``hi`` children bracketed by ``rounds + 1`` ``lo``
+    children; idle first, then ``loaded_rounds`` the same way with the busy process), and
+    :func:`bracket_comparison` turns the per-child medians into a ratio with confidence bounds and
+    the 1-vs-1 noise floor. ``trace=True`` adds one untimed child per thread count that runs each
+    item once under :func:`trace_threads` (``same_code_path``: no op that could use the pool ran on
+    more than one thread at either count).
+
+    Returns ``{"experiments": {name: {"1": s, "2": s, "1_loaded": s, "2_loaded": s}}`` (the median
+    over children of the per-child value), ``"stats": {name: {...}}`` (ratios, bounds, noise,
+    verdict, same_code_path), ``"blocks"``, ``"hot_path_threads"``, ``"all_runs"``, ``"trace"``.
     """
+    import statistics
+
     bad = [n for n in items if n not in PATHS and n not in EXPERIMENTS]
     if bad:
         raise ValueError(f"unknown items {bad}; choose from {list(ALL_ITEMS)}")
+    r_idle, r_loaded = ROUNDS[scale]
+    r_idle = r_idle if rounds is None else rounds
+    r_loaded = r_loaded if loaded_rounds is None else loaded_rounds
+    calls = CALLS[scale] if calls is None else calls
     if busy_cpu is None:
         busy_cpu = max(os.sched_getaffinity(0))
+    lo, hi = min(thread_counts), max(thread_counts)
     if group:
         batches = [b for b in ([n for n in items if n in PATHS], [n for n in items if n in EXPERIMENTS]) if b]
     else:
         batches = [[n] for n in items]
-    times: dict[str, dict[str, list[float]]] = {n: {} for n in items}
-    chosen: dict[str, dict[str, int]] = {n: {} for n in items}
+    # per item and key ("1", "2", "1_loaded", "2_loaded"): per-child values in run order
+    seq: dict[str, dict[str, list[float]]] = {n: {} for n in items}
+    all_runs: dict[str, dict[str, list[list[float]]]] = {n: {} for n in items}
+    chosen: dict[str, dict[str, list[int]]] = {n: {} for n in items}
+    traces: dict[str, dict[str, Any]] = {n: {} for n in items}
     blocks: list[dict[str, Any]] = []
-    for rnd in range(rounds):
-        for batch in batches:
-            for cond in conditions:
-                proc = _busy_process(busy_cpu) if cond == "loaded" else None
-                try:
-                    time.sleep(0.5 if proc else 0.05)
-                    # idle: the lowest count once more in a fresh child, after the others, for the
-                    # noise floor (same setting twice: how far apart two identical runs land)
-                    runs = [(t, f"{t}" if cond == "idle" else f"{t}_loaded") for t in thread_counts]
-                    if cond == "idle":
-                        runs.append((min(thread_counts), f"{min(thread_counts)}_repeat"))
-                    for t, key in runs:
-                        r = _spawn_child(batch, t, reps, scale, hot_path_match, timeout)
+    for batch in batches:
+        for cond, nr in (("idle", r_idle), ("loaded", r_loaded)):
+            if nr < 1:
+                continue
+            sfx = "" if cond == "idle" else "_loaded"
+            proc = _busy_process(busy_cpu) if cond == "loaded" else None
+            try:
+                time.sleep(0.5 if proc else 0.05)
+                for i in range(2 * nr + 1):
+                    t = lo if i % 2 == 0 else hi
+                    key = f"{t}{sfx}"
+                    r = _spawn_child(batch, t, calls, scale, hot_path_match, timeout)
+                    for n in batch:
+                        seq[n].setdefault(key, []).append(r["median"][n])
+                        all_runs[n].setdefault(key, []).append([round(x, 5) for x in r["times"][n]])
+                        chosen[n].setdefault(key, []).append(r["hot_path_threads"][n])
+                    blocks.append({"items": batch, "condition": key, "position": i, "load_avg_1min": r["load_avg_1min"],
+                                   "other_runnable_tasks": r["other_runnable_tasks"]})
+                    log(f"  {cond:6s} child {i + 1}/{2 * nr + 1} threads={t}: "
+                        + ", ".join(f"{n} {r['median'][n]:.3f} s" for n in batch)
+                        + f" | load {r['load_avg_1min']:.2f}, other runnable {r['other_runnable_tasks']}")
+                if trace and cond == "idle":
+                    for t in (lo, hi):
+                        r = _spawn_child(batch, t, calls, scale, hot_path_match, timeout, trace=True)
                         for n in batch:
-                            times[n].setdefault(key, []).extend(r["times"][n])
-                            chosen[n][key] = r["hot_path_threads"][n]
-                        blocks.append({"round": rnd, "items": batch, "condition": key, "load_avg_1min": r["load_avg_1min"],
-                                       "other_runnable_tasks": r["other_runnable_tasks"]})
-                        log(f"  round {rnd} {cond:6s} threads={key}: " + ", ".join(f"{n} {min(r['times'][n]):.3f} s" for n in batch)
-                            + f" | load {r['load_avg_1min']:.2f}, other runnable {r['other_runnable_tasks']}")
-                finally:
-                    if proc is not None:
-                        proc.kill()
-                        proc.wait()
-    best = {n: {k: round(min(v), 4) for k, v in d.items()} for n, d in times.items()}
+                            traces[n][str(t)] = r["trace"][n]
+                        log(f"  trace  threads={t}: " + ", ".join(
+                            f"{n} {r['trace'][n]['pool_ops_multi_thread']} multi-thread pool ops" for n in batch))
+            finally:
+                if proc is not None:
+                    proc.kill()
+                    proc.wait()
+    best = {n: {k: round(statistics.median(v), 5) for k, v in d.items()} for n, d in seq.items()}
+    stats: dict[str, dict[str, Any]] = {}
+    for n, d in seq.items():
+        st: dict[str, Any] = {}
+        for cond, sfx in (("idle", ""), ("loaded", "_loaded")):
+            a, b = d.get(f"{lo}{sfx}"), d.get(f"{hi}{sfx}")
+            if a and b:
+                c = bracket_comparison(a, b)
+                st[cond] = {k: (round(v, 4) if isinstance(v, float) and math.isfinite(v) else v) for k, v in c.items()}
+        if "idle" in st:
+            verdict, margin = idle_verdict(st["idle"], tolerance)
+            st["idle"]["verdict"], st["idle"]["margin"] = verdict, round(margin, 4)
+        if traces[n]:
+            st["same_code_path"] = all(tr["pool_ops_multi_thread"] == 0 for tr in traces[n].values())
+        stats[n] = st
+    return {"experiments": best, "stats": stats, "blocks": blocks, "hot_path_threads": chosen, "all_runs": all_runs,
+            "sequence": {n: {k: [round(x, 5) for x in v] for k, v in d.items()} for n, d in seq.items()},
+            "trace": traces, "rounds": {"idle": r_idle, "loaded": r_loaded}, "calls": calls}
+
+
+def _fmt(x: float, spec: str) -> str:
+    return format(x, spec) if math.isfinite(x) else "inf".rjust(len(format(1.0, spec)))
+
+
+def print_table(res: dict[str, Any], thread_counts: Sequence[int], log: Callable[[str], None] = print) -> None:
+    """One row per item: medians, the idle ratio with its upper bound, the noise floor, the verdict,
+    the loaded ratio, and whether the traced code path was the same."""
     lo, hi = str(min(thread_counts)), str(max(thread_counts))
-    ratios = {n: {c: round(d[hi + sfx] / d[lo + sfx], 3) for c, sfx in (("idle", ""), ("loaded", "_loaded"))
-                  if hi + sfx in d and lo + sfx in d} for n, d in best.items()}
-    for n, d in best.items():  # noise floor: the same thread count in two fresh children, idle
-        if lo + "_repeat" in d and lo in d:
-            ratios[n]["noise_idle"] = round(max(d[lo + "_repeat"] / d[lo], d[lo] / d[lo + "_repeat"]), 3)
-    return {"experiments": best, "ratios": ratios, "blocks": blocks, "hot_path_threads": chosen,
-            "all_runs": {n: {k: [round(x, 4) for x in v] for k, v in d.items()} for n, d in times.items()}}
-
-
-def print_table(best: dict[str, dict[str, float]], thread_counts: Sequence[int], log: Callable[[str], None] = print) -> None:
-    lo, hi = str(min(thread_counts)), str(max(thread_counts))
-    log(f"{'path [s]':26s} {lo + ' thr idle':>11s} {hi + ' thr idle':>11s} {'ratio':>6s} {lo + ' again':>8s} {'noise':>6s} "
-        f"{lo + ' thr loaded':>13s} {hi + ' thr loaded':>13s} {'ratio':>6s}")
-    for n, d in best.items():
-        cells = []
-        for sfx, w in (("", 11), ("_loaded", 13)):
-            a, b = d.get(lo + sfx, math.nan), d.get(hi + sfx, math.nan)
-            cells.append(f"{a:{w}.3f} {b:{w}.3f} {b / a:6.2f}")
-            if not sfx:
-                r = d.get(lo + "_repeat", math.nan)
-                cells.append(f"{r:8.3f} {max(r / a, a / r):6.2f}")
-        log(f"{n:26s} " + " ".join(cells))
-
+    log(f"{'item [s]':24s} {lo + ' idle':>8s} {hi + ' idle':>8s} {'ratio':>6s} {'upper':>6s} {'noise':>6s} "
+        f"{'verdict':>12s} {lo + ' load':>8s} {hi + ' load':>8s} {'ratio':>6s} {'same path':>9s}")
+    for n, d in res["experiments"].items():
+        st = res["stats"].get(n, {})
+        i, ld = st.get("idle", {}), st.get("loaded", {})
+        log(f"{n:24s} {d.get(lo, math.nan):8.3f} {d.get(hi, math.nan):8.3f} {i.get('ratio', math.nan):6.2f} "
+            f"{_fmt(i.get('upper', math.nan), '6.2f')} {i.get('noise', math.nan):6.2f} {i.get('verdict', '-'):>12s} "
+            f"{d.get(lo + '_loaded', math.nan):8.3f} {d.get(hi + '_loaded', math.nan):8.3f} {ld.get('ratio', math.nan):6.2f} "
+            f"{str(st.get('same_code_path', '-')):>9s}")
 
 def core_section(args: argparse.Namespace) -> dict[str, Any]:
     """The exact GP fit / LoG-GP tick / L-GP predict section (in this process, interleaved rounds)."""
@@ -655,7 +860,8 @@ def core_section(args: argparse.Namespace) -> dict[str, Any]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true",
-                    help="short run (meant for about 2 minutes): smaller sizes, one round, library paths / experiments grouped per child")
+                    help="short run (about 5 minutes on 2 idle cores): smaller sizes, 2 idle rounds and 1 loaded round of "
+                         "the experiments section, 1 round of the in-process section")
     ap.add_argument("--n", type=int, default=None, help="exact GP training points (default 2000, quick 1000)")
     ap.add_argument("--d", type=int, default=7)
     ap.add_argument("--steps", type=int, default=None, help="Adam steps of the exact GP fit (default 5, quick 3)")
@@ -665,15 +871,24 @@ def main() -> None:
     ap.add_argument("--only", default=None,
                     help="comma-separated subset of the experiments section: " + ",".join(ALL_ITEMS) + " ('none': skip it)")
     ap.add_argument("--no-core", action="store_true", help="skip the exact GP fit / LoG-GP tick / L-GP predict section")
-    ap.add_argument("--exp-reps", type=int, default=None,
-                    help="calls per child in the experiments section, best reported (default: 3 for library paths, "
-                         "2 for experiments; quick 2 / 1)")
+    ap.add_argument("--rounds", type=int, default=None,
+                    help="idle rounds of the experiments section: children 1,2,1,2,...,1 with this many 2-thread "
+                         "children (default 5, quick 2)")
+    ap.add_argument("--loaded-rounds", type=int, default=None, help="the same with a core busy (default 2, quick 1)")
+    ap.add_argument("--calls", type=int, default=None,
+                    help="timed calls per child of a library path after one warm-up, median used (default 5, quick 3); "
+                         "an experiment runs once per child")
+    ap.add_argument("--per-item", action="store_true", help="one child per item instead of one per group (paths / experiments)")
+    ap.add_argument("--no-trace", action="store_true", help="skip the per-op thread-count trace (same_code_path)")
+    ap.add_argument("--tolerance", type=float, default=IDLE_TOLERANCE,
+                    help=f"smallest margin of the idle rule (default {IDLE_TOLERANCE})")
     ap.add_argument("--scale", choices=tuple(SIZES), default=None, help="workload sizes of the experiments section")
     ap.add_argument("--hot-path-match", action="store_true",
                     help=f"children also set {'REHYB_TORCH_NUM_THREADS'} to the thread count (no automatic choice)")
     ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--child-threads", type=int, default=1, help=argparse.SUPPRESS)
     ap.add_argument("--child-reps", type=int, default=1, help=argparse.SUPPRESS)
+    ap.add_argument("--child-trace", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--threads", type=int, nargs="+", default=[1, 2])
     ap.add_argument("--forced", action="store_true", help="also a fit with the hot-path count forced to max(threads), loaded")
     ap.add_argument("--ops", action="store_true",
@@ -683,7 +898,8 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
     if args.child:
-        print(json.dumps(child_main(args.child.split(","), args.child_threads, args.child_reps, args.scale or "default")))
+        print(json.dumps(child_main(args.child.split(","), args.child_threads, args.child_reps, args.scale or "default",
+                                    trace=args.child_trace)))
         return
     q = args.quick
     for k, dflt, quick in (("n", 2000, 1000), ("steps", 5, 3), ("ticks", 2000, 500), ("lgp_calls", 300, 100), ("reps", 2, 1)):
@@ -729,34 +945,47 @@ def main() -> None:
     w_idle_all = [out[k] for k in ("worst_ratio_2_over_1_idle",) if k in out]
     w_loaded_all = [out[k] for k in ("worst_ratio_2_over_1_loaded",) if k in out]
     if items:
-        paths_reps = args.exp_reps or (2 if args.quick else 3)
-        exp_reps = args.exp_reps or (1 if args.quick else 2)
-        print(f"\nexperiments section: {len(items)} paths / experiments, scale {scale!r}, fresh child per "
-              f"{'group' if args.quick else 'item'} and thread count (OMP/MKL/OPENBLAS_NUM_THREADS and "
+        r_idle, r_loaded = ROUNDS[scale]
+        r_idle = r_idle if args.rounds is None else args.rounds
+        r_loaded = r_loaded if args.loaded_rounds is None else args.loaded_rounds
+        calls = args.calls or CALLS[scale]
+        print(f"\nexperiments section: {len(items)} paths / experiments, scale {scale!r}, a fresh child per "
+              f"{'item' if args.per_item else 'group'} and thread count (OMP/MKL/OPENBLAS_NUM_THREADS and "
               f"torch.set_num_threads set to it{', REHYB_TORCH_NUM_THREADS too' if args.hot_path_match else ''}); "
-              f"best of {paths_reps} (paths) / {exp_reps} (experiments) calls; load average {os.getloadavg()[0]:.2f}",
-              flush=True)
-        res: dict[str, Any] = {"experiments": {}, "ratios": {}, "blocks": [], "hot_path_threads": {}, "all_runs": {}}
-        for sel, reps in (([n for n in items if n in PATHS], paths_reps), ([n for n in items if n in EXPERIMENTS], exp_reps)):
-            if sel:
-                r = run_experiments(sel, args.threads, reps=reps, scale=scale, group=args.quick,
-                                    hot_path_match=args.hot_path_match, log=lambda m: print(m, flush=True))
-                for k, acc in res.items():
-                    (acc.extend if isinstance(acc, list) else acc.update)(r[k])
+              f"children 1,2,...,1 with {r_idle} idle / {r_loaded} loaded 2-thread children; median of {calls} calls "
+              f"(paths) / one run (experiments) per child; load average {os.getloadavg()[0]:.2f}", flush=True)
+        res = run_experiments(items, args.threads, scale=scale, rounds=r_idle, loaded_rounds=r_loaded, calls=calls,
+                              group=not args.per_item, trace=not args.no_trace, hot_path_match=args.hot_path_match,
+                              tolerance=args.tolerance, log=lambda m: print(m, flush=True))
         print()
-        print_table(res["experiments"], args.threads)
+        print_table(res, args.threads)
+        st = res["stats"]
         out["experiments"] = res["experiments"]
-        w_idle_all += [r["idle"] for r in res["ratios"].values() if "idle" in r]
-        w_loaded_all += [r["loaded"] for r in res["ratios"].values() if "loaded" in r]
-        out["experiments_detail"] = {"scale": scale, "sizes": SIZES[scale], "ratios": res["ratios"],
+        ratios = {n: {"idle": s_["idle"]["ratio"], "idle_upper": s_["idle"]["upper"], "noise_idle": s_["idle"]["noise"],
+                      "verdict_idle": s_["idle"]["verdict"], "loaded": s_["loaded"]["ratio"] if "loaded" in s_ else None,
+                      "same_code_path": s_.get("same_code_path")} for n, s_ in st.items() if "idle" in s_}
+        out["ratios"] = ratios
+        w_idle_all += [r["idle"] for r in ratios.values()]
+        w_loaded_all += [r["loaded"] for r in ratios.values() if r["loaded"] is not None]
+        finite = [r["idle_upper"] for r in ratios.values() if isinstance(r["idle_upper"], float) and math.isfinite(r["idle_upper"])]
+        noise = [r["noise_idle"] for r in ratios.values() if isinstance(r["noise_idle"], float) and math.isfinite(r["noise_idle"])]
+        out["idle_not_slower_all"] = bool(ratios) and all(r["verdict_idle"] in ("faster", "not_slower") for r in ratios.values())
+        out["idle_ratio_upper_ci_max"] = (round(max(finite), 3) if len(finite) == len(ratios) else math.inf) if ratios else None
+        out["noise_floor_max"] = round(max(noise), 3) if noise else None
+        for v in ("slower", "inconclusive", "not_slower", "faster"):
+            out[f"idle_{v}_items"] = sorted(n for n, r in ratios.items() if r["verdict_idle"] == v)
+        out["same_code_path_items"] = sorted(n for n, r in ratios.items() if r["same_code_path"])
+        out["experiments_detail"] = {"scale": scale, "sizes": SIZES[scale], "stats": st, "rounds": res["rounds"],
+                                     "calls": res["calls"], "confidence": CONFIDENCE, "tolerance": args.tolerance,
                                      "hot_path_threads": res["hot_path_threads"], "blocks": res["blocks"],
-                                     "all_runs": res["all_runs"], "hot_path_match": args.hot_path_match,
+                                     "sequence": res["sequence"], "all_runs": res["all_runs"], "trace": res["trace"],
+                                     "hot_path_match": args.hot_path_match,
                                      "argv": {n: EXPERIMENTS[n][1][scale] for n in items if n in EXPERIMENTS}}
-        noise = [r["noise_idle"] for r in res["ratios"].values() if "noise_idle" in r]
-        out["noise_ratio_1_over_1_idle_max"] = round(max(noise), 3) if noise else None
-        out["idle_slower_beyond_noise"] = sorted(n for n, r in res["ratios"].items()
-                                                 if "idle" in r and "noise_idle" in r and r["idle"] > max(r["noise_idle"], 1.0))
-    out["worst_ratio_2_over_1_idle_all"] = round(max(w_idle_all), 3) if w_idle_all else None
+        print(f"idle rule (2 threads not slower than 1: one-sided {CONFIDENCE:.0%} upper bound of the 2/1 ratio "
+              f"<= 1 + max({args.tolerance}, noise floor - 1)): all pass {out['idle_not_slower_all']}; slower "
+              f"{out['idle_slower_items']}, inconclusive {out['idle_inconclusive_items']}; same code path at both "
+              f"counts: {len(out['same_code_path_items'])} of {len(ratios)}")
+    out["worst_ratio_2_over_1_idle_all"] = round(max(w_idle_all), 3) if w_idle_all else None  # point estimates
     out["worst_ratio_2_over_1_loaded_all"] = round(max(w_loaded_all), 3) if w_loaded_all else None
     out["loadavg"] = {"start": load_start, "end": [round(x, 2) for x in os.getloadavg()]}
     out["quick"] = bool(args.quick)
