@@ -20,36 +20,53 @@ printed for every block. ``--forced`` adds one fit with the hot-path count force
 (``rehyb_torch.num_threads(2)``), i.e. the behaviour without the automatic choice.
 
 Experiments section (``"experiments"`` in the JSON): every other public fit / predict / update path
-and a short fixed workload of every experiment, each timed in a *fresh subprocess* per thread count
-``t``, started the way a user would start it: ``OMP_NUM_THREADS`` / ``MKL_NUM_THREADS`` /
-``OPENBLAS_NUM_THREADS`` = ``t``, ``torch.set_num_threads(t)``, and ``--threads t`` for the scripts
-that have that option (``train/lasa.py``, ``train/lgp.py``, ``train/networked.py``); the library's
-hot paths stay automatic unless ``--hot-path-match`` also sets ``REHYB_TORCH_NUM_THREADS=t``. Idle
-and with the busy process; setup untimed, best of 3 calls (library paths) / 2 calls (experiments,
-the first also pays first-call costs). Paths: exact GP predict (n = 2000, 2000 test points, mean
-and variance) and three LML + gradient evaluations; LoG-GP stream of 1500 updates (RPROP) and a
-batch predict of 20000 points; the networked LoG-GP scheme (tick + predict + observe per sample,
-local budget, simulated links); Lagrangian-GP fit (15 L-BFGS steps) and batch torque prediction;
-the stable GP dynamical system on LASA ``Sshape`` (GP-SSM fit, WSAQF fit, rollouts); the FES
-online stimulation map (update + predict per sample); the residual learner's predict-then-update
-step (LoG-GP); an SB3 MLP policy's ``predict``. Experiments (their ``main(argv)`` in-process, the
-arguments are in ``EXPERIMENTS``): ``train/study.py`` (one participant, GP controller, one
-training and one test run), ``train/fes.py`` (40 s online session), ``train/lasa.py`` (``Sshape``,
-all three methods, 40 x 40 grid), ``train/networked.py`` (6 s of the low-bandwidth setting),
-``train/lgp.py`` (one seed, 2 s runs, 10 fit steps). Table columns: 1 thread idle, 2 threads idle,
-ratio, 1 thread idle once more in another fresh child and the noise ratio of the two 1-thread
-runs (how far apart two identical runs land), then the same with a core busy. ``--quick`` (meant for about 2 minutes; 10 min under ``nice`` at load 4-8): smaller sizes, one round, one
-child per group (paths / experiments) instead of per item.
+and a short fixed workload of every experiment, timed in *fresh subprocesses* started the way a
+user would start them: ``OMP_NUM_THREADS`` / ``MKL_NUM_THREADS`` / ``OPENBLAS_NUM_THREADS`` = ``t``,
+``torch.set_num_threads(t)``, and ``--threads t`` for the scripts that have that option
+(``train/lasa.py``, ``train/lgp.py``, ``train/networked.py``); the library's hot paths stay
+automatic unless ``--hot-path-match`` also sets ``REHYB_TORCH_NUM_THREADS=t``. Paths (sizes in
+``SIZES``): exact GP predict (n = 2000, 1000 test points, mean and variance) and one LML + gradient
+evaluation; LoG-GP stream of 400 updates (RPROP) and a batch predict of 20000 points; the networked
+LoG-GP scheme (tick + predict + observe per sample, local budget, simulated links); Lagrangian-GP fit
+(5 L-BFGS steps) and batch torque prediction; the stable GP dynamical system on LASA ``Sshape``
+(GP-SSM fit, WSAQF fit, rollouts of up to 300 steps); the FES online stimulation map (update +
+predict per sample); the residual learner's predict-then-update step (LoG-GP); an SB3 MLP policy
+through ``LoadedPolicy``. Experiments (their ``main(argv)`` in-process, arguments in
+``EXPERIMENTS``): ``train/study.py`` (one participant, GP controller, one test run),
+``train/fes.py`` (20 s online session), ``train/lasa.py`` (``Sshape``, all three methods, 20 x 20
+grid), ``train/networked.py`` (2 s of the low-bandwidth setting), ``train/lgp.py`` (one seed, 1 s
+runs, 5 fit steps).
 
-Ends stdout with one JSON line ``{"bench": "threads", ...}``: the three metrics above,
-``"experiments": {name: {"1": s, "2": s, "1_loaded": s, "2_loaded": s}}``,
-``"worst_ratio_2_over_1_idle(_all)"``, ``"worst_ratio_2_over_1_loaded(_all)"`` (``_all``: over the
-metrics and the experiments section), ``"noise_ratio_1_over_1_idle_max"``,
-``"idle_slower_beyond_noise"`` (items whose idle 2/1 ratio exceeds both 1 and their own 1/1
-noise ratio) and ``"loadavg"`` (start and end, 1/5/15 min).
+Design of the comparison: one child runs a group of items (the library paths, or the experiments;
+``--per-item``: one item). A child's value per library path is the median of ``--calls`` timed
+calls after one untimed warm-up; an experiment runs once per child, as a user runs it. Per group,
+idle, the children alternate ``1, 2, 1, 2, ..., 1`` (``--rounds`` R two-thread children bracketed
+by R + 1 one-thread children), then the same with the busy process (``--loaded-rounds``). Each
+2-thread child is compared with the geometric mean of the two 1-thread children around it (a
+drift of the machine cancels); the ratio is the exponential of the mean log ratio over the R
+brackets, with one-sided 95 % Student-t bounds. The noise floor of an item is the same estimator
+on a comparison whose truth is 1 (each inner 1-thread child against its two 1-thread neighbours).
+Idle rule "2 threads not slower than 1": upper bound <= 1 + max(``--tolerance`` (0.05), noise
+floor - 1). Verdicts: ``faster`` (upper bound < 1), ``not_slower``, ``slower`` (lower bound above
+1 + margin) or ``inconclusive``. A trace child per thread count runs each item once under a torch
+dispatch mode that records ``torch.get_num_threads()`` at every aten op; ``same_code_path`` is
+true when no op that could use the pool (BLAS / LAPACK, or a non-view output of at least 32768
+elements) ran on more than one thread at either count. ``--quick``: smaller sizes, R = 2 idle /
+1 loaded, 3 calls per child (verdicts mostly ``inconclusive``: too few rounds for tight bounds).
 
-    python benchmarks/threads.py [--quick] [--only NAMES|none] [--no-core] [--n 2000] [--steps 5]
-                                 [--ticks 2000] [--reps 2] [--forced] [--hot-path-match]
+Ends stdout with one JSON line ``{"bench": "threads", ...}``: the three metrics above (the
+issue's keys), ``"worst_ratio_2_over_1_idle"`` / ``"_loaded"`` (those metrics), ``"experiments":
+{name: {"1": s, "2": s, "1_loaded": s, "2_loaded": s}}`` (median over children), ``"ratios":
+{name: {"idle", "idle_upper", "noise_idle", "verdict_idle", "loaded", "same_code_path"}}``,
+``"idle_not_slower_all"`` (every item ``faster`` or ``not_slower``), ``"idle_ratio_upper_ci_max"``,
+``"noise_floor_max"``, ``"idle_<verdict>_items"``, ``"same_code_path_items"``,
+``"worst_ratio_2_over_1_idle_all"`` / ``"_loaded_all"`` (point estimates over everything),
+``"experiments_detail"`` (bounds, per-child sequences, traces, load per child) and ``"loadavg"``
+(start and end, 1/5/15 min).
+
+    python benchmarks/threads.py [--quick] [--only NAMES|none] [--no-core] [--rounds 5] [--loaded-rounds 2]
+                                 [--calls 5] [--per-item] [--no-trace] [--tolerance 0.05] [--n 2000]
+                                 [--steps 5] [--ticks 2000] [--reps 2] [--forced] [--hot-path-match]
 """
 
 from __future__ import annotations
