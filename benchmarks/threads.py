@@ -13,8 +13,9 @@ the OpenBLAS pools of numpy/scipy limited to ``t`` -- it times three public path
   5 blocks of the median call).
 
 The library's hot paths choose their own thread count inside ``rehyb_torch.threads.hot_path``
-(automatic by default); the table also shows the count they chose. Conditions are interleaved
-(``--reps`` rounds of idle/loaded x 1/2 threads) and the minimum over rounds is reported. The
+(automatic by default); the table also shows the count they chose. Per condition the blocks run
+1, 2, 1, ..., 1 (``--reps`` 2-thread blocks idle, ``--loaded-rounds`` loaded; the median per setting
+is reported, ratios and verdicts as in the experiments section, in ``"core_stats"``). The
 machine may be shared: the 1-minute load average and the number of other runnable tasks are
 printed for every block. ``--forced`` adds one fit with the hot-path count forced to 2 under load
 (``rehyb_torch.num_threads(2)``), i.e. the behaviour without the automatic choice.
@@ -573,7 +574,7 @@ def child_main(names: list[str], threads: int, calls: int, scale: str, trace: bo
             if name in PATHS:
                 run: Callable[[], object] = PATHS[name](s)
                 run()  # warm-up, untimed
-                n_calls = calls
+                n_calls = min(calls, MAX_CALLS.get(name, calls))
             else:
                 script, argv, flag = EXPERIMENTS[name]
                 g = _w_experiment(script, argv[scale], os.path.join(tmp, name), flag)
@@ -610,6 +611,7 @@ def _spawn_child(names: list[str], threads: int, calls: int, scale: str, hot_pat
 
 # calls per child of a library path (after one warm-up) and rounds per scale
 CALLS = {"default": 5, "quick": 3, "tiny": 2}
+MAX_CALLS = {"stable_ds_fit_rollout": 3}  # about 2 s per call on one core
 ROUNDS = {"default": (5, 2), "quick": (2, 1), "tiny": (2, 1)}  # (idle, loaded)
 
 
@@ -677,23 +679,27 @@ def run_experiments(
                 for i in range(2 * nr + 1):
                     t = lo if i % 2 == 0 else hi
                     key = f"{t}{sfx}"
+                    t0 = time.perf_counter()
                     r = _spawn_child(batch, t, calls, scale, hot_path_match, timeout)
+                    wall = time.perf_counter() - t0
                     for n in batch:
                         seq[n].setdefault(key, []).append(r["median"][n])
                         all_runs[n].setdefault(key, []).append([round(x, 5) for x in r["times"][n]])
                         chosen[n].setdefault(key, []).append(r["hot_path_threads"][n])
                     blocks.append({"items": batch, "condition": key, "position": i, "load_avg_1min": r["load_avg_1min"],
-                                   "other_runnable_tasks": r["other_runnable_tasks"]})
+                                   "other_runnable_tasks": r["other_runnable_tasks"], "child_wall_s": round(wall, 1)})
                     log(f"  {cond:6s} child {i + 1}/{2 * nr + 1} threads={t}: "
                         + ", ".join(f"{n} {r['median'][n]:.3f} s" for n in batch)
-                        + f" | load {r['load_avg_1min']:.2f}, other runnable {r['other_runnable_tasks']}")
+                        + f" | load {r['load_avg_1min']:.2f}, other runnable {r['other_runnable_tasks']}, child {wall:.0f} s")
                 if trace and cond == "idle":
                     for t in (lo, hi):
+                        t0 = time.perf_counter()
                         r = _spawn_child(batch, t, calls, scale, hot_path_match, timeout, trace=True)
                         for n in batch:
                             traces[n][str(t)] = r["trace"][n]
                         log(f"  trace  threads={t}: " + ", ".join(
-                            f"{n} {r['trace'][n]['pool_ops_multi_thread']} multi-thread pool ops" for n in batch))
+                            f"{n} {r['trace'][n]['pool_ops_multi_thread']} multi-thread pool ops" for n in batch)
+                            + f" | child {time.perf_counter() - t0:.0f} s")
             finally:
                 if proc is not None:
                     proc.kill()
@@ -716,6 +722,17 @@ def run_experiments(
     return {"experiments": best, "stats": stats, "blocks": blocks, "hot_path_threads": chosen, "all_runs": all_runs,
             "sequence": {n: {k: [round(x, 5) for x in v] for k, v in d.items()} for n, d in seq.items()},
             "trace": traces, "rounds": {"idle": r_idle, "loaded": r_loaded}, "calls": calls}
+
+
+def _json_safe(obj: Any) -> Any:
+    """``obj`` with every non-finite float replaced by ``None`` (strict JSON)."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_json_safe(v) for v in obj]
+    return obj
 
 
 def _fmt(x: float, spec: str) -> str:
@@ -810,53 +827,69 @@ def core_section(args: argparse.Namespace) -> dict[str, Any]:
     chosen: dict[str, list[int]] = {}
     blocks = []
     forced: dict[str, float] = {}
-    for rep in range(args.reps):
-        for cond in ("idle", "loaded"):
-            proc = _busy_process(busy_cpu) if cond == "loaded" else None
-            try:
-                time.sleep(0.5 if proc else 0.1)
-                for t in args.threads:
-                    key = f"{t}" if cond == "idle" else f"{t}_loaded"
-                    torch.set_num_threads(t)
-                    others = [rt.other_runnable_tasks() for _ in range(5)]
-                    load = os.getloadavg()[0]
-                    with threadpool_limits(limits=t, user_api="blas"):
-                        fit_s, ch = exact_fit()
-                        tick = loggp_ticks()
-                        pred = lgp_predict()
-                    res["exact_gp_fit_s"].setdefault(key, []).append(fit_s)
-                    res["loggp_tick_us_p99"].setdefault(key, []).append(tick)
-                    res["lgp_predict_us"].setdefault(key, []).append(pred)
-                    chosen.setdefault(key, []).append(ch)
-                    blocks.append({"rep": rep, "condition": key, "load_avg_1min": round(load, 2),
-                                   "other_runnable_tasks_mean": round(sum(others) / len(others), 2)})
-                    print(f"round {rep} {cond:6s} threads={t}: exact fit {fit_s:7.2f} s (hot path chose {ch}), "
-                          f"LoG-GP tick p99 {tick:8.0f} us, L-GP predict {pred:7.0f} us | load {load:.2f}, "
-                          f"other runnable tasks {sum(others) / len(others):.1f}", flush=True)
-                if cond == "loaded" and args.forced and rep == 0:
-                    t = max(args.threads)
-                    torch.set_num_threads(t)
-                    with rehyb_torch.num_threads(t), threadpool_limits(limits=t, user_api="blas"):
-                        fs, _ = exact_fit()
-                    forced[f"{t}_loaded"] = round(fs, 3)
-                    print(f"forced hot-path count {t}, loaded: exact fit {fs:.2f} s (load {os.getloadavg()[0]:.2f})", flush=True)
-            finally:
-                if proc is not None:
-                    proc.kill()
-                    proc.wait()
-    torch.set_num_threads(max(args.threads))
+    lo_t, hi_t = min(args.threads), max(args.threads)
+    loaded_rounds = args.loaded_rounds if args.loaded_rounds is not None else (1 if args.quick else 2)
+    for cond, nr in (("idle", args.reps), ("loaded", loaded_rounds)):
+        proc = _busy_process(busy_cpu) if cond == "loaded" else None
+        try:
+            time.sleep(0.5 if proc else 0.1)
+            for pos in range(2 * nr + 1):  # 1, 2, 1, 2, ..., 1 (see bracket_comparison)
+                t = lo_t if pos % 2 == 0 else hi_t
+                key = f"{t}" if cond == "idle" else f"{t}_loaded"
+                torch.set_num_threads(t)
+                others = [rt.other_runnable_tasks() for _ in range(5)]
+                load = os.getloadavg()[0]
+                with threadpool_limits(limits=t, user_api="blas"):
+                    fit_s, ch = exact_fit()
+                    tick = loggp_ticks()
+                    pred = lgp_predict()
+                res["exact_gp_fit_s"].setdefault(key, []).append(fit_s)
+                res["loggp_tick_us_p99"].setdefault(key, []).append(tick)
+                res["lgp_predict_us"].setdefault(key, []).append(pred)
+                chosen.setdefault(key, []).append(ch)
+                blocks.append({"position": pos, "condition": key, "load_avg_1min": round(load, 2),
+                               "other_runnable_tasks_mean": round(sum(others) / len(others), 2)})
+                print(f"{cond:6s} block {pos + 1}/{2 * nr + 1} threads={t}: exact fit {fit_s:7.2f} s (hot path chose {ch}), "
+                      f"LoG-GP tick p99 {tick:8.0f} us, L-GP predict {pred:7.0f} us | load {load:.2f}, "
+                      f"other runnable tasks {sum(others) / len(others):.1f}", flush=True)
+            if cond == "loaded" and args.forced:
+                torch.set_num_threads(hi_t)
+                with rehyb_torch.num_threads(hi_t), threadpool_limits(limits=hi_t, user_api="blas"):
+                    fs, _ = exact_fit()
+                forced[f"{hi_t}_loaded"] = round(fs, 3)
+                print(f"forced hot-path count {hi_t}, loaded: exact fit {fs:.2f} s (load {os.getloadavg()[0]:.2f})", flush=True)
+        finally:
+            if proc is not None:
+                proc.kill()
+                proc.wait()
+    torch.set_num_threads(hi_t)
 
-    best = {m: {k: min(v) for k, v in d.items()} for m, d in res.items()}
-    lo, hi = str(min(args.threads)), str(max(args.threads))
+    best = {m: {k: float(np.median(v)) for k, v in d.items()} for m, d in res.items()}
+    lo, hi = str(lo_t), str(hi_t)
+    core_stats: dict[str, dict[str, Any]] = {}
+    for m, d in res.items():
+        st = {}
+        for cond, sfx in (("idle", ""), ("loaded", "_loaded")):
+            if d.get(lo + sfx) and d.get(hi + sfx):
+                c = bracket_comparison(d[lo + sfx], d[hi + sfx])
+                st[cond] = {k: (round(v, 4) if isinstance(v, float) and math.isfinite(v) else v) for k, v in c.items()}
+        if "idle" in st:
+            st["idle"]["verdict"], margin = idle_verdict(st["idle"], args.tolerance)
+            st["idle"]["margin"] = round(margin, 4)
+        core_stats[m] = st
 
-    def worst(suffix: str) -> float:
-        return max(best[m][hi + suffix] / best[m][lo + suffix] for m in best)
+    def worst(cond: str) -> float:
+        return max(core_stats[m][cond]["ratio"] for m in core_stats)
 
     print()
     print(f"{'metric':22s} " + " ".join(f"{k:>12s}" for k in best["exact_gp_fit_s"]))
     for m, d in best.items():
         print(f"{m:22s} " + " ".join(f"{v:12.3f}" if m.endswith("_s") else f"{v:12.1f}" for v in d.values()))
-    w_idle, w_loaded = worst(""), worst("_loaded")
+    w_idle, w_loaded = worst("idle"), worst("loaded")
+    for m, st in core_stats.items():
+        i = st["idle"]
+        print(f"{m:22s} idle 2/1 {i['ratio']:.2f} (upper {_fmt(i['upper'], '.2f')}, noise {i['noise']:.2f}): "
+              f"{i['verdict']}; loaded 2/1 {st['loaded']['ratio']:.2f}")
     print(f"worst ratio {hi}/{lo} threads: idle {w_idle:.2f}, one core busy {w_loaded:.2f} "
           f"(targets: idle <= 1 within noise, loaded <= 1.5)")
     out = {
@@ -864,11 +897,13 @@ def core_section(args: argparse.Namespace) -> dict[str, Any]:
         **{m: {k: round(v, 4 if m.endswith("_s") else 1) for k, v in d.items()} for m, d in best.items()},
         "worst_ratio_2_over_1_idle": round(w_idle, 3),
         "worst_ratio_2_over_1_loaded": round(w_loaded, 3),
+        "core_stats": core_stats,
         "threads": args.threads, "cpus": len(cpus), "busy_cpu": busy_cpu,
         "hot_path_threads_chosen_exact_fit": {k: v for k, v in chosen.items()},
         "exact_gp_fit_s_forced": forced or None,
         "all_runs": res, "blocks": blocks,
-        "n": args.n, "d": args.d, "steps": args.steps, "ticks": args.ticks, "reps": args.reps,
+        "n": args.n, "d": args.d, "steps": args.steps, "ticks": args.ticks, "rounds": args.reps,
+        "loaded_rounds": loaded_rounds,
         "load_avg_1min_end": round(os.getloadavg()[0], 2), "torch_version": torch.__version__,
     }
     return out
@@ -884,7 +919,9 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=None, help="Adam steps of the exact GP fit (default 5, quick 3)")
     ap.add_argument("--ticks", type=int, default=None, help="LoG-GP stream length (default 2000, quick 500)")
     ap.add_argument("--lgp-calls", type=int, default=None, help="L-GP predictions per block (default 300, quick 100)")
-    ap.add_argument("--reps", type=int, default=None, help="rounds over all conditions (min reported; default 2, quick 1)")
+    ap.add_argument("--reps", type=int, default=None,
+                    help="idle rounds of the in-process section: blocks 1,2,1,...,1 with this many 2-thread blocks "
+                         "(default 5, quick 2; --loaded-rounds for the loaded ones)")
     ap.add_argument("--only", default=None,
                     help="comma-separated subset of the experiments section: " + ",".join(ALL_ITEMS) + " ('none': skip it)")
     ap.add_argument("--no-core", action="store_true", help="skip the exact GP fit / LoG-GP tick / L-GP predict section")
@@ -919,7 +956,7 @@ def main() -> None:
                                     trace=args.child_trace)))
         return
     q = args.quick
-    for k, dflt, quick in (("n", 2000, 1000), ("steps", 5, 3), ("ticks", 2000, 500), ("lgp_calls", 300, 100), ("reps", 2, 1)):
+    for k, dflt, quick in (("n", 2000, 1000), ("steps", 5, 3), ("ticks", 2000, 500), ("lgp_calls", 300, 100), ("reps", 5, 2)):
         if getattr(args, k) is None:
             setattr(args, k, quick if q else dflt)
     scale = args.scale or ("quick" if q else "default")
@@ -984,13 +1021,6 @@ def main() -> None:
         out["ratios"] = ratios
         w_idle_all += [r["idle"] for r in ratios.values()]
         w_loaded_all += [r["loaded"] for r in ratios.values() if r["loaded"] is not None]
-        finite = [r["idle_upper"] for r in ratios.values() if isinstance(r["idle_upper"], float) and math.isfinite(r["idle_upper"])]
-        noise = [r["noise_idle"] for r in ratios.values() if isinstance(r["noise_idle"], float) and math.isfinite(r["noise_idle"])]
-        out["idle_not_slower_all"] = bool(ratios) and all(r["verdict_idle"] in ("faster", "not_slower") for r in ratios.values())
-        out["idle_ratio_upper_ci_max"] = (round(max(finite), 3) if len(finite) == len(ratios) else math.inf) if ratios else None
-        out["noise_floor_max"] = round(max(noise), 3) if noise else None
-        for v in ("slower", "inconclusive", "not_slower", "faster"):
-            out[f"idle_{v}_items"] = sorted(n for n, r in ratios.items() if r["verdict_idle"] == v)
         out["same_code_path_items"] = sorted(n for n, r in ratios.items() if r["same_code_path"])
         out["experiments_detail"] = {"scale": scale, "sizes": SIZES[scale], "stats": st, "rounds": res["rounds"],
                                      "calls": res["calls"], "confidence": CONFIDENCE, "tolerance": args.tolerance,
@@ -998,10 +1028,21 @@ def main() -> None:
                                      "sequence": res["sequence"], "all_runs": res["all_runs"], "trace": res["trace"],
                                      "hot_path_match": args.hot_path_match,
                                      "argv": {n: EXPERIMENTS[n][1][scale] for n in items if n in EXPERIMENTS}}
+    # the idle rule over every item and every in-process metric
+    idle = {m: st["idle"] for m, st in out.get("core_stats", {}).items() if "idle" in st}
+    idle.update({n: st["idle"] for n, st in out.get("experiments_detail", {}).get("stats", {}).items() if "idle" in st})
+    if idle:
+        uppers = [v["upper"] for v in idle.values()]
+        noise = [v["noise"] for v in idle.values() if isinstance(v["noise"], float) and math.isfinite(v["noise"])]
+        out["idle_not_slower_all"] = all(v["verdict"] in ("faster", "not_slower") for v in idle.values())
+        out["idle_ratio_upper_ci_max"] = round(max(uppers), 3) if all(math.isfinite(u) for u in uppers) else math.inf
+        out["noise_floor_max"] = round(max(noise), 3) if noise else None
+        for v in ("slower", "inconclusive", "not_slower", "faster"):
+            out[f"idle_{v}_items"] = sorted(n for n, r in idle.items() if r["verdict"] == v)
         print(f"idle rule (2 threads not slower than 1: one-sided {CONFIDENCE:.0%} upper bound of the 2/1 ratio "
-              f"<= 1 + max({args.tolerance}, noise floor - 1)): all pass {out['idle_not_slower_all']}; slower "
-              f"{out['idle_slower_items']}, inconclusive {out['idle_inconclusive_items']}; same code path at both "
-              f"counts: {len(out['same_code_path_items'])} of {len(ratios)}")
+              f"<= 1 + max({args.tolerance}, noise floor - 1)) over {len(idle)} items and metrics: all pass "
+              f"{out['idle_not_slower_all']}; slower {out['idle_slower_items']}, inconclusive "
+              f"{out['idle_inconclusive_items']}; same code path at both counts: {out.get('same_code_path_items')}")
     out["worst_ratio_2_over_1_idle_all"] = round(max(w_idle_all), 3) if w_idle_all else None  # point estimates
     out["worst_ratio_2_over_1_loaded_all"] = round(max(w_loaded_all), 3) if w_loaded_all else None
     out["loadavg"] = {"start": load_start, "end": [round(x, 2) for x in os.getloadavg()]}
@@ -1013,7 +1054,7 @@ def main() -> None:
     print(f"worst ratio {max(args.threads)}/{min(args.threads)} threads over everything: idle "
           f"{out['worst_ratio_2_over_1_idle_all']}, one core busy {out['worst_ratio_2_over_1_loaded_all']} "
           f"(targets: idle <= 1 within noise, loaded <= 1.5); load average {out['loadavg']}")
-    print(json.dumps(out))
+    print(json.dumps(_json_safe(out), allow_nan=False))
 
 
 if __name__ == "__main__":

@@ -152,3 +152,20 @@ def test_harness_on_one_tiny_path_idle_and_loaded(bench) -> None:
 def test_unknown_item_is_rejected(bench) -> None:
     with pytest.raises(ValueError, match="unknown items"):
         bench.run_experiments(["no_such_path"])
+
+
+def test_in_process_section_keys_and_bracketed_blocks(bench) -> None:
+    import argparse
+
+    args = argparse.Namespace(n=100, d=3, steps=1, ticks=60, lgp_calls=5, reps=2, loaded_rounds=1, quick=False,
+                              forced=False, seed=0, threads=[1, 2], tolerance=0.05)
+    out = bench.core_section(args)
+    for m in ("exact_gp_fit_s", "loggp_tick_us_p99", "lgp_predict_us"):  # the keys
+        assert set(out[m]) == {"1", "2", "1_loaded", "2_loaded"} and all(v > 0 for v in out[m].values())
+        st = out["core_stats"][m]
+        assert st["idle"]["rounds"] == 2 and st["loaded"]["rounds"] == 1
+        assert st["idle"]["verdict"] in ("faster", "not_slower", "inconclusive", "slower")
+        assert [len(out["all_runs"][m][k]) for k in ("1", "2", "1_loaded", "2_loaded")] == [3, 2, 2, 1]
+    assert out["worst_ratio_2_over_1_idle"] == pytest.approx(
+        max(out["core_stats"][m]["idle"]["ratio"] for m in out["core_stats"]), abs=1e-3)
+    assert [b["condition"] for b in out["blocks"]] == ["1", "2", "1", "2", "1", "1_loaded", "2_loaded", "1_loaded"]
