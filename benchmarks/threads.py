@@ -48,7 +48,7 @@ drift of the machine cancels); the ratio is the exponential of the mean log rati
 brackets, with one-sided 95 % Student-t bounds. The noise floor of an item is the same estimator
 on a comparison whose truth is 1 (each inner 1-thread child against its two 1-thread neighbours).
 Idle rule "2 threads not slower than 1": upper bound <= 1 + max(``--tolerance`` (0.05), noise
-floor - 1). Verdicts: ``faster`` (upper bound < 1), ``not_slower``, ``slower`` (lower bound above
+floor - 1), where a margin above 0.10 passes nothing. Verdicts: ``faster`` (upper bound < 1), ``not_slower``, ``slower`` (lower bound above
 1 + margin) or ``inconclusive``. A trace child per thread count runs each item once under a torch
 dispatch mode that records ``torch.get_num_threads()`` at every aten op; ``same_code_path`` is
 true when no op that could use the pool (BLAS / LAPACK, or a non-view output of at least 32768
@@ -395,6 +395,9 @@ CONFIDENCE = 0.95
 IDLE_TOLERANCE = 0.05
 """Smallest margin of the idle rule "not slower": a 2/1 upper bound up to 1.05 passes even when
 the item's 1-vs-1 noise floor is below 5 %."""
+IDLE_MAX_MARGIN = 0.10
+"""Largest margin the noise floor may set: an item whose 1-vs-1 noise floor exceeds 1.10 is not
+resolved well enough on that run to be called "not slower" (it can still be "faster" or "slower")."""
 
 
 def _t_quantile(p: float, df: int) -> float:
@@ -457,19 +460,21 @@ def bracket_comparison(ref: Sequence[float], test: Sequence[float], confidence: 
     return {**r, "noise": noise, "noise_lower": q["lower"], "noise_upper": q["upper"], "rounds": int(lb.size)}
 
 
-def idle_verdict(cmp: dict[str, Any], tolerance: float = IDLE_TOLERANCE) -> tuple[str, float]:
+def idle_verdict(cmp: dict[str, Any], tolerance: float = IDLE_TOLERANCE,
+                 max_margin: float = IDLE_MAX_MARGIN) -> tuple[str, float]:
     """Verdict of the idle rule "2 threads not slower than 1" on a :func:`bracket_comparison`.
 
     ``margin = max(tolerance, noise - 1)`` (the item's 1-vs-1 noise floor, at least ``tolerance``).
     Returns ``(verdict, margin)`` with verdict ``"faster"`` (upper bound < 1), ``"not_slower"``
-    (upper bound <= 1 + margin), ``"slower"`` (lower bound > 1 + margin: slower beyond the noise,
-    at the confidence level) or ``"inconclusive"`` (the bounds straddle 1 + margin).
+    (upper bound <= 1 + margin, and margin <= ``max_margin``: a noisier run resolves nothing),
+    ``"slower"`` (lower bound > 1 + margin: slower beyond the noise, at the confidence level) or
+    ``"inconclusive"`` (otherwise).
     """
     noise = cmp.get("noise", math.nan)
     margin = max(tolerance, noise - 1.0) if math.isfinite(noise) else tolerance
     if cmp["upper"] < 1.0:
         return "faster", margin
-    if cmp["upper"] <= 1.0 + margin:
+    if cmp["upper"] <= 1.0 + margin and margin <= max_margin + 1e-12:
         return "not_slower", margin
     if cmp["lower"] > 1.0 + margin:
         return "slower", margin
@@ -1040,7 +1045,7 @@ def main() -> None:
         for v in ("slower", "inconclusive", "not_slower", "faster"):
             out[f"idle_{v}_items"] = sorted(n for n, r in idle.items() if r["verdict"] == v)
         print(f"idle rule (2 threads not slower than 1: one-sided {CONFIDENCE:.0%} upper bound of the 2/1 ratio "
-              f"<= 1 + max({args.tolerance}, noise floor - 1)) over {len(idle)} items and metrics: all pass "
+              f"<= 1 + max({args.tolerance}, noise floor - 1), margin at most {IDLE_MAX_MARGIN}) over {len(idle)} items and metrics: all pass "
               f"{out['idle_not_slower_all']}; slower {out['idle_slower_items']}, inconclusive "
               f"{out['idle_inconclusive_items']}; same code path at both counts: {out.get('same_code_path_items')}")
     out["worst_ratio_2_over_1_idle_all"] = round(max(w_idle_all), 3) if w_idle_all else None  # point estimates

@@ -86,6 +86,10 @@ def test_summary_and_verdict_edge_cases(bench) -> None:
     assert bench.idle_verdict({"upper": 1.08, "lower": 0.97, "noise": 1.01}, tolerance=0.05)[0] == "inconclusive"
     assert bench.idle_verdict({"upper": 1.30, "lower": 1.12, "noise": 1.01}, tolerance=0.05)[0] == "slower"
     assert bench.idle_verdict({"upper": 0.95, "lower": 0.80, "noise": 1.01})[0] == "faster"
+    # a noise floor of 3x would set a 200 % margin: such a run passes nothing
+    assert bench.idle_verdict({"upper": 2.50, "lower": 0.40, "noise": 2.98}) == ("inconclusive", pytest.approx(1.98))
+    assert bench.idle_verdict({"upper": 1.05, "lower": 0.90, "noise": 1.15})[0] == "inconclusive"
+    assert bench.idle_verdict({"upper": 0.98, "lower": 0.60, "noise": 1.50})[0] == "faster"
 
 
 def test_trace_sees_the_thread_count_of_pool_ops(bench) -> None:
