@@ -917,8 +917,8 @@ def core_section(args: argparse.Namespace) -> dict[str, Any]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true",
-                    help="short run (about 5 minutes on 2 idle cores): smaller sizes, 2 idle rounds and 1 loaded round of "
-                         "the experiments section, 1 round of the in-process section")
+                    help="short run (an estimated 6-8 min on 2 idle cores; 21 min at load 3-5): smaller sizes, 2 idle "
+                         "rounds and 1 loaded round in both sections, 3 calls per child")
     ap.add_argument("--n", type=int, default=None, help="exact GP training points (default 2000, quick 1000)")
     ap.add_argument("--d", type=int, default=7)
     ap.add_argument("--steps", type=int, default=None, help="Adam steps of the exact GP fit (default 5, quick 3)")
