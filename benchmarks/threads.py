@@ -67,7 +67,7 @@ issue's keys), ``"worst_ratio_2_over_1_idle"`` / ``"_loaded"`` (those metrics), 
 
     python benchmarks/threads.py [--quick] [--only NAMES|none] [--no-core] [--rounds 5] [--loaded-rounds 2]
                                  [--calls 5] [--per-item] [--no-trace] [--tolerance 0.05] [--n 2000]
-                                 [--steps 5] [--ticks 2000] [--reps 2] [--forced] [--hot-path-match]
+                                 [--steps 5] [--ticks 2000] [--reps 5] [--forced] [--hot-path-match]
 """
 
 from __future__ import annotations
