@@ -66,7 +66,7 @@ issue's keys), ``"worst_ratio_2_over_1_idle"`` / ``"_loaded"`` (those metrics), 
 (start and end, 1/5/15 min).
 
     python benchmarks/threads.py [--quick] [--only NAMES|none] [--no-core] [--rounds 5] [--loaded-rounds 2]
-                                 [--calls 5] [--per-item] [--no-trace] [--tolerance 0.05] [--n 2000]
+                                 [--calls 4] [--per-item] [--no-trace] [--tolerance 0.05] [--n 2000]
                                  [--steps 5] [--ticks 2000] [--reps 5] [--forced] [--hot-path-match]
 """
 
@@ -615,8 +615,8 @@ def _spawn_child(names: list[str], threads: int, calls: int, scale: str, hot_pat
 
 
 # calls per child of a library path (after one warm-up) and rounds per scale
-CALLS = {"default": 5, "quick": 3, "tiny": 2}
-MAX_CALLS = {"stable_ds_fit_rollout": 3}  # about 2 s per call on one core
+CALLS = {"default": 4, "quick": 3, "tiny": 2}
+MAX_CALLS = {"stable_ds_fit_rollout": 2}  # about 2 s per call on one core
 ROUNDS = {"default": (5, 2), "quick": (2, 1), "tiny": (2, 1)}  # (idle, loaded)
 
 
@@ -935,7 +935,7 @@ def main() -> None:
                          "children (default 5, quick 2)")
     ap.add_argument("--loaded-rounds", type=int, default=None, help="the same with a core busy (default 2, quick 1)")
     ap.add_argument("--calls", type=int, default=None,
-                    help="timed calls per child of a library path after one warm-up, median used (default 5, quick 3); "
+                    help="timed calls per child of a library path after one warm-up, median used (default 4, quick 3; the stable DS path at most 2); "
                          "an experiment runs once per child")
     ap.add_argument("--per-item", action="store_true", help="one child per item instead of one per group (paths / experiments)")
     ap.add_argument("--no-trace", action="store_true", help="skip the per-op thread-count trace (same_code_path)")
