@@ -496,7 +496,7 @@ def _could_use_pool(name: str, out: Any, is_view: bool = False) -> bool:
     import torch
 
     base = name.split("::")[-1].split(".")[0]
-    if is_view or base in ("detach", "alias", "lift_fresh", "_local_scalar_dense"):
+    if is_view or base in ("detach", "alias", "lift_fresh", "_local_scalar_dense", "_unsafe_view", "_reshape_alias"):
         return False
     if any(base == k or base.startswith(k) for k in _BLAS_LAPACK_OPS):
         return True
