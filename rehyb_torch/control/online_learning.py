@@ -55,6 +55,7 @@ from torch import Tensor, nn
 
 from rehyb_torch.gp._state import TransactionalLoad
 from rehyb_torch.gp.transforms import AffineInput
+from rehyb_torch.threads import scoped
 
 __all__ = ["InverseDynamics", "OnlineResidualLearner", "hyper_at_bound_fraction", "make_loggp",
            "split_fraction_per_input"]
@@ -309,6 +310,7 @@ class OnlineResidualLearner(TransactionalLoad, nn.Module):
 
     # ------------------------------------------------------------------ learning
     @torch.no_grad()
+    @scoped(0)  # per-tick: one thread (rehyb_torch.threads)
     def observe(self, q: Any, qd: Any, qdd: Any, t: Any, u: Any, qdd_ref: Any = None) -> Tensor:
         """Add one training pair of eq. (12) and advance the acceleration filter.
 
@@ -334,6 +336,7 @@ class OnlineResidualLearner(TransactionalLoad, nn.Module):
         return y
 
     @torch.no_grad()
+    @scoped(0)  # per-tick: one thread (rehyb_torch.threads)
     def feedforward(self, q: Any, qd: Any, t: Any, qdd_ref: Any = None) -> Tensor:
         """LoG-GP mean ``mu(x)`` concatenated over outputs (Sec. IV-A), the last term of eq. (13): ``[d]``.
 
@@ -354,6 +357,7 @@ class OnlineResidualLearner(TransactionalLoad, nn.Module):
         return torch.maximum(torch.minimum(mean, lim), -lim)
 
     @torch.no_grad()
+    @scoped(0)  # per-tick: one thread (rehyb_torch.threads)
     def step(self, q: Any, qd: Any, qdd_ref: Any, t: Any, *,
              prev: tuple[Any, Any, Any, Any, Any, Any] | None = None) -> Tensor:
         """Predict-then-update tick of the 200 Hz loop: learn from ``prev``, then predict now.

@@ -27,6 +27,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from ..threads import hot_path
 from ._backend import NumpyBackend, TorchBackend
 
 __all__ = ["StoreMixin"]
@@ -112,11 +113,14 @@ class StoreMixin:
         }
 
     def _alloc(self, S: int, dtype: torch.dtype, dev: torch.device) -> None:
-        for name, (shape, dt) in {**self._slot_shapes(S), **self._node_shapes(S)}.items():
-            t = torch.full(shape, -1 if name in _NEG_FILLED else 0, dtype=dt or dtype, device=dev)
-            # the derived caches (1/l, sigma_f^2, sigma_n^2) are saved too, so a loaded model
-            # reproduces predictions bit for bit
-            self.register_buffer(name, t)
+        # fills and copies of the buffers run on one thread, as every per-tick path (a growth
+        # happens inside an update; a parallel fill only spins on a shared machine)
+        with hot_path(threads=1, blas=False):
+            for name, (shape, dt) in {**self._slot_shapes(S), **self._node_shapes(S)}.items():
+                t = torch.full(shape, -1 if name in _NEG_FILLED else 0, dtype=dt or dtype, device=dev)
+                # the derived caches (1/l, sigma_f^2, sigma_n^2) are saved too, so a loaded model
+                # reproduces predictions bit for bit
+                self.register_buffer(name, t)
 
     @property
     def capacity(self) -> int:
@@ -125,11 +129,12 @@ class StoreMixin:
 
     def _grow(self, new_S: int) -> None:
         """Reallocate all slot/node buffers to capacity ``new_S`` (copying the used part)."""
-        for name, (shape, _dt) in {**self._slot_shapes(new_S), **self._node_shapes(new_S)}.items():
-            old = self._buffers[name]
-            t = torch.full(shape, -1 if name in _NEG_FILLED else 0, dtype=old.dtype, device=old.device)
-            t[: old.shape[0]].copy_(old)
-            self._buffers[name] = t
+        with hot_path(threads=1, blas=False):
+            for name, (shape, _dt) in {**self._slot_shapes(new_S), **self._node_shapes(new_S)}.items():
+                old = self._buffers[name]
+                t = torch.full(shape, -1 if name in _NEG_FILLED else 0, dtype=old.dtype, device=old.device)
+                t[: old.shape[0]].copy_(old)
+                self._buffers[name] = t
         self._refresh()
         if hasattr(self, "_cnt"):
             self._cnt.extend([0] * (new_S - len(self._cnt)))
@@ -405,9 +410,10 @@ class StoreMixin:
         ``meta[6]`` (used after loading, copying or moving a model mid-growth)."""
         new_S = int(self._a["meta"][5])
         bufs = {}
-        for name, (shape, _dt) in self._slot_shapes(new_S).items():
-            old = self._buffers[name]
-            bufs[name] = torch.empty(shape, dtype=old.dtype, device=old.device)
+        with hot_path(threads=1, blas=False):
+            for name, (shape, _dt) in self._slot_shapes(new_S).items():
+                old = self._buffers[name]
+                bufs[name] = torch.empty(shape, dtype=old.dtype, device=old.device)
         views = {k: (v.numpy() if self._be.is_numpy else v) for k, v in bufs.items()}
         self.__dict__["_mig"] = {"bufs": bufs, "views": views}
         self._grow_units(0, int(self._a["meta"][6]))
@@ -470,11 +476,12 @@ class StoreMixin:
         old_S = self.capacity
         new_S = int(self._a["meta"][5])
         bufs = self._mig["bufs"]
-        for name, (shape, _dt) in self._node_shapes(new_S).items():
-            old = self._buffers[name]
-            t = torch.full(shape, -1 if name in _NEG_FILLED else 0, dtype=old.dtype, device=old.device)
-            t[: old.shape[0]].copy_(old)
-            bufs[name] = t
+        with hot_path(threads=1, blas=False):
+            for name, (shape, _dt) in self._node_shapes(new_S).items():
+                old = self._buffers[name]
+                t = torch.full(shape, -1 if name in _NEG_FILLED else 0, dtype=old.dtype, device=old.device)
+                t[: old.shape[0]].copy_(old)
+                bufs[name] = t
         released = []
         for name, t in bufs.items():
             old = self._buffers[name]
