@@ -32,6 +32,7 @@ import torch
 from tqdm.auto import tqdm
 
 from rehyb_torch.sweep import run_tasks
+from rehyb_torch.threads import BlasThreadLimit
 
 from .config import StudyConfig
 from .metrics import (
@@ -610,7 +611,12 @@ def session_controller(task: SessionTask, name: str, seed: int) -> Any:
 def run_session(task: SessionTask) -> dict[str, Any]:
     """One participant's session: the scheduled training and test runs (one env instance, one
     controller instance per controller for the whole session), then the adaptation protocol."""
-    torch.set_num_threads(1)  # per-tick work: one torch thread
+    torch.set_num_threads(1)  # per-tick work: one torch thread ...
+    with BlasThreadLimit(1):  # ... and one thread of numpy's/scipy's OpenBLAS (restored after)
+        return _run_session(task)
+
+
+def _run_session(task: SessionTask) -> dict[str, Any]:
     cfg, pid = task.cfg, task.pid
     env = make_study_env(task.participant, cfg)
     ctrls = {c: session_controller(task, c, seed=cfg.seed + 31 * task.index) for c in cfg.controllers}
