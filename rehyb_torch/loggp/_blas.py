@@ -134,11 +134,16 @@ def potrf_lower(a_ptr: int, lda: int, n: int, double: bool = True) -> int:
     ``uplo='U'`` writes ``L`` (row-major lower) over the lower triangle; the strict upper
     triangle (row-major) is left as it was.  Returns LAPACK's ``info`` (0: success).
     """
+    return _lapack_u("potrf", a_ptr, lda, n, double)
+
+
+def _lapack_u(name: str, a_ptr: int, lda: int, n: int, double: bool) -> int:
+    """``?<name>(uplo='U', n, a, lda, info)`` on the block at ``a_ptr``; returns ``info``."""
     a = _tls
     a.n.value = n
     a.lda.value = lda
     a.info.value = 0
-    (_FN["dpotrf"] if double else _FN["spotrf"])(_U, a.pn, a_ptr, a.plda, a.pinfo)  # type: ignore[operator]
+    _FN[("d" if double else "s") + name](_U, a.pn, a_ptr, a.plda, a.pinfo)  # type: ignore[operator]
     return int(a.info.value)
 
 
@@ -146,9 +151,4 @@ def potri_lower(a_ptr: int, lda: int, n: int, double: bool = True) -> int:
     """``(L L^T)^{-1}`` in place from a row-major lower factor (``?potri``, ``uplo='U'`` on the
     column-major reading): the lower triangle (row-major) is overwritten by that of the
     inverse, the strict upper triangle is untouched.  Returns ``info``."""
-    a = _tls
-    a.n.value = n
-    a.lda.value = lda
-    a.info.value = 0
-    (_FN["dpotri"] if double else _FN["spotri"])(_U, a.pn, a_ptr, a.plda, a.pinfo)  # type: ignore[operator]
-    return int(a.info.value)
+    return _lapack_u("potri", a_ptr, lda, n, double)

@@ -30,13 +30,7 @@ from rehyb_torch.stable.lyapunov import NonparametricLyapunov, SOSLyapunov, WSAQ
 NAN = float("nan")
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """Tiny matrices: one torch thread (thread wake-ups cost more than the work on a loaded machine)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _gen(seed: int) -> torch.Generator:

@@ -29,13 +29,7 @@ def np_gp(X, Y, Xs, ls, sf, sn):
     return mean, var
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """Leaves of <= 100 points: single-threaded torch (thread wake-ups cost ms on a loaded machine)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def grow(tree: TreeStructure, X, Y, hyp: GPHyper, n_bar: int, gen: torch.Generator,
