@@ -8,7 +8,7 @@ predict-then-update loop, one sample per tick, in a single Python process, and m
 * ``update_us_*`` / ``predict_us_*``: per-call wall time with fixed hyperparameters;
 * ``update_us_*_hyp``: with one RPROP step of the leaf's LML per update (eqs. (7)-(8));
   ``*_hyp_spread``: the same schedule with every step spread over two updates
-  (``hyper_spread=True``);
+  (``HyperAdaptation(spread=True)``);
 * ``update_us_mean_at_1k`` vs ``update_us_mean_at_n``: mean update in a 1,000-sample window
   around N = 1,000 and at the end of the stream (flatness in N);
 * ``nmse``: LoG-GP (all n samples) on held-out noise-free targets; ``nmse_exact_gp_subset``: an
@@ -103,7 +103,7 @@ import torch
 
 from rehyb_torch.gp import ExactGP
 from rehyb_torch.gp.optim import fit_hyperparameters
-from rehyb_torch.loggp import LoGGP
+from rehyb_torch.loggp import HyperAdaptation, LoGGP
 from rehyb_torch.loggp._backend import BlasThreadLimit
 from rehyb_torch.loggp.data import MujocoResidualStream, TwoLinkResidualStream
 
@@ -328,15 +328,14 @@ def prequential_section(args: argparse.Namespace, progress: bool) -> dict[str, o
     return out
 
 
-def hyper_kwargs(args: argparse.Namespace) -> dict[str, object]:
-    """LoGGP keyword arguments of the benchmark's RPROP schedule."""
+def hyper_kwargs(args: argparse.Namespace, spread: bool = False) -> dict[str, object]:
+    """LoGGP keyword arguments of the benchmark's RPROP schedule (``spread``: each step spread
+    over two updates)."""
     return {
         "hyper_update": "rprop",
-        "hyper_outputs": args.hyper_outputs,
-        "hyper_every": args.hyper_every,
-        "hyper_min_samples": args.hyper_min_samples,
-        "hyper_prior_std": args.hyper_prior_std if args.hyper_prior_std > 0 else None,
-        "hyper_accept": args.hyper_accept,
+        "adaptation": HyperAdaptation(
+            outputs=args.hyper_outputs, every=args.hyper_every, min_samples=args.hyper_min_samples,
+            prior_std=args.hyper_prior_std if args.hyper_prior_std > 0 else None, accept=args.hyper_accept, spread=spread),
     }
 
 
@@ -503,8 +502,8 @@ def main(argv: list[str] | None = None) -> dict[str, object]:
         tick_h = tph + tuh
         Xt_h, Yt_h = gen.random(args.n_test, t_max=n_hyp / args.rate, seed=args.seed + 2)
         nmse_hyp = nmse(mh.predict(Xt_h)[0], Yt_h)
-        # the same schedule with each step spread over two updates (hyper_spread)
-        mhs = LoGGP(7, 2, **kw, **hkw, hyper_spread=True)  # type: ignore[arg-type]
+        # the same schedule with each step spread over two updates (adaptation.spread)
+        mhs = LoGGP(7, 2, **kw, **hyper_kwargs(args, spread=True))  # type: ignore[arg-type]
         tphs, tuhs = stream_loop(mhs, X[:n_hyp], Y[:n_hyp], prog, "loggp+rprop spread")
         nmse_hyp_spread = nmse(mhs.predict(Xt_h)[0], Yt_h)
         kw1 = dict(kw, lengthscale=ls[0], signal_std=sf[0], noise_std=sn[0])

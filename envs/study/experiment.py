@@ -360,7 +360,7 @@ def gp_kwargs(cfg: StudyConfig, variant: str = "gp") -> dict[str, Any]:
       that RPROP ascends the log posterior (MAP-II): a leaf of at most ``N_bar`` time-correlated
       samples cannot identify 3 d + 3 hyperparameters by its likelihood alone, and without the
       prior most of them drifted to the box edges (compared with std 1 and 0.5 and with no prior on
-      the development participants); one output's step per update (``hyper_outputs="cycle"``);
+      the development participants); one output's step per update (``outputs="cycle"``);
     * RPROP steps start at 0.005 and are capped at 0.05 per update (log units): consecutive updates
       of a leaf see nearly the same data, so its likelihood surface moves little between steps;
     * gPoE aggregation over the ``cfg.gp_max_active_leaves`` = 6 most relevant leaves with overlap
@@ -368,10 +368,12 @@ def gp_kwargs(cfg: StudyConfig, variant: str = "gp") -> dict[str, Any]:
       near the query, which made the LoG-GP lose one step ahead against a sliding-window GP
       (docs/loggp.md); on the development participants it also halved the failed GP runs.
     """
-    return {"lengthscale": 1.0, "signal_std": cfg.gp_signal_std, "noise_std": cfg.gp_noise_std,
-            "noise_min": cfg.gp_noise_min, "hyper_range": tuple(cfg.gp_hyper_range),
-            "hyper_prior_std": cfg.gp_hyper_prior_std, "rprop_init_step": cfg.gp_rprop_init_step,
-            "rprop_step_bounds": (1e-6, cfg.gp_rprop_max_step), "hyper_outputs": "cycle",
+    from rehyb_torch.loggp import HyperAdaptation
+
+    adaptation = HyperAdaptation(noise_min=cfg.gp_noise_min, box=tuple(cfg.gp_hyper_range),  # type: ignore[arg-type]
+                                 prior_std=cfg.gp_hyper_prior_std, init_step=cfg.gp_rprop_init_step,
+                                 step_bounds=(1e-6, cfg.gp_rprop_max_step), outputs="cycle")
+    return {"lengthscale": 1.0, "signal_std": cfg.gp_signal_std, "noise_std": cfg.gp_noise_std, "adaptation": adaptation,
             "hyper_update": GP_VARIANTS[variant], "aggregation": cfg.gp_aggregation,
             "overlap_ratio": cfg.gp_overlap_ratio, "max_active_leaves": cfg.gp_max_active_leaves}
 

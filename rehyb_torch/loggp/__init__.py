@@ -2,7 +2,8 @@
 paper 3 Sec. III-B/C).  See ``docs/loggp.md``.
 
 * :class:`LoGGP` -- the model (rank-one leaf updates, eq. (6) routing, RPROP step, MoE/gPoE,
-  error bound, leaf export/import, restricted prediction).
+  error bound, leaf export/import, restricted prediction); :class:`HyperAdaptation` -- the
+  settings of its online hyperparameter step.
 * :class:`BlasThreadLimit` -- context manager pinning numpy's/scipy's OpenBLAS to one thread.
 * :class:`.tree.TreeStructure` + :mod:`.leaf` (``GPHyper``, ``LeafGP``, ``aggregate``) -- the same
   routing with movable leaves, the parts ``rehyb_torch.networked.NetworkedLoGGP`` is built from.
@@ -12,6 +13,6 @@ paper 3 Sec. III-B/C).  See ``docs/loggp.md``.
 """
 
 from ._backend import BlasThreadLimit
-from .model import LoGGP
+from .model import HyperAdaptation, LoGGP
 
-__all__ = ["BlasThreadLimit", "LoGGP"]
+__all__ = ["BlasThreadLimit", "HyperAdaptation", "LoGGP"]

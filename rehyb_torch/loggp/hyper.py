@@ -1,23 +1,95 @@
 """Online hyperparameters of the LoG-GP leaves, paper 1 eqs. (7)-(8).
 
 Per leaf and output, one iRprop- (or steepest-ascent) step on the log marginal likelihood (3),
-optionally with a Gaussian prior on the log-hyperparameters (``hyper_prior_std``), accepted only
-if it improves (``hyper_accept="improve"``), and optionally spread over two updates
-(``hyper_spread``).  Mixed into :class:`rehyb_torch.loggp.LoGGP`.
+optionally with a Gaussian prior on the log-hyperparameters (``prior_std``), accepted only
+if it improves (``accept="improve"``), and optionally spread over two updates
+(``spread``), with the settings of :class:`HyperAdaptation`.  Mixed into :class:`rehyb_torch.loggp.LoGGP`.
 """
 
 from __future__ import annotations
 
 import math
-from typing import Any
+from dataclasses import dataclass
+from typing import Any, Literal
 
 from ..gp.optim import RPROP_ETA_MINUS, RPROP_ETA_PLUS
 
-__all__ = ["HyperMixin"]
+__all__ = ["HyperAdaptation", "HyperMixin"]
 
 # RPROP constants of the authors' Simulink block (see docs/loggp.md); _hyper_step is the in-place
 # numpy form of rehyb_torch.gp.optim.rprop_step
 _ETA_PLUS, _ETA_MINUS = RPROP_ETA_PLUS, RPROP_ETA_MINUS
+
+
+@dataclass(frozen=True)
+class HyperAdaptation:
+    """Settings of the online hyperparameter step of eqs. (7)-(8) (``LoGGP(adaptation=...)``);
+    the step itself is switched on by ``LoGGP(hyper_update="rprop" | "sgd")``.
+
+    Args:
+        lr: step width Delta_t of steepest ascent (``hyper_update="sgd"``, eq. (8) with
+            psi = identity).
+        init_step: initial RPROP step Delta_0 (in log-hyperparameter space).
+        step_bounds: ``(min, max)`` RPROP step sizes (log space).  The authors' Simulink block
+            bounds its steps to [1e-6, 50]; in log space 50 is meaningless, so the default upper
+            bound is 0.2 (a factor e^0.2 = 1.22 per update at most).
+        noise_min: lower bound on sigma_n (keeps K + sigma_n^2 I well conditioned).
+        box: ``(lo, hi)`` multiplicative box around the initial values within which adapted
+            lengthscales, sigma_f and sigma_n stay (per-sample LML steps on a leaf with a handful
+            of points would otherwise run to degenerate values).
+        every: step on every ``every``-th sample added to a leaf (1: every update, the paper's
+            rule).
+        outputs: ``"all"`` steps every output at each step; ``"cycle"`` steps one output per
+            step, cycling through them (the O(N_bar^3) work of one update is one output's).
+        min_samples: no step on leaves with fewer samples (at least 2, at most ``n_bar``).
+        prior_std: tau; if set, the step ascends the log posterior of eq. (3) plus a Gaussian
+            prior N(theta~_0, tau^2) on every log-hyperparameter around its initial value
+            (gradient (7) minus (theta~ - theta~_0) / tau^2): a leaf of ~N_bar correlated
+            trajectory samples then adapts without drifting away from well-fitted values.
+        accept: ``"always"`` takes every step of eq. (8); ``"improve"`` keeps a step only if it
+            raises the leaf's objective (LML (3), plus the prior's log density with
+            ``prior_std``) on the leaf's data -- computed from the new factor at no extra O(n^3)
+            cost -- and otherwise keeps the old values and halves the RPROP steps.
+        spread: spread every step over two updates (the first computes eq. (7) and the step
+            rule, the second refactorises and accepts), halving the work of one update.
+    """
+
+    lr: float = 1e-3
+    init_step: float = 0.02
+    step_bounds: tuple[float, float] = (1e-6, 0.2)
+    noise_min: float = 1e-3
+    box: tuple[float, float] = (0.1, 10.0)
+    every: int = 1
+    outputs: Literal["all", "cycle"] = "all"
+    min_samples: int = 2
+    prior_std: float | None = None
+    accept: Literal["always", "improve"] = "always"
+    spread: bool = False
+
+    def __post_init__(self) -> None:
+        lo, hi = self.step_bounds
+        if not (0 < lo <= self.init_step <= hi):
+            raise ValueError(f"need 0 < step_bounds[0] <= init_step <= step_bounds[1], got {self.step_bounds}, {self.init_step}")
+        if not (math.isfinite(self.lr) and self.lr > 0):
+            raise ValueError(f"lr must be finite and > 0, got {self.lr!r}")
+        if not (self.noise_min > 0 and 0 < self.box[0] <= 1.0 <= self.box[1]):
+            raise ValueError(f"need noise_min > 0 and 0 < box[0] <= 1 <= box[1], got {self.noise_min}, {self.box}")
+        if not isinstance(self.every, int) or self.every < 1:
+            raise ValueError(f"every must be an int >= 1, got {self.every!r}")
+        if self.outputs not in ("all", "cycle"):
+            raise ValueError(f"outputs must be 'all' or 'cycle', got {self.outputs!r}")
+        if not isinstance(self.min_samples, int) or self.min_samples < 2:
+            raise ValueError(f"min_samples must be an int >= 2, got {self.min_samples!r}")
+        if self.prior_std is not None and not (math.isfinite(self.prior_std) and self.prior_std > 0):
+            raise ValueError(f"prior_std must be None or finite and > 0, got {self.prior_std!r}")
+        if self.accept not in ("always", "improve"):
+            raise ValueError(f"accept must be 'always' or 'improve', got {self.accept!r}")
+        for name in ("lr", "init_step", "noise_min"):
+            object.__setattr__(self, name, float(getattr(self, name)))
+        object.__setattr__(self, "step_bounds", (float(lo), float(hi)))
+        object.__setattr__(self, "box", (float(self.box[0]), float(self.box[1])))
+        object.__setattr__(self, "prior_std", None if self.prior_std is None else float(self.prior_std))
+        object.__setattr__(self, "spread", bool(self.spread))
 
 
 class HyperMixin:
@@ -62,9 +134,9 @@ class HyperMixin:
         """One RPROP (iRprop-) or steepest-ascent step of the leaf's LML per output, eq. (8).
 
         Every stepped output (all, or ``outputs``) is handled on its own: gradient (7) (plus the
-        prior's, see ``hyper_prior_std``), the step rule and box, then the leaf is refactorised
+        prior's, see ``prior_std``), the step rule and box, then the leaf is refactorised
         with the new values.  An output whose gradient is not finite, whose new kernel matrix is
-        not positive definite or -- with ``hyper_accept="improve"`` -- whose step does not raise
+        not positive definite or -- with ``accept="improve"`` -- whose step does not raise
         the leaf's log posterior keeps its old hyperparameters and factor (and halves its RPROP
         steps).  A step that changes no hyperparameter (sign changes of every component, or the
         box) refactorises nothing.  Returns True if a step was accepted for all of them.
@@ -102,9 +174,9 @@ class HyperMixin:
 
     def _log_posterior(self, i: int, n: int, theta: list[float], z: Any, half_logdet: float) -> float:
         """Objective of the step for output ``i``: LML (3) ``-z^T z / 2 - sum log L_aa - n/2 log 2 pi``
-        plus, with ``hyper_prior_std = tau``, ``-|theta~ - theta~_0|^2 / (2 tau^2)``."""
+        plus, with ``prior_std = tau``, ``-|theta~ - theta~_0|^2 / (2 tau^2)``."""
         v = -0.5 * float((z * z).sum()) - half_logdet - 0.5 * n * math.log(2.0 * math.pi)
-        tau = self.hyper_prior_std
+        tau = self.adaptation.prior_std
         if tau is not None:
             v -= 0.5 * sum((t - t0) ** 2 for t, t0 in zip(theta, self._th0[i])) / tau**2
         return v
@@ -118,10 +190,10 @@ class HyperMixin:
         """
         a = self._a
         d = self.input_dim
-        smin, smax = self.rprop_step_bounds
+        smin, smax = self.adaptation.step_bounds
         G = self._lml_grad(s, i, Kf, Xc).tolist()
         th = [*a["log_ls"][s, i].tolist(), float(a["log_sf"][s, i]), float(a["log_sn"][s, i])]
-        tau = self.hyper_prior_std
+        tau = self.adaptation.prior_std
         if tau is not None:  # MAP: Gaussian prior around the initial values
             it2 = 1.0 / tau**2
             G = [g - (t - t0) * it2 for g, t, t0 in zip(G, th, self._th0[i])]
@@ -147,7 +219,7 @@ class HyperMixin:
                 st[k] = sk
                 g_eff.append(gk)
         else:
-            lr = self.lr
+            lr = self.adaptation.lr
             for k in range(d + 2):
                 t = th[k] + lr * G[k]
                 new.append(min(max(t, lo[k]), hi[k]))
@@ -165,13 +237,13 @@ class HyperMixin:
                 a["rp_step"][s, i] = be.asarray(st)
                 a["rp_prev"][s, i] = be.asarray(g_eff)
             else:
-                a["rp_step"][s, i] = be.clamp_min(a["rp_step"][s, i] * _ETA_MINUS, self.rprop_step_bounds[0])
+                a["rp_step"][s, i] = be.clamp_min(a["rp_step"][s, i] * _ETA_MINUS, self.adaptation.step_bounds[0])
                 a["rp_prev"][s, i] = 0.0
         return accepted
 
     def _hyper_apply(self, s: int, i: int, n: int, Xc: Any, th: list[float], new: list[float], st: list[float] | None, g_eff: list[float] | None) -> bool:
         """Refactorise output ``i`` of slot ``s`` (``n`` samples) at the proposed ``new``
-        log-hyperparameters, test acceptance (``hyper_accept``) and commit."""
+        log-hyperparameters, test acceptance (``accept``) and commit."""
         a, be, xp = self._a, self._be, self._xp
         d = self.input_dim
         self._st["ver"] += 1
@@ -185,7 +257,7 @@ class HyperMixin:
         if f is None:
             return self._hyper_keep(s, i, False, st, g_eff)
         Lc, z = f
-        if self.hyper_accept == "improve":
+        if self.adaptation.accept == "improve":
             old = self._log_posterior(i, n, th, a["z"][s, i, :n], be.half_logdet(a["L"][s, i, :n, :n]))
             if not self._log_posterior(i, n, new, z, be.half_logdet(Lc)) > old:
                 return self._hyper_keep(s, i, False, st, g_eff)
@@ -206,7 +278,7 @@ class HyperMixin:
         return self._hyper_keep(s, i, True, st, g_eff)
 
     def _hyper_spread_step(self, s: int, i: int | None) -> int:
-        """``hyper_spread``: finish the pending step if there is one (its slot, refactorised at
+        """``spread``: finish the pending step if there is one (its slot, refactorised at
         the leaf's current data; dropped if the leaf was split since), else propose a step for
         output ``i`` of slot ``s`` (None: no step due).  Returns the slot changed, or -1."""
         a = self._a

@@ -36,7 +36,7 @@ from torch import Tensor, nn
 
 from ._backend import BlasThreadLimit
 from .aggregate import AggregateMixin
-from .hyper import HyperMixin
+from .hyper import HyperAdaptation, HyperMixin
 from .split import SplitMixin, _SplitFailed
 from .state import StateMixin
 from .store import _MADVISE as _MADVISE  # the store's memory-release helpers, read by the tests
@@ -45,7 +45,7 @@ from .store import StoreMixin
 from .store import _page_span as _page_span
 from .tree import _POOL, TreeMixin
 
-__all__ = ["LoGGP"]
+__all__ = ["HyperAdaptation", "LoGGP"]
 
 
 def _as_float_tuple(v: Any, n: int, name: str) -> list[float]:
@@ -73,21 +73,13 @@ class LoGGP(StateMixin, AggregateMixin, HyperMixin, SplitMixin, TreeMixin, Store
         signal_std: initial sigma_f, scalar or ``[p]``.
         noise_std: initial sigma_n, scalar or ``[p]``.
         hyper_update: ``"rprop"`` (paper's choice), ``"sgd"`` (steepest ascent, eq. (8) with
-            psi = identity and step ``lr``) or None (fixed hyperparameters).
+            psi = identity and step ``adaptation.lr``) or None (fixed hyperparameters); the
+            settings of the step are ``adaptation``.
         aggregation: ``"moe"`` (eq. (9)) or ``"gpoe"`` (paper 3 eq. (8)).
         seed: seed of the explicit ``torch.Generator`` used for the Bernoulli routing draws.
         dtype: floating dtype of all buffers (float64 recommended).
         device: device of the buffers.
         backend: ``"auto"`` (numpy/BLAS on CPU, torch elsewhere), ``"numpy"`` or ``"torch"``.
-        lr: step width Delta_t for ``hyper_update="sgd"``.
-        rprop_init_step: initial RPROP step Delta_0 (in log-hyperparameter space).
-        rprop_step_bounds: ``(min, max)`` RPROP step sizes (log space).  The authors' Simulink
-            block bounds its steps to [1e-6, 50]; in log space 50 is meaningless, so the default
-            upper bound is 0.2 (a factor e^0.2 = 1.22 per update at most).
-        noise_min: lower bound on sigma_n during adaptation (keeps K + sigma_n^2 I well conditioned).
-        hyper_range: ``(lo, hi)`` multiplicative box around the initial values within which
-            adapted lengthscales, sigma_f and sigma_n stay (per-sample LML steps on a leaf with a
-            handful of points would otherwise run to degenerate values).
         initial_slots: initial slot capacity.  It grows by 25% (at least 16 slots) ahead of need:
             new buffers are filled a few slots per update while the old ones stay the state, so
             no update copies the whole model (see ``docs/loggp.md``, Storage).
@@ -103,19 +95,8 @@ class LoGGP(StateMixin, AggregateMixin, HyperMixin, SplitMixin, TreeMixin, Store
             many leaves overlap one point.  None: all leaves with omega_l(x) > 0.
         balance: keep the tree shallow on monotone inputs (e.g. time) by weight-preserving
             rotations after a split (the leaf weights of eq. (9) are unchanged).
-        hyper_every: make the hyperparameter step of eq. (8) on every ``hyper_every``-th sample
-            added to a leaf (1: every update, the paper's rule).
-        hyper_outputs: ``"all"`` steps every output at each step; ``"cycle"`` steps one output per
-            step, cycling through them (the O(N_bar^3) work of one update is one output's).
-        hyper_min_samples: no hyperparameter step on leaves with fewer samples.
-        hyper_prior_std: tau; if set, the step ascends the log posterior of eq. (3) plus a
-            Gaussian prior N(theta~_0, tau^2) on every log-hyperparameter around its initial
-            value (gradient (7) minus (theta~ - theta~_0) / tau^2): a leaf of ~N_bar correlated
-            trajectory samples then adapts without drifting away from well-fitted values.
-        hyper_accept: ``"always"`` takes every step of eq. (8); ``"improve"`` keeps a step only if
-            it raises the leaf's objective (LML (3), plus the prior's log density with
-            ``hyper_prior_std``) on the leaf's data -- computed from the new factor at no extra
-            O(n^3) cost -- and otherwise keeps the old values and halves the RPROP steps.
+        adaptation: settings of the hyperparameter step (:class:`HyperAdaptation`: RPROP step
+            sizes, box, prior, acceptance, schedule); None: the defaults.
     """
 
     def __init__(
@@ -134,22 +115,12 @@ class LoGGP(StateMixin, AggregateMixin, HyperMixin, SplitMixin, TreeMixin, Store
         dtype: torch.dtype = torch.float64,
         device: torch.device | str | None = None,
         backend: Literal["auto", "numpy", "torch"] = "auto",
-        lr: float = 1e-3,
-        rprop_init_step: float = 0.02,
-        rprop_step_bounds: tuple[float, float] = (1e-6, 0.2),
-        noise_min: float = 1e-3,
-        hyper_range: tuple[float, float] = (0.1, 10.0),
         initial_slots: int = 16,
         blas_threads: int | None = 1,
         split_metric: Literal["lengthscale", "raw"] = "lengthscale",
         max_active_leaves: int | None = 16,
         balance: bool = True,
-        hyper_every: int = 1,
-        hyper_outputs: Literal["all", "cycle"] = "all",
-        hyper_min_samples: int = 2,
-        hyper_prior_std: float | None = None,
-        hyper_accept: Literal["always", "improve"] = "always",
-        hyper_spread: bool = False,
+        adaptation: HyperAdaptation | None = None,
     ) -> None:
         super().__init__()
         if not isinstance(input_dim, int) or input_dim < 1:
@@ -170,10 +141,12 @@ class LoGGP(StateMixin, AggregateMixin, HyperMixin, SplitMixin, TreeMixin, Store
             raise ValueError(f"dtype must be torch.float64 or torch.float32, got {dtype}")
         if backend not in ("auto", "numpy", "torch"):
             raise ValueError(f"backend must be 'auto', 'numpy' or 'torch', got {backend!r}")
-        if not (noise_min > 0 and 0 < hyper_range[0] <= 1.0 <= hyper_range[1]):
-            raise ValueError(f"need noise_min > 0 and 0 < hyper_range[0] <= 1 <= hyper_range[1], got {noise_min}, {hyper_range}")
-        if not (0 < rprop_step_bounds[0] <= rprop_init_step <= rprop_step_bounds[1]):
-            raise ValueError(f"need 0 < rprop_step_bounds[0] <= rprop_init_step <= rprop_step_bounds[1], got {rprop_step_bounds}, {rprop_init_step}")
+        if adaptation is None:
+            adaptation = HyperAdaptation()
+        elif not isinstance(adaptation, HyperAdaptation):
+            raise TypeError(f"adaptation must be a HyperAdaptation or None, got {type(adaptation).__name__}")
+        if adaptation.min_samples > n_bar:
+            raise ValueError(f"adaptation.min_samples must be <= n_bar={n_bar}, got {adaptation.min_samples}")
         d, p = input_dim, output_dim
         self.input_dim, self.output_dim, self.n_bar = d, p, n_bar
         self.overlap_ratio = float(overlap_ratio)
@@ -181,11 +154,7 @@ class LoGGP(StateMixin, AggregateMixin, HyperMixin, SplitMixin, TreeMixin, Store
         self.hyper_update = hyper_update
         self.aggregation = aggregation
         self.backend_name = backend
-        self.lr = float(lr)
-        self.rprop_init_step = float(rprop_init_step)
-        self.noise_min = float(noise_min)
-        self.hyper_range = (float(hyper_range[0]), float(hyper_range[1]))
-        self.rprop_step_bounds = (float(rprop_step_bounds[0]), float(rprop_step_bounds[1]))
+        self.adaptation = adaptation
         self.seed = int(seed)
         self._blas = BlasThreadLimit(blas_threads)
         if split_metric not in ("lengthscale", "raw"):
@@ -195,22 +164,6 @@ class LoGGP(StateMixin, AggregateMixin, HyperMixin, SplitMixin, TreeMixin, Store
             raise ValueError(f"max_active_leaves must be None or an int >= 1, got {max_active_leaves!r}")
         self.max_active_leaves = max_active_leaves
         self.balance = bool(balance)
-        if not isinstance(hyper_every, int) or hyper_every < 1:
-            raise ValueError(f"hyper_every must be an int >= 1, got {hyper_every!r}")
-        if hyper_outputs not in ("all", "cycle"):
-            raise ValueError(f"hyper_outputs must be 'all' or 'cycle', got {hyper_outputs!r}")
-        if not isinstance(hyper_min_samples, int) or not (2 <= hyper_min_samples <= n_bar):
-            raise ValueError(f"hyper_min_samples must be an int in [2, n_bar={n_bar}], got {hyper_min_samples!r}")
-        self.hyper_every = hyper_every
-        self.hyper_outputs = hyper_outputs
-        self.hyper_min_samples = hyper_min_samples
-        if hyper_prior_std is not None and not (math.isfinite(hyper_prior_std) and hyper_prior_std > 0):
-            raise ValueError(f"hyper_prior_std must be None or finite and > 0, got {hyper_prior_std!r}")
-        self.hyper_prior_std = None if hyper_prior_std is None else float(hyper_prior_std)
-        if hyper_accept not in ("always", "improve"):
-            raise ValueError(f"hyper_accept must be 'always' or 'improve', got {hyper_accept!r}")
-        self.hyper_accept = hyper_accept
-        self.hyper_spread = bool(hyper_spread)
 
         ls = torch.as_tensor(lengthscale, dtype=torch.float64)
         if ls.numel() == 1:
@@ -227,10 +180,10 @@ class LoGGP(StateMixin, AggregateMixin, HyperMixin, SplitMixin, TreeMixin, Store
         self.register_buffer("init_log_sf", sf.log().to(dtype))
         self.register_buffer("init_log_sn", sn.log().to(dtype))
         # box for the adapted log-hyperparameters theta~ = [log l, log sigma_f, log sigma_n]
-        r_lo, r_hi = math.log(float(hyper_range[0])), math.log(float(hyper_range[1]))
+        r_lo, r_hi = math.log(adaptation.box[0]), math.log(adaptation.box[1])
         th0 = torch.cat([ls.log(), sf.log()[:, None], sn.log()[:, None]], 1)  # [p, d + 2]
         th_lo = th0 + r_lo
-        th_lo[:, d + 1] = torch.clamp_min(th_lo[:, d + 1], math.log(float(noise_min)))
+        th_lo[:, d + 1] = torch.clamp_min(th_lo[:, d + 1], math.log(adaptation.noise_min))
         self.register_buffer("theta_lo", th_lo.to(dtype))
         self.register_buffer("theta_hi", (th0 + r_hi).to(dtype))
 
@@ -240,7 +193,7 @@ class LoGGP(StateMixin, AggregateMixin, HyperMixin, SplitMixin, TreeMixin, Store
         # n_nodes, n_slots, N, discarded, refused, growth target capacity (0: none), growth progress,
         # pending hyperparameter step (slot + 1, 0: none), its output, its leaf node
         self.register_buffer("meta", torch.zeros(10, dtype=torch.int64, device=dev))
-        # pending step of hyper_spread: proposed theta~, RPROP step sizes, effective gradient
+        # pending step of adaptation.spread: proposed theta~, RPROP step sizes, effective gradient
         self.register_buffer("hyper_pend", torch.zeros(3, d + 2, dtype=dtype, device=dev))
         gen = torch.Generator(device="cpu")
         gen.manual_seed(self.seed)
@@ -379,12 +332,13 @@ class LoGGP(StateMixin, AggregateMixin, HyperMixin, SplitMixin, TreeMixin, Store
         # (bounds the worst tick; the children start from the parent's adapted values anyway)
         if self.hyper_update is not None and guard == 0:
             n = self._cnt[s]
-            due = n >= self.hyper_min_samples and n % self.hyper_every == 0
+            ad = self.adaptation
+            due = n >= ad.min_samples and n % ad.every == 0
             p = self.output_dim
-            outs = None if self.hyper_outputs == "all" or p == 1 else [(n // self.hyper_every) % p]
-            if self.hyper_spread:
+            outs = None if ad.outputs == "all" or p == 1 else [(n // ad.every) % p]
+            if ad.spread:
                 # one half of a step per update; "all" outputs: one output per step, in turn
-                i = (outs[0] if outs is not None else (n // self.hyper_every) % p) if due else None
+                i = (outs[0] if outs is not None else (n // ad.every) % p) if due else None
                 sp = self._hyper_spread_step(s, i)
                 if sp >= 0 and sp != s:
                     self._st["touched"].append(sp)

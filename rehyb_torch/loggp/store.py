@@ -202,7 +202,7 @@ class StoreMixin:
         a["count"][s] = 0
         for name in ("log_ls", "log_sf", "log_sn"):
             a[name][s] = a["init_" + name]
-        a["rp_step"][s] = self.rprop_init_step
+        a["rp_step"][s] = self.adaptation.init_step
         a["rp_prev"][s] = 0.0
         a["slot_node"][s] = node
         a["node_slot"][node] = s

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 import torch
 
-from rehyb_torch.loggp import LoGGP, _blas
+from rehyb_torch.loggp import HyperAdaptation, LoGGP, _blas
 from rehyb_torch.loggp import model as loggp_model
 
 F64 = torch.float64
@@ -28,8 +28,9 @@ def _stream(n: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
     return X, Y
 
 
-def _kw(**extra: object) -> dict[str, object]:
-    return {"n_bar": 12, "overlap_ratio": 0.3, "lengthscale": 0.3, "noise_std": 0.1, "hyper_update": "rprop", "hyper_outputs": "cycle", "hyper_prior_std": 0.3, "aggregation": "gpoe", **extra}
+def _kw(spread: bool = False, accept: str = "always", **extra: object) -> dict[str, object]:
+    ad = HyperAdaptation(outputs="cycle", prior_std=0.3, spread=spread, accept=accept)  # type: ignore[arg-type]
+    return {"n_bar": 12, "overlap_ratio": 0.3, "lengthscale": 0.3, "noise_std": 0.1, "hyper_update": "rprop", "adaptation": ad, "aggregation": "gpoe", **extra}
 
 
 def _np_lml(X: np.ndarray, y: np.ndarray, th: np.ndarray) -> float:
@@ -142,7 +143,7 @@ def test_replaced_buffer_pages_are_released_in_slices_outside_the_allocator_page
 
 def test_accept_if_improves_keeps_only_steps_that_raise_the_log_posterior(monkeypatch: pytest.MonkeyPatch) -> None:
     X, Y = _stream(40, seed=4)
-    m = LoGGP(2, 2, n_bar=100, lengthscale=[0.5, 0.4], signal_std=[0.8, 0.9], noise_std=0.2, hyper_update="rprop", hyper_prior_std=0.3, hyper_accept="improve", rprop_init_step=0.05)
+    m = LoGGP(2, 2, n_bar=100, lengthscale=[0.5, 0.4], signal_std=[0.8, 0.9], noise_std=0.2, hyper_update="rprop", adaptation=HyperAdaptation(prior_std=0.3, accept="improve", init_step=0.05))
     m.hyper_update = None
     m.update(X, Y)
     m.hyper_update = "rprop"
@@ -255,12 +256,12 @@ def test_potrf_and_potri_on_slot_blocks_match_numpy() -> None:
 
 
 def test_spread_step_proposes_with_the_gradient_and_refactorises_on_the_next_update() -> None:
-    """hyper_spread: update k computes eq. (7) and the iRprop- rule, update k + 1 refactorises at
+    """adaptation.spread: update k computes eq. (7) and the iRprop- rule, update k + 1 refactorises at
     the proposed values on the leaf's data by then (one sample more) and commits."""
     X, Y = _stream(60, seed=8)
-    kw = {"n_bar": 100, "lengthscale": [0.5, 0.4], "signal_std": [0.8, 0.9], "noise_std": 0.2, "hyper_update": "rprop", "hyper_outputs": "cycle", "rprop_init_step": 0.05}
-    m = LoGGP(2, 2, hyper_spread=True, **kw)  # type: ignore[arg-type]
-    ref = LoGGP(2, 2, **kw)  # type: ignore[arg-type]
+    kw = {"n_bar": 100, "lengthscale": [0.5, 0.4], "signal_std": [0.8, 0.9], "noise_std": 0.2, "hyper_update": "rprop"}
+    m = LoGGP(2, 2, adaptation=HyperAdaptation(outputs="cycle", init_step=0.05, spread=True), **kw)  # type: ignore[arg-type]
+    ref = LoGGP(2, 2, adaptation=HyperAdaptation(outputs="cycle", init_step=0.05), **kw)  # type: ignore[arg-type]
     m.hyper_update = ref.hyper_update = None
     m.update(X[:40], Y[:40])
     ref.update(X[:41], Y[:41])
@@ -288,7 +289,7 @@ def test_spread_step_proposes_with_the_gradient_and_refactorises_on_the_next_upd
 
 def test_spread_pending_step_is_dropped_by_a_split_and_survives_a_checkpoint() -> None:
     X, Y = _stream(1200, seed=9)
-    m = LoGGP(2, 2, hyper_spread=True, hyper_accept="improve", **_kw())  # type: ignore[arg-type]
+    m = LoGGP(2, 2, **_kw(spread=True, accept="improve"))  # type: ignore[arg-type]
     k, dropped = 0, 0
     while k < 1200:
         pend = int(m.meta[7])
@@ -304,7 +305,7 @@ def test_spread_pending_step_is_dropped_by_a_split_and_survives_a_checkpoint() -
             buf = io.BytesIO()
             torch.save(m.state_dict(), buf)
             buf.seek(0)
-            c = LoGGP(2, 2, hyper_spread=True, hyper_accept="improve", **_kw())  # type: ignore[arg-type]
+            c = LoGGP(2, 2, **_kw(spread=True, accept="improve"))  # type: ignore[arg-type]
             c.load_state_dict(torch.load(buf, weights_only=True))
             start = k
     assert dropped > 0

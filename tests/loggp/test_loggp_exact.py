@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from rehyb_torch.loggp import LoGGP
+from rehyb_torch.loggp import HyperAdaptation, LoGGP
 
 D, P = 3, 2
 LS = np.array([[0.5, 0.7, 0.9], [0.4, 0.6, 1.1]])
@@ -154,7 +154,7 @@ def test_rprop_step_follows_irprop_rule_and_refactorises() -> None:
     """One update with hyper_update='rprop': theta moves by +-step0 in the sign of eq. (7), the
     factor equals a fresh Cholesky at the new hyperparameters, and repeated steps raise the LML."""
     X, Y = _data(60, seed=4)
-    m = _model(100, hyper_update="rprop", rprop_init_step=0.05)
+    m = _model(100, hyper_update="rprop", adaptation=HyperAdaptation(init_step=0.05))
     m.hyper_update = None
     m.update(torch.tensor(X[:59]), torch.tensor(Y[:59]))
     m.hyper_update = "rprop"
@@ -181,7 +181,7 @@ def test_rprop_step_follows_irprop_rule_and_refactorises() -> None:
 
 def test_sgd_step_is_steepest_ascent() -> None:
     X, Y = _data(30, seed=8)
-    m = _model(100, hyper_update=None, lr=1e-3)
+    m = _model(100, hyper_update=None, adaptation=HyperAdaptation(lr=1e-3))
     m.update(torch.tensor(X), torch.tensor(Y))
     g = [np.asarray(m._lml_grad(0, i)) for i in range(P)]
     m.hyper_update = "sgd"
@@ -222,7 +222,7 @@ def test_hyper_step_is_the_floor_rprop_step() -> None:
     G = np.stack([m._lml_grad(s, i) for i in range(P)])
     assert m._hyper_step(s)
     new, g_eff, new_step = rprop_step(torch.tensor(theta), torch.tensor(G), torch.tensor(prev), torch.tensor(step),
-                                      step_min=m.rprop_step_bounds[0], step_max=m.rprop_step_bounds[1])
+                                      step_min=m.adaptation.step_bounds[0], step_max=m.adaptation.step_bounds[1])
     new = torch.minimum(torch.maximum(new, m.theta_lo), m.theta_hi).numpy()
     got = np.concatenate([a["log_ls"][s], a["log_sf"][s][:, None], a["log_sn"][s][:, None]], 1)
     np.testing.assert_allclose(got, new, rtol=0, atol=1e-12)

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import torch
 
-from rehyb_torch.loggp import LoGGP
+from rehyb_torch.loggp import HyperAdaptation, LoGGP
 
 F64 = torch.float64
 
@@ -312,7 +312,7 @@ def test_hyper_schedule_cycle_steps_one_output_per_update() -> None:
     g = torch.Generator().manual_seed(5)
     X = torch.randn(30, 2, generator=g, dtype=F64)
     Y = torch.randn(30, 2, generator=g, dtype=F64)
-    m = LoGGP(2, 2, n_bar=50, hyper_update="rprop", hyper_outputs="cycle", hyper_every=2)
+    m = LoGGP(2, 2, n_bar=50, hyper_update="rprop", adaptation=HyperAdaptation(outputs="cycle", every=2))
     m.update(X[:9], Y[:9])
     changed = []
     for k in range(9, 13):
@@ -322,19 +322,39 @@ def test_hyper_schedule_cycle_steps_one_output_per_update() -> None:
     # leaf counts 10..13: steps at even counts only, alternating the output
     assert changed == [[False, True], [False, False], [True, False], [False, False]]
     _check_factors(m)
-    with pytest.raises(ValueError, match="hyper_outputs"):
-        LoGGP(2, 2, hyper_outputs="some")  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="outputs"):
+        HyperAdaptation(outputs="some")  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="max_active_leaves"):
         LoGGP(2, 2, max_active_leaves=0)
 
 
+@pytest.mark.parametrize(("kw", "name"), [({"init_step": 0.5}, "init_step"), ({"step_bounds": (0.0, 0.1)}, "step_bounds"),
+                                         ({"lr": -1.0}, "lr"), ({"noise_min": 0.0}, "noise_min"), ({"box": (2.0, 3.0)}, "box"),
+                                         ({"every": 0}, "every"), ({"min_samples": 1}, "min_samples"),
+                                         ({"prior_std": float("nan")}, "prior_std"), ({"accept": "maybe"}, "accept")])
+def test_hyper_adaptation_rejects_bad_settings_by_name(kw: dict[str, object], name: str) -> None:
+    with pytest.raises(ValueError, match=name):
+        HyperAdaptation(**kw)  # type: ignore[arg-type]
+
+
+def test_loggp_checks_its_adaptation_settings() -> None:
+    with pytest.raises(ValueError, match="min_samples"):
+        LoGGP(2, 1, n_bar=10, adaptation=HyperAdaptation(min_samples=11))
+    with pytest.raises(TypeError, match="adaptation"):
+        LoGGP(2, 1, adaptation={"prior_std": 0.1})  # type: ignore[arg-type]
+    m = LoGGP(2, 1, n_bar=10, hyper_update="rprop", adaptation=HyperAdaptation(box=(0.5, 2.0), noise_min=0.08))
+    # the box and the noise floor are the bounds of the adapted log-hyperparameters
+    assert torch.allclose(m.theta_hi[0, :2] - m.init_log_ls[0], torch.full((2,), math.log(2.0), dtype=F64))
+    assert math.isclose(float(m.theta_lo[0, 3]), math.log(0.08))  # above 0.5 x sigma_n = 0.05
+
+
 def test_hyper_prior_adds_gaussian_log_prior_gradient() -> None:
-    """hyper_prior_std = tau: the step uses grad LML (eq. (7)) - (theta~ - theta~_0) / tau^2."""
+    """prior_std = tau: the step uses grad LML (eq. (7)) - (theta~ - theta~_0) / tau^2."""
     g = torch.Generator().manual_seed(6)
     X = torch.randn(25, 2, generator=g, dtype=F64)
     Y = torch.randn(25, 2, generator=g, dtype=F64)
     tau, lr = 0.3, 1e-3
-    m = LoGGP(2, 2, n_bar=50, lengthscale=[0.8, 1.2], signal_std=[1.0, 0.7], noise_std=0.2, lr=lr, hyper_prior_std=tau)
+    m = LoGGP(2, 2, n_bar=50, lengthscale=[0.8, 1.2], signal_std=[1.0, 0.7], noise_std=0.2, adaptation=HyperAdaptation(lr=lr, prior_std=tau))
     m.update(X, Y)
     m.hyper_update = "sgd"
     a = m._a
@@ -359,7 +379,7 @@ def test_torch_backend_matches_numpy_with_new_options() -> None:
     X = torch.cat([t, torch.sin(3 * t), torch.randn(600, 1, generator=g, dtype=F64)], 1)
     X[100:140] = X[100]  # duplicates
     Y = torch.cat([torch.sin(X[:, :1]), X[:, 1:2] * X[:, 2:3]], 1)
-    kw = {"n_bar": 15, "overlap_ratio": 0.3, "hyper_update": "rprop", "hyper_outputs": "cycle", "hyper_prior_std": 0.3, "max_active_leaves": 3, "aggregation": "gpoe"}
+    kw = {"n_bar": 15, "overlap_ratio": 0.3, "hyper_update": "rprop", "adaptation": HyperAdaptation(outputs="cycle", prior_std=0.3), "max_active_leaves": 3, "aggregation": "gpoe"}
     mn = LoGGP(3, 2, backend="numpy", **kw)  # type: ignore[arg-type]
     mt = LoGGP(3, 2, backend="torch", **kw)  # type: ignore[arg-type]
     mn.update(X, Y)
