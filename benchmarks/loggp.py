@@ -38,7 +38,8 @@ predict-then-update loop, one sample per tick, in a single Python process, and m
 
 Defaults (aggregation gPoE, overlap 0.3, at most 6 leaves per prediction, RPROP cycling over the
 outputs with a Gaussian prior of std 0.1 on the log-hyperparameters, a step kept only if it
-raises the leaf's log posterior) were chosen on
+raises the leaf's log posterior, on every 2nd sample of leaves holding at least N_bar / 2) were
+chosen on
 development streams of other systems and seeds (see docs/loggp.md).
 
 Hyperparameters for every model come from an L-BFGS fit of the exact GP's LML on 300 stream
@@ -68,8 +69,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--aggregation", default="gpoe", choices=("moe", "gpoe"), help="aggregation of the leaf predictions")
     ap.add_argument("--max-active-leaves", type=int, default=6, help="K: at most K leaves aggregated per prediction (continuous truncation)")
     ap.add_argument("--hyper-outputs", default="cycle", choices=("all", "cycle"), help="RPROP: step all outputs or one per update")
-    ap.add_argument("--hyper-every", type=int, default=1, help="RPROP: step on every k-th sample added to a leaf")
-    ap.add_argument("--hyper-min-samples", type=int, default=2, help="RPROP: no step on leaves with fewer samples")
+    ap.add_argument("--hyper-every", type=int, default=2, help="RPROP: step on every k-th sample added to a leaf (chosen on development streams, docs/loggp.md)")
+    ap.add_argument("--hyper-min-samples", type=int, default=None, help="RPROP: no step on leaves with fewer samples (default n_bar / 2, chosen on development streams, docs/loggp.md)")
     ap.add_argument("--hyper-accept", default="improve", choices=("always", "improve"), help="RPROP: keep a step only if it raises the leaf's log posterior (improve)")
     ap.add_argument("--rprop-systems", default="pusher,exo_arm,two_link_arm", help="MujocoResidualStream systems of the RPROP-vs-fixed rows")
     ap.add_argument("--rprop-seed", type=int, default=10, help="seed of those streams (settings were chosen on seeds 0-1)")
@@ -328,13 +329,18 @@ def prequential_section(args: argparse.Namespace, progress: bool) -> dict[str, o
     return out
 
 
+def _min_samples(args: argparse.Namespace) -> int:
+    """``--hyper-min-samples``, by default half a full leaf."""
+    return int(args.hyper_min_samples) if args.hyper_min_samples is not None else max(2, args.n_bar // 2)
+
+
 def hyper_kwargs(args: argparse.Namespace, spread: bool = False) -> dict[str, object]:
     """LoGGP keyword arguments of the benchmark's RPROP schedule (``spread``: each step spread
     over two updates)."""
     return {
         "hyper_update": "rprop",
         "adaptation": HyperAdaptation(
-            outputs=args.hyper_outputs, every=args.hyper_every, min_samples=args.hyper_min_samples,
+            outputs=args.hyper_outputs, every=args.hyper_every, min_samples=_min_samples(args),
             prior_std=args.hyper_prior_std if args.hyper_prior_std > 0 else None, accept=args.hyper_accept, spread=spread),
     }
 
@@ -637,7 +643,7 @@ def main(argv: list[str] | None = None) -> dict[str, object]:
     res["ref_cholesky100_us"] = 0.5 * (ref_us_start + ref_us_end)
     res["tick_p99_hyp_over_ref"] = res["tick_us_p99_hyp"] / res["ref_cholesky100_us"]  # type: ignore[operator]
     res["update_mean_over_ref"] = res["update_us_mean"] / res["ref_cholesky100_us"]  # type: ignore[operator]
-    res["settings"] = {"aggregation": args.aggregation, "overlap": args.overlap, "hyper_outputs": args.hyper_outputs, "hyper_every": args.hyper_every, "hyper_min_samples": args.hyper_min_samples, "hyper_prior_std": args.hyper_prior_std, "hyper_accept": args.hyper_accept, "max_active_leaves": args.max_active_leaves}
+    res["settings"] = {"aggregation": args.aggregation, "overlap": args.overlap, "hyper_outputs": args.hyper_outputs, "hyper_every": args.hyper_every, "hyper_min_samples": _min_samples(args), "hyper_prior_std": args.hyper_prior_std, "hyper_accept": args.hyper_accept, "max_active_leaves": args.max_active_leaves}
     res["threads"] = {"blas": 1, "torch": torch.get_num_threads()}
     res["load_avg_1min_end"] = float(os.getloadavg()[0])
 
