@@ -17,6 +17,7 @@ from rehyb_torch.fes import (
     OnlineStimulationMap,
     RecruitmentCurveMap,
 )
+from rehyb_torch.threads import num_threads
 
 T64 = torch.float64
 N = 40
@@ -85,18 +86,20 @@ def test_controller_survives_acceleration_outliers(outs: list) -> None:
     the outcome equals a clean run that simply does not learn on those ticks."""
     spikes = {k: mag * sign for k, mag, sign in outs}
     dirty, clean = _controller(), _controller()
-    for k in range(60):
-        obs, a = _tick(k)
-        s_d, info = dirty.step(obs, spikes.get(k, a))
-        clean.learn = k not in spikes
-        s_c, _ = clean.step(obs, a)
-        # equal up to rounding: rehyb_torch.threads may pick another thread count under load
-        assert math.isfinite(s_d) and 0.0 <= s_d <= 60.0 and math.isclose(s_d, s_c, rel_tol=1e-9, abs_tol=1e-12)
-        assert info["outlier_rejected"] == (k in spikes) and not info["measurement_rejected"]
-    assert int(dirty.n_outliers) == len(spikes)
-    qs = torch.linspace(0.4, 1.5, 7, dtype=T64)
-    for a, b in zip(dirty.stim_map.predict(qs, 0.0, 35.0, 1.0), clean.stim_map.predict(qs, 0.0, 35.0, 1.0)):
-        assert torch.equal(a, b)
+    # one thread count for both runs: the automatic choice of rehyb_torch.threads follows the
+    # machine's load, and another count rounds differently (the runs would then agree only to ~1e-15)
+    with num_threads(1):
+        for k in range(60):
+            obs, a = _tick(k)
+            s_d, info = dirty.step(obs, spikes.get(k, a))
+            clean.learn = k not in spikes
+            s_c, _ = clean.step(obs, a)
+            assert math.isfinite(s_d) and 0.0 <= s_d <= 60.0 and s_d == s_c
+            assert info["outlier_rejected"] == (k in spikes) and not info["measurement_rejected"]
+        assert int(dirty.n_outliers) == len(spikes)
+        qs = torch.linspace(0.4, 1.5, 7, dtype=T64)
+        for a, b in zip(dirty.stim_map.predict(qs, 0.0, 35.0, 1.0), clean.stim_map.predict(qs, 0.0, 35.0, 1.0)):
+            assert torch.equal(a, b)
 
 
 @settings(max_examples=6, deadline=None, suppress_health_check=[HealthCheck.too_slow])
