@@ -72,7 +72,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--hyper-every", type=int, default=2, help="RPROP: step on every k-th sample added to a leaf (chosen on development streams, docs/loggp.md)")
     ap.add_argument("--hyper-min-samples", type=int, default=None, help="RPROP: no step on leaves with fewer samples (default n_bar / 2, chosen on development streams, docs/loggp.md)")
     ap.add_argument("--hyper-accept", default="improve", choices=("always", "improve"), help="RPROP: keep a step only if it raises the leaf's log posterior (improve)")
-    ap.add_argument("--rprop-systems", default="pusher,exo_arm,two_link_arm", help="MujocoResidualStream systems of the RPROP-vs-fixed rows")
+    ap.add_argument("--rprop-systems", default="pusher,exo_arm,two_link_arm", help="systems of the RPROP-vs-fixed rows: MujocoResidualStream models or two_link_7d (TwoLinkResidualStream)")
     ap.add_argument("--rprop-seed", type=int, default=10, help="seed of those streams (settings were chosen on seeds 0-1)")
     ap.add_argument("--rprop-n", type=int, default=10_000, help="samples per RPROP-vs-fixed stream")
     ap.add_argument("--rprop-tree-seeds", type=int, default=3, help="tree seeds averaged in every RPROP-vs-fixed row (paired)")
@@ -380,17 +380,20 @@ def _rprop_rows(args: argparse.Namespace, X: torch.Tensor, Y: torch.Tensor, Xt: 
 
 def rprop_section(args: argparse.Namespace) -> dict[str, object]:
     """Held-out nMSE with fixed hyperparameters vs the benchmark's RPROP schedule, one row per
-    MuJoCo stream (``--rprop-systems``, seed ``--rprop-seed``, ``--rprop-n`` samples): same
-    fitted initial values, same settings otherwise, averaged over ``--rprop-tree-seeds`` tree
-    seeds (paired).  Also the longest single update of each run's first seed (capacity growth
-    included: no slots are preallocated)."""
+    stream (``--rprop-systems``, seed ``--rprop-seed``, ``--rprop-n`` samples): same fitted
+    initial values, same settings otherwise, averaged over ``--rprop-tree-seeds`` tree seeds
+    (paired).  A system is a MuJoCo model of :class:`MujocoResidualStream` or ``two_link_7d``, the
+    benchmark's own kind of stream (:class:`TwoLinkResidualStream`, held-out points drawn with
+    seed + 2 as for its own stream).  Also the longest single update of each run's first seed
+    (capacity growth included: no slots are preallocated)."""
     rows: dict[str, dict[str, object]] = {}
     for system in args.rprop_systems.split(","):
-        gen = MujocoResidualStream(system, seed=args.rprop_seed)
+        own = system == "two_link_7d"
+        gen = TwoLinkResidualStream(seed=args.rprop_seed) if own else MujocoResidualStream(system, seed=args.rprop_seed)
         n = args.rprop_n
         X, Y = gen.stream(n, rate=args.rate)
         ls, sf, sn = fit_hyp(X, Y, args.seed)
-        Xt, Yt = gen.random(args.n_test, t_max=n / args.rate, seed=args.rprop_seed + 1)
+        Xt, Yt = gen.random(args.n_test, t_max=n / args.rate, seed=args.rprop_seed + (2 if own else 1))
         base = {"n_bar": args.n_bar, "overlap_ratio": args.overlap, "aggregation": args.aggregation, "lengthscale": ls, "signal_std": sf, "noise_std": sn, "seed": args.seed, "max_active_leaves": args.max_active_leaves}
         rows[system] = {"seed": args.rprop_seed, **_rprop_rows(args, X, Y, Xt, Yt, base, timed=True)}
     return {"streams": rows}

@@ -13,6 +13,7 @@ paper 3 Sec. III-B/C).  See ``docs/loggp.md``.
 """
 
 from ._backend import BlasThreadLimit
-from .model import HyperAdaptation, LoGGP
+from .hyper import HyperAdaptation
+from .model import LoGGP
 
 __all__ = ["BlasThreadLimit", "HyperAdaptation", "LoGGP"]

@@ -45,7 +45,7 @@ from .store import StoreMixin
 from .store import _page_span as _page_span
 from .tree import _POOL, TreeMixin
 
-__all__ = ["HyperAdaptation", "LoGGP"]
+__all__ = ["LoGGP"]
 
 
 def _as_float_tuple(v: Any, n: int, name: str) -> list[float]:
