@@ -44,6 +44,8 @@ class NumpyBackend:
         self.slot_stride = self.p * self.nb * self.nb * self.itemsize
         self.out_stride = self.nb * self.nb * self.itemsize
         self.dtype = L.dtype
+        self.torch_dtype = torch.float64 if self.double else torch.float32  # of the buffers
+        self.sq_safe = float(np.finfo(L.dtype).max) / 8  # see StoreMixin._sq_overflow
         self.fast = _blas.AVAILABLE and L.flags["C_CONTIGUOUS"]
         self.tril_ones = np.tril(np.ones((self.nb, self.nb), dtype=L.dtype))
 
@@ -63,8 +65,13 @@ class NumpyBackend:
     def clamp_min(self, a: np.ndarray, lo: float) -> np.ndarray:
         return np.maximum(a, lo)
 
+    # the ufunc reductions directly: the same results as a.max(0) / a.min(0) / a.mean(0)
+    # (which add Python-level wrappers around them), cheaper on the rarely run split path
     def colmax(self, a: np.ndarray) -> np.ndarray:
-        return a.max(0)
+        return np.maximum.reduce(a, axis=0)
+
+    def colmean(self, a: np.ndarray) -> np.ndarray:
+        return np.add.reduce(a, axis=0) / a.shape[0]
 
     def clip(self, a: np.ndarray, lo: float, hi: float) -> np.ndarray:
         return np.clip(a, lo, hi)
@@ -73,7 +80,7 @@ class NumpyBackend:
         return np.minimum(a, hi, out=a)
 
     def colmin(self, a: np.ndarray) -> np.ndarray:
-        return a.min(0)
+        return np.minimum.reduce(a, axis=0)
 
     def add_diag_(self, a: np.ndarray, c: float) -> None:
         a.flat[:: a.shape[0] + 1] += c
@@ -254,6 +261,8 @@ class TorchBackend:
         self.a = arrays
         L = arrays["L"]
         self.dtype = L.dtype
+        self.torch_dtype = L.dtype
+        self.sq_safe = float(torch.finfo(L.dtype).max) / 8
         self.device = L.device
         self.nb = L.shape[-1]
         self.p = L.shape[1]
@@ -284,6 +293,9 @@ class TorchBackend:
 
     def colmin(self, a: torch.Tensor) -> torch.Tensor:
         return a.min(0).values
+
+    def colmean(self, a: torch.Tensor) -> torch.Tensor:
+        return a.mean(0)
 
     def add_diag_(self, a: torch.Tensor, c: float) -> None:
         a.diagonal().add_(c)

@@ -115,7 +115,7 @@ class HyperMixin:
         Kinv = be.chol_inverse_slot(s, i, n)
         alpha = be.solve_t(s, i, n, a["z"][s, i, :n])
         if Xc is None:
-            Xc = Xs - Xs.mean(0)
+            Xc = Xs - self._be.colmean(Xs)
         U = Xc * inv_ls
         if Kf is None:
             Kf = self._kmat(Xc, inv_ls, sf2, centred=True)
@@ -150,7 +150,7 @@ class HyperMixin:
             return False
         self._st["ver"] += 1
         Xs = self._a["X"][s, :n]
-        Xc = Xs - Xs.mean(0)
+        Xc = Xs - self._be.colmean(Xs)
         self._kf_bind(s, n)
         ok = True
         for i in range(self.output_dim) if outputs is None else outputs:
@@ -293,7 +293,7 @@ class HyperMixin:
             pend = a["hyper_pend"].tolist()
             th = [*a["log_ls"][s_p, i_p].tolist(), float(a["log_sf"][s_p, i_p]), float(a["log_sn"][s_p, i_p])]
             rprop = self.hyper_update == "rprop"
-            self._hyper_apply(s_p, i_p, n, Xs - Xs.mean(0), th, pend[0], pend[1] if rprop else None, pend[2] if rprop else None)
+            self._hyper_apply(s_p, i_p, n, Xs - self._be.colmean(Xs), th, pend[0], pend[1] if rprop else None, pend[2] if rprop else None)
             return s_p
         if i is None:
             return -1
@@ -301,7 +301,7 @@ class HyperMixin:
         Kf = self._kf_get(s, n, i)
         Xs = a["X"][s, :n]
         self._st["ver"] += 1
-        r = self._hyper_propose(s, i, Kf, Xs - Xs.mean(0))
+        r = self._hyper_propose(s, i, Kf, Xs - self._be.colmean(Xs))
         if isinstance(r, bool):
             return s
         _th, new, st, g_eff = r

@@ -236,7 +236,10 @@ class LoGGP(StateMixin, AggregateMixin, HyperMixin, SplitMixin, TreeMixin, Store
     # input validation
     # ------------------------------------------------------------------------------------------
     def _to_array(self, v: Any, name: str) -> Any:
+        be = self._be
         if isinstance(v, Tensor):
+            if be.is_numpy and v.dtype is be.torch_dtype and v.is_cpu:
+                return v.detach().numpy()  # the per-tick case: a view, as .to() would give
             if v.is_complex() or v.dtype == torch.bool:
                 raise ValueError(f"{name} must be a real floating tensor, got dtype {v.dtype}")
             v = v.detach()

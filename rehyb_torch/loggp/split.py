@@ -45,37 +45,41 @@ class SplitMixin:
         n = self._cnt[s]
         Xs = be.copy(a["X"][s, :n])
         Ys = be.copy(a["Y"][s, :n])
-        with np.errstate(over="ignore", invalid="ignore"):
-            ext = be.colmax(Xs) - be.colmin(Xs)
-            inv_l = a["inv_ls"][s].mean(0)
+        err = np.seterr(over="ignore", invalid="ignore")  # (restored below; as np.errstate)
+        try:
+            hi, lo = be.colmax(Xs), be.colmin(Xs)
+            ext = hi - lo
+            inv_l = be.colmean(a["inv_ls"][s])
             if self.split_metric == "lengthscale":
                 # spread in units of the leaf's (output-averaged) length scales
                 j = int((ext * inv_l).argmax())
             else:
                 j = int(ext.argmax())
-        e = float(ext[j])
-        col = Xs[:, j]
-        lo_j, hi_j = float(col.min()), float(col.max())
-        if not math.isfinite(e):  # extent overflows (values ~1e308 apart): cut at the midpoint
-            sv = 0.5 * lo_j + 0.5 * hi_j
-            e = float(np.finfo(np.float64).max)
-        elif e == 0.0:
-            sv = lo_j
-        else:
-            # mean of the column without overflow (scaled by the extent)
-            sv = min(max(lo_j + e * float(((col - lo_j) / e).mean()), lo_j), hi_j)
-        # overlap width; a zero extent (duplicate inputs) gets overlap_ratio * l_j, so eq. (6)
-        # stays a continuous ramp (p = 1/2 exactly at the common value: a fair random halving)
-        o = self.overlap_ratio * e
-        if o == 0.0 and self.overlap_ratio > 0.0:
-            o = self.overlap_ratio / float(inv_l[j])
-        if not math.isfinite(o):
-            o = float(np.finfo(np.float64).max)
-        # eq. (6), vectorised: a uniform is drawn only inside the ramp, in sample order
-        cv = np.asarray(col if be.is_numpy else col.cpu().numpy(), dtype=np.float64)
-        if o > 0.0:
-            with np.errstate(over="ignore", invalid="ignore"):
+            e = float(ext[j])
+            col = Xs[:, j]
+            lo_j, hi_j = float(lo[j]), float(hi[j])
+            if not math.isfinite(e):  # extent overflows (values ~1e308 apart): cut at the midpoint
+                sv = 0.5 * lo_j + 0.5 * hi_j
+                e = float(np.finfo(np.float64).max)
+            elif e == 0.0:
+                sv = lo_j
+            else:
+                # mean of the column without overflow (scaled by the extent)
+                sv = min(max(lo_j + e * float(be.colmean((col - lo_j) / e)), lo_j), hi_j)
+            # overlap width; a zero extent (duplicate inputs) gets overlap_ratio * l_j, so eq. (6)
+            # stays a continuous ramp (p = 1/2 exactly at the common value: a fair random halving)
+            o = self.overlap_ratio * e
+            if o == 0.0 and self.overlap_ratio > 0.0:
+                o = self.overlap_ratio / float(inv_l[j])
+            if not math.isfinite(o):
+                o = float(np.finfo(np.float64).max)
+            # eq. (6), vectorised: a uniform is drawn only inside the ramp, in sample order
+            cv = np.asarray(col if be.is_numpy else col.cpu().numpy(), dtype=np.float64)
+            if o > 0.0:
                 pr = 0.5 + (cv - sv) / o
+        finally:
+            np.seterr(**err)
+        if o > 0.0:
             right = pr >= 1.0
             inside = (pr > 0.0) & ~right
         else:
@@ -86,18 +90,20 @@ class SplitMixin:
         snap = self._rng_snapshot(k)
         if k:
             right[inside] = self._uniforms(k) < pr[inside]
-        li, ri = np.flatnonzero(~right).tolist(), np.flatnonzero(right).tolist()
-        parts = []
+        sides = ((~right).nonzero()[0], right.nonzero()[0])
+        if not be.is_numpy:
+            sides = tuple(torch.as_tensor(ii, dtype=torch.int64, device=Xs.device) for ii in sides)
+        rows = [(Xs[ii], Ys[ii]) for ii in sides]
         # the parent's noise-free K_f, if cached (RPROP: the leaf being split is usually the one
-        # just stepped), gives the children's kernel matrices as sub-blocks (same hyperparameters)
+        # just stepped), gives the children's kernel matrices as sub-blocks (same hyperparameters);
+        # else both children's matrices come from one batched evaluation (zero-padded to one size)
         kf = self._kf
-        cached = kf[0] == s and kf[1] == n and all(self._kf_ok)
-        for idx in (li, ri):
-            ii = np.asarray(idx, dtype=np.int64) if be.is_numpy else torch.as_tensor(idx, dtype=torch.int64, device=Xs.device)
-            Xc, Yc = Xs[ii], Ys[ii]
-            Kb = None
-            if cached and len(idx):
-                Kb = self._kf_cache[:, ii][:, :, ii]
+        if kf[0] == s and kf[1] == n and all(self._kf_ok):
+            kbs = [self._kf_cache[:, ii][:, :, ii] if len(ii) else None for ii in sides]
+        else:
+            kbs = self._children_kmat(s, [Xc for Xc, _ in rows])
+        parts = []
+        for (Xc, Yc), Kb in zip(rows, kbs):
             f = self._factor_rows(s, Xc, Yc, Kb)  # both children inherit the parent's hyperparameters
             if f is None:
                 self._rng_restore(snap)
@@ -151,6 +157,23 @@ class SplitMixin:
         if self.balance:
             self._rebalance(leaf)
         return True
+
+    def _children_kmat(self, s: int, Xcs: list[Any]) -> list[Any]:
+        """Noise-free kernel matrices ``[p, m_c, m_c]`` of a split's children (inputs
+        ``Xcs[c] [m_c, d]``) under slot ``s``'s hyperparameters, in one batched
+        :meth:`_kmat_batch` pass over the zero-padded, per-child centred inputs: each block is
+        bit-identical to the child's own evaluation.  None entries: computed by the caller."""
+        ms = [int(X.shape[0]) for X in Xcs]
+        if min(ms) == 0 or not self._be.is_numpy:
+            return [None] * len(Xcs)
+        a = self._a
+        P = np.zeros((len(Xcs), max(ms), self.input_dim), dtype=self._be.dtype)
+        for c, Xc in enumerate(Xcs):
+            P[c, : ms[c]] = Xc - self._be.colmean(Xc)
+        G = self._kmat_batch(P, a["inv_ls"][s], a["sf2"][s])
+        if G is None:
+            return [None] * len(Xcs)
+        return [np.ascontiguousarray(G[c, :, :m, :m]) for c, m in enumerate(ms)]
 
     def _point_leaf(self, s: int, x: Any) -> bool:
         """True if every input stored in slot ``s`` equals ``x`` (a full leaf at one point).

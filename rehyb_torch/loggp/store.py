@@ -125,7 +125,7 @@ class StoreMixin:
     @property
     def capacity(self) -> int:
         """Number of preallocated leaf slots S."""
-        return int(self.X.shape[0])
+        return int(self._a["X"].shape[0]) if "_a" in self.__dict__ else int(self.X.shape[0])
 
     def _grow(self, new_S: int) -> None:
         """Reallocate all slot/node buffers to capacity ``new_S`` (copying the used part)."""
@@ -235,17 +235,27 @@ class StoreMixin:
         elementwise ops, the exponent clamped at 0).
         """
         xp = self._xp
-        U = (Xs if centred else Xs - Xs.mean(0)) * inv_ls
+        U = (Xs if centred else Xs - self._be.colmean(Xs)) * inv_ls
         hsq = 0.5 * (U * U).sum(1)
         G = U @ U.T
         G -= hsq[:, None]
         G -= hsq[None, :]
         G = self._be.clamp_max_(G, 0.0)
-        if xp.isnan(G).any():  # overflow of the expanded square: exact elementwise form
+        if self._sq_overflow(hsq, G):  # overflow of the expanded square: exact elementwise form
             G = self._sqdist_safe(Xs, Xs, inv_ls[None, :])[0]
         G = xp.exp(G, out=G)
         G *= sf2
         return G
+
+    def _sq_overflow(self, hsq: Any, G: Any) -> bool:
+        """True if the expanded square ``G = u_a.u_b - h_a - h_b`` (``hsq = h = |u|^2 / 2 >= 0``)
+        of :meth:`_kmat` holds a NaN (an overflow).  Cheap test first: if ``sum(h)`` is finite
+        and below max/8, every partial sum of ``u_a.u_b`` is bounded by ``h_a + h_b`` and every
+        entry of ``G`` by ``4 sum(h)``, so no entry can be NaN; only otherwise is ``G`` scanned."""
+        hs = float(hsq.sum())
+        if hs < self._be.sq_safe:  # False for inf and NaN
+            return False
+        return bool(self._xp.isnan(G).any())
 
     def _sqdist_safe(self, A: Any, B: Any, inv_ls: Any) -> Any:
         """``-1/2 sum_j ((a_j - b_j) / l_j)^2`` as ``[p, n_a, n_b]`` by explicit differences.
@@ -329,7 +339,7 @@ class StoreMixin:
             z[s, :, 0] = y / dd
         else:
             pc = self._st["pc"]
-            if pc is not None and pc[1] == self._st["ver"] and s in pc[2] and np.array_equal(pc[0], x):
+            if pc is not None and pc[1] == self._st["ver"] and s in pc[2] and (pc[0].tobytes() == x.tobytes() or np.array_equal(pc[0], x)):
                 # the prediction just made at this x already solved v = L^{-1} k for this leaf
                 j = pc[2][s]
                 k, V = pc[3][j, :, :n], pc[4][j, :, :n]
@@ -521,7 +531,7 @@ class StoreMixin:
         if m == 0:
             return [(None, None)] * p
         if Kb is None:  # else: the noise-free kernel matrices [p, m, m] are given (a scratch copy)
-            Kb = self._kmat_batch(Xs - Xs.mean(0), a["inv_ls"][s], a["sf2"][s])
+            Kb = self._kmat_batch(Xs - be.colmean(Xs), a["inv_ls"][s], a["sf2"][s])
         out = []
         for i in range(p):
             K = Kb[i]
@@ -535,15 +545,19 @@ class StoreMixin:
     def _kmat_batch(self, Xc: Any, inv_ls: Any, sf2: Any) -> Any:
         """Noise-free kernel matrices ``[p, m, m]`` of eq. (2) for all outputs at once
         (``Xc [m, d]`` centred inputs, ``inv_ls [p, d]``, ``sf2 [p]``); same formula as
-        :meth:`_kmat`, one batched GEMM."""
+        :meth:`_kmat`, one batched GEMM.  ``Xc [c, m, d]`` (several input sets, e.g. a split's
+        two children zero-padded to one size) gives ``[c, p, m, m]``, each block bit-identical to
+        its own call; None then if the expanded square overflowed (the caller goes one by one)."""
         xp = self._xp
-        U = Xc[None, :, :] * inv_ls[:, None, :]  # [p, m, d]
-        hsq = 0.5 * (U * U).sum(-1)  # [p, m]
+        U = Xc[..., None, :, :] * inv_ls[:, None, :]  # [(c,) p, m, d]
+        hsq = 0.5 * (U * U).sum(-1)  # [(c,) p, m]
         G = U @ U.swapaxes(-1, -2)
-        G -= hsq[:, :, None]
-        G -= hsq[:, None, :]
+        G -= hsq[..., :, None]
+        G -= hsq[..., None, :]
         G = self._be.clamp_max_(G, 0.0)
-        if xp.isnan(G).any():  # overflow of the expanded square: exact elementwise form
+        if self._sq_overflow(hsq, G):  # overflow of the expanded square: exact elementwise form
+            if Xc.ndim == 3:
+                return None
             G = self._sqdist_safe(Xc, Xc, inv_ls)
         G = xp.exp(G, out=G) if self._be.is_numpy else xp.exp(G)
         G *= sf2[:, None, None]

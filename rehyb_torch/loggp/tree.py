@@ -54,12 +54,15 @@ class Routing:
     def _route_from(self, node: int, x: Any) -> int:
         """Step 1): descend by Bernoulli draws from p_n(x) until a leaf is reached."""
         cl, cr, sd, sv, ov = self._cl, self._cr, self._sd, self._sv, self._ov
+        if cl[node] < 0:
+            return node
+        xl = x.tolist() if hasattr(x, "tolist") else [float(v) for v in x]  # cheap scalar reads
         while True:
             left = cl[node]
             if left < 0:
                 return node
             o = ov[node]
-            xj = float(x[sd[node]])
+            xj = xl[sd[node]]
             if o > 0.0:
                 pr = 0.5 + (xj - sv[node]) / o
             else:
@@ -74,9 +77,10 @@ class Routing:
 
     def _leaf_weights(self, x: Any, leaves: set[int] | None = None) -> list[tuple[int, float]]:
         """Leaves with positive weight w_m(x) = product of p_n along the path (eq. (9))."""
-        cl, cr, sd = self._cl, self._cr, self._sd
+        cl, cr, sd, sv, ov = self._cl, self._cr, self._sd, self._sv, self._ov
         out: list[tuple[int, float]] = []
         stack = [(0, 1.0)]
+        xl = x.tolist() if hasattr(x, "tolist") else [float(v) for v in x]
         while stack:
             node, w = stack.pop()
             left = cl[node]
@@ -84,7 +88,15 @@ class Routing:
                 if leaves is None or node in leaves:
                     out.append((node, w))
                 continue
-            pr = self._prob_right(node, float(x[sd[node]]))
+            # p_n(x) of eq. (6), as _prob_right (inlined: this loop runs every tick)
+            xj = xl[sd[node]]
+            o = ov[node]
+            if o > 0.0:
+                pr = 0.5 + (xj - sv[node]) / o
+                pr = 0.0 if pr <= 0.0 else min(1.0, pr)
+            else:
+                s_ = sv[node]
+                pr = 1.0 if xj > s_ else (0.0 if xj < s_ else 0.5)
             if pr < 1.0:
                 stack.append((left, w * (1.0 - pr)))
             if pr > 0.0:
@@ -277,11 +289,12 @@ class TreeMixin(Routing):
         K = self.max_active_leaves
         if K is None:
             return self._leaf_weights(x, leaves)
-        cl, cr, sd = self._cl, self._cr, self._sd
+        cl, cr, sd, sv, ov = self._cl, self._cr, self._sd, self._sv, self._ov
         heap: list[tuple[float, int]] = [(-1.0, 0)]
         out: list[tuple[int, float]] = []
         pop, push = heapq.heappop, heapq.heappush
         cap = 4 * K + 32
+        xl = x.tolist() if hasattr(x, "tolist") else [float(v) for v in x]
         while heap:
             if len(heap) > cap:
                 # many leaves overlap x (e.g. duplicate inputs): finish with the vectorised
@@ -297,7 +310,15 @@ class TreeMixin(Routing):
                     if len(out) > K:
                         break
                 continue
-            pr = self._prob_right(node, float(x[sd[node]]))
+            # p_n(x) of eq. (6), as _prob_right (inlined: this loop runs every tick)
+            xj = xl[sd[node]]
+            o = ov[node]
+            if o > 0.0:
+                pr = 0.5 + (xj - sv[node]) / o
+                pr = 0.0 if pr <= 0.0 else min(1.0, pr)
+            else:
+                s_ = sv[node]
+                pr = 1.0 if xj > s_ else (0.0 if xj < s_ else 0.5)
             if pr < 1.0:
                 push(heap, (nw * (1.0 - pr), left))
             if pr > 0.0:
