@@ -30,6 +30,7 @@ predict-then-update loop, one sample per tick, in a single Python process, and m
   every MuJoCo stream (pusher, exo_arm, two_link_arm, seed 10) and on the benchmark's own stream,
   each the mean over ``--rprop-tree-seeds`` seeds of the tree's random routing (paired; one seed
   alone varies by 2-4 %), ``rprop_no_worse_all_streams``: RPROP <= fixed on all of them;
+  ``rprop_spread_*``: the same with every step spread over two updates;
 * ``tree_depth_monotone_40k`` / ``update_us_median_monotone_40k``: a time input growing
   monotonically (40k samples), ``max_predict_ms_dense_point``: one prediction at a point holding
   ``--dense-n`` samples (at most ``max_active_leaves = 16`` leaves aggregated);
@@ -352,11 +353,11 @@ def _rprop_rows(args: argparse.Namespace, X: torch.Tensor, Y: torch.Tensor, Xt: 
     seed).  The tree itself is random (eq. (6)), and with fixed hyperparameters alone the nMSE
     varies by 2-4 % between seeds, so one seed cannot tell a 1 % difference."""
     row: dict[str, object] = {"n": int(X.shape[0]), "input_dim": int(X.shape[1])}
-    vals: dict[str, list[float]] = {"fixed": [], "rprop": []}
-    tmax = {"fixed": 0.0, "rprop": 0.0}
+    vals: dict[str, list[float]] = {"fixed": [], "rprop": [], "rprop_spread": []}
+    tmax = {"fixed": 0.0, "rprop": 0.0, "rprop_spread": 0.0}
     with BlasThreadLimit(1):
         for r in range(args.rprop_tree_seeds):
-            for tag, kw in (("fixed", {}), ("rprop", hyper_kwargs(args))):
+            for tag, kw in (("fixed", {}), ("rprop", hyper_kwargs(args)), ("rprop_spread", hyper_kwargs(args, spread=True))):
                 m = LoGGP(X.shape[1], Y.shape[1], **{**base, "seed": int(base["seed"]) + r}, **kw)  # type: ignore[arg-type]
                 if timed and r == 0:
                     rows_x, rows_y = list(X.unbind(0)), list(Y.unbind(0))
@@ -372,9 +373,14 @@ def _rprop_rows(args: argparse.Namespace, X: torch.Tensor, Y: torch.Tensor, Xt: 
     row["heldout_nmse_rprop"] = float(np.mean(vals["rprop"]))
     row["rprop_over_fixed"] = row["heldout_nmse_rprop"] / row["heldout_nmse_fixed"]  # type: ignore[operator]
     row["rprop_over_fixed_per_seed"] = [float(v) for v in ratios]
+    # the same schedule with each step spread over two updates (the control-rate setting)
+    row["heldout_nmse_rprop_spread"] = float(np.mean(vals["rprop_spread"]))
+    row["rprop_spread_over_fixed"] = row["heldout_nmse_rprop_spread"] / row["heldout_nmse_fixed"]  # type: ignore[operator]
+    row["rprop_spread_over_fixed_per_seed"] = [float(v) for v in np.asarray(vals["rprop_spread"]) / np.asarray(vals["fixed"])]
     row["tree_seeds"] = args.rprop_tree_seeds
     if timed:
         row["update_us_max_fixed"], row["update_us_max_rprop"] = tmax["fixed"], tmax["rprop"]
+        row["update_us_max_rprop_spread"] = tmax["rprop_spread"]
     return row
 
 
@@ -634,7 +640,9 @@ def main(argv: list[str] | None = None) -> dict[str, object]:
     res["rprop_own_stream"] = own_row
     res["rprop_over_fixed_max"] = max([float(own_row["rprop_over_fixed"])] + [float(r["rprop_over_fixed"]) for r in rp["streams"].values()])  # type: ignore[union-attr, arg-type]
     res["rprop_no_worse_all_streams"] = bool(res["rprop_over_fixed_max"] <= 1.0)  # type: ignore[operator]
-    res["update_us_max_all_streams"] = max([float(tu.max()), float(tuh.max())] + [float(r[k]) for r in rp["streams"].values() for k in ("update_us_max_fixed", "update_us_max_rprop")])  # type: ignore[union-attr]
+    res["rprop_spread_over_fixed_max"] = max([float(own_row["rprop_spread_over_fixed"])] + [float(r["rprop_spread_over_fixed"]) for r in rp["streams"].values()])  # type: ignore[union-attr, arg-type]
+    res["rprop_spread_no_worse_all_streams"] = bool(res["rprop_spread_over_fixed_max"] <= 1.0)  # type: ignore[operator]
+    res["update_us_max_all_streams"] = max([float(tu.max()), float(tuh.max()), float(tuhs.max())] + [float(r[k]) for r in rp["streams"].values() for k in ("update_us_max_fixed", "update_us_max_rprop", "update_us_max_rprop_spread")])  # type: ignore[union-attr]
     res["capacity_final"] = {"fixed": m.capacity, "rprop": mh.capacity}
     pq = prequential_section(args, prog)
     for k in ("prequential_nmse", "prequential_nmse_window_gp", "heldout_nmse_window_gp"):
@@ -690,11 +698,13 @@ def main(argv: list[str] | None = None) -> dict[str, object]:
     for k, v in pq.items():
         print(f"  {k}: {v:.4g}" if isinstance(v, float) else f"  {k}: {v}")
     print(f"\nheld-out nMSE, fixed hyperparameters vs RPROP, mean over {args.rprop_tree_seeds} tree seeds (paired):")
-    print("| stream | fixed | RPROP | RPROP / fixed | longest update fixed / RPROP [us] |")
-    print("|---|---|---|---|---|")
-    print(f"| two-link 7-D (benchmark stream, {n_hyp}) | {own_row['heldout_nmse_fixed']:.3e} | {own_row['heldout_nmse_rprop']:.3e} | {own_row['rprop_over_fixed']:.3f} | |")
+    print("| stream | fixed | RPROP | RPROP / fixed | RPROP spread / fixed | longest update fixed / RPROP / spread [us] |")
+    print("|---|---|---|---|---|---|")
+    print(f"| two-link 7-D (benchmark stream, {n_hyp}) | {own_row['heldout_nmse_fixed']:.3e} | {own_row['heldout_nmse_rprop']:.3e} | {own_row['rprop_over_fixed']:.3f} "
+          f"| {own_row['rprop_spread_over_fixed']:.3f} | |")
     for k, r in rp["streams"].items():  # type: ignore[union-attr]
-        print(f"| {k} seed {r['seed']} ({r['n']}) | {r['heldout_nmse_fixed']:.3e} | {r['heldout_nmse_rprop']:.3e} | {r['rprop_over_fixed']:.3f} | {r['update_us_max_fixed']:.0f} / {r['update_us_max_rprop']:.0f} |")
+        print(f"| {k} seed {r['seed']} ({r['n']}) | {r['heldout_nmse_fixed']:.3e} | {r['heldout_nmse_rprop']:.3e} | {r['rprop_over_fixed']:.3f} | {r['rprop_spread_over_fixed']:.3f} "
+              f"| {r['update_us_max_fixed']:.0f} / {r['update_us_max_rprop']:.0f} / {r['update_us_max_rprop_spread']:.0f} |")
     print("\nsame data (held-out noise-free / noisy targets):")
     for k, v in same.items():
         print(f"  {k}: {v:.4g}")
