@@ -243,13 +243,6 @@ class NumpyBackend:
             return None
         return Lc
 
-    def solve_lower_dense(self, Lc: np.ndarray, b: np.ndarray) -> np.ndarray:
-        return scipy.linalg.solve_triangular(Lc, b, lower=True, check_finite=False)
-
-    def solve_upper_t_dense(self, Lc: np.ndarray, b: np.ndarray) -> np.ndarray:
-        """``L^{-T} b``."""
-        return scipy.linalg.solve_triangular(Lc, b, lower=True, trans="T", check_finite=False)
-
 
 class TorchBackend:
     """Pure-torch backend (any device); same API as :class:`NumpyBackend`."""
@@ -355,9 +348,3 @@ class TorchBackend:
 
     def half_logdet(self, Lfac: torch.Tensor) -> float:
         return float(torch.log(torch.diagonal(Lfac)).sum())
-
-    def solve_lower_dense(self, Lc: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-        return torch.linalg.solve_triangular(Lc, b.reshape(-1, 1), upper=False).reshape(-1)
-
-    def solve_upper_t_dense(self, Lc: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-        return torch.linalg.solve_triangular(Lc.T, b.reshape(-1, 1), upper=True).reshape(-1)
