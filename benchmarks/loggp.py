@@ -39,8 +39,8 @@ predict-then-update loop, one sample per tick, in a single Python process, and m
 
 Defaults (aggregation gPoE, overlap 0.3, at most 6 leaves per prediction, RPROP cycling over the
 outputs with a Gaussian prior of std 0.1 on the log-hyperparameters, a step kept only if it
-raises the leaf's log posterior, on every 2nd sample of leaves holding at least N_bar / 2) were
-chosen on
+raises the leaf's log posterior, on every 2nd sample of leaves holding at least N_bar / 2, each
+leaf's sigma_n kept at its fitted value) were chosen on
 development streams of other systems and seeds (see docs/loggp.md).
 
 Hyperparameters for every model come from an L-BFGS fit of the exact GP's LML on 300 stream
@@ -73,6 +73,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--hyper-every", type=int, default=2, help="RPROP: step on every k-th sample added to a leaf (chosen on development streams, docs/loggp.md)")
     ap.add_argument("--hyper-min-samples", type=int, default=None, help="RPROP: no step on leaves with fewer samples (default n_bar / 2, chosen on development streams, docs/loggp.md)")
     ap.add_argument("--hyper-accept", default="improve", choices=("always", "improve"), help="RPROP: keep a step only if it raises the leaf's log posterior (improve)")
+    ap.add_argument("--hyper-learn-noise", type=int, default=0, choices=(0, 1), help="RPROP: 1 steps each leaf's sigma_n too, 0 keeps it at the fitted value (chosen on development streams, docs/loggp.md)")
     ap.add_argument("--rprop-systems", default="pusher,exo_arm,two_link_arm", help="systems of the RPROP-vs-fixed rows: MujocoResidualStream models or two_link_7d (TwoLinkResidualStream)")
     ap.add_argument("--rprop-seed", type=int, default=10, help="seed of those streams (settings were chosen on seeds 0-1)")
     ap.add_argument("--rprop-n", type=int, default=10_000, help="samples per RPROP-vs-fixed stream")
@@ -342,7 +343,8 @@ def hyper_kwargs(args: argparse.Namespace, spread: bool = False) -> dict[str, ob
         "hyper_update": "rprop",
         "adaptation": HyperAdaptation(
             outputs=args.hyper_outputs, every=args.hyper_every, min_samples=_min_samples(args),
-            prior_std=args.hyper_prior_std if args.hyper_prior_std > 0 else None, accept=args.hyper_accept, spread=spread),
+            prior_std=args.hyper_prior_std if args.hyper_prior_std > 0 else None, accept=args.hyper_accept, spread=spread,
+            learn_noise=bool(args.hyper_learn_noise)),
     }
 
 
@@ -654,7 +656,7 @@ def main(argv: list[str] | None = None) -> dict[str, object]:
     res["ref_cholesky100_us"] = 0.5 * (ref_us_start + ref_us_end)
     res["tick_p99_hyp_over_ref"] = res["tick_us_p99_hyp"] / res["ref_cholesky100_us"]  # type: ignore[operator]
     res["update_mean_over_ref"] = res["update_us_mean"] / res["ref_cholesky100_us"]  # type: ignore[operator]
-    res["settings"] = {"aggregation": args.aggregation, "overlap": args.overlap, "hyper_outputs": args.hyper_outputs, "hyper_every": args.hyper_every, "hyper_min_samples": _min_samples(args), "hyper_prior_std": args.hyper_prior_std, "hyper_accept": args.hyper_accept, "max_active_leaves": args.max_active_leaves}
+    res["settings"] = {"aggregation": args.aggregation, "overlap": args.overlap, "hyper_outputs": args.hyper_outputs, "hyper_every": args.hyper_every, "hyper_min_samples": _min_samples(args), "hyper_prior_std": args.hyper_prior_std, "hyper_accept": args.hyper_accept, "hyper_learn_noise": bool(args.hyper_learn_noise), "max_active_leaves": args.max_active_leaves}
     res["threads"] = {"blas": 1, "torch": torch.get_num_threads()}
     res["load_avg_1min_end"] = float(os.getloadavg()[0])
 

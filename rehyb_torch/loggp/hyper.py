@@ -52,6 +52,10 @@ class HyperAdaptation:
             cost -- and otherwise keeps the old values and halves the RPROP steps.
         spread: spread every step over two updates (the first computes eq. (7) and the step
             rule, the second refactorises and accepts), halving the work of one update.
+        learn_noise: step sigma_n too (the paper's rule).  False keeps every leaf's sigma_n at
+            its initial value and steps only the lengthscales and sigma_f: the measurement
+            noise is a property of the sensor, not of a region of the state space, and a leaf's
+            ~N_bar correlated trajectory samples estimate it poorly.
     """
 
     lr: float = 1e-3
@@ -65,6 +69,7 @@ class HyperAdaptation:
     prior_std: float | None = None
     accept: Literal["always", "improve"] = "always"
     spread: bool = False
+    learn_noise: bool = True
 
     def __post_init__(self) -> None:
         lo, hi = self.step_bounds
@@ -84,12 +89,15 @@ class HyperAdaptation:
             raise ValueError(f"prior_std must be None or finite and > 0, got {self.prior_std!r}")
         if self.accept not in ("always", "improve"):
             raise ValueError(f"accept must be 'always' or 'improve', got {self.accept!r}")
+        if not isinstance(self.learn_noise, bool):
+            raise ValueError(f"learn_noise must be a bool, got {self.learn_noise!r}")
         for name in ("lr", "init_step", "noise_min"):
             object.__setattr__(self, name, float(getattr(self, name)))
         object.__setattr__(self, "step_bounds", (float(lo), float(hi)))
         object.__setattr__(self, "box", (float(self.box[0]), float(self.box[1])))
         object.__setattr__(self, "prior_std", None if self.prior_std is None else float(self.prior_std))
         object.__setattr__(self, "spread", bool(self.spread))
+        object.__setattr__(self, "learn_noise", bool(self.learn_noise))
 
 
 class HyperMixin:
@@ -197,6 +205,9 @@ class HyperMixin:
         if tau is not None:  # MAP: Gaussian prior around the initial values
             it2 = 1.0 / tau**2
             G = [g - (t - t0) * it2 for g, t, t0 in zip(G, th, self._th0[i])]
+        fix_noise = not self.adaptation.learn_noise
+        if fix_noise:  # sigma_n stays: no gradient, so no RPROP step or memory either
+            G[d + 1] = 0.0
         rprop = self.hyper_update == "rprop"
         if not all(math.isfinite(g) for g in G):
             self._hyper_keep(s, i, False, None, None)
@@ -223,6 +234,8 @@ class HyperMixin:
             for k in range(d + 2):
                 t = th[k] + lr * G[k]
                 new.append(min(max(t, lo[k]), hi[k]))
+        if fix_noise:
+            new[d + 1] = th[d + 1]  # exactly, even outside the box
         if new == th:  # nothing moves (sign changes, box): the factor stays valid
             self._hyper_keep(s, i, True, st, g_eff)
             return True

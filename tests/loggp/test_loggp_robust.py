@@ -331,7 +331,8 @@ def test_hyper_schedule_cycle_steps_one_output_per_update() -> None:
 @pytest.mark.parametrize(("kw", "name"), [({"init_step": 0.5}, "init_step"), ({"step_bounds": (0.0, 0.1)}, "step_bounds"),
                                          ({"lr": -1.0}, "lr"), ({"noise_min": 0.0}, "noise_min"), ({"box": (2.0, 3.0)}, "box"),
                                          ({"every": 0}, "every"), ({"min_samples": 1}, "min_samples"),
-                                         ({"prior_std": float("nan")}, "prior_std"), ({"accept": "maybe"}, "accept")])
+                                         ({"prior_std": float("nan")}, "prior_std"), ({"accept": "maybe"}, "accept"),
+                                         ({"learn_noise": "no"}, "learn_noise")])
 def test_hyper_adaptation_rejects_bad_settings_by_name(kw: dict[str, object], name: str) -> None:
     with pytest.raises(ValueError, match=name):
         HyperAdaptation(**kw)  # type: ignore[arg-type]
@@ -346,6 +347,31 @@ def test_loggp_checks_its_adaptation_settings() -> None:
     # the box and the noise floor are the bounds of the adapted log-hyperparameters
     assert torch.allclose(m.theta_hi[0, :2] - m.init_log_ls[0], torch.full((2,), math.log(2.0), dtype=F64))
     assert math.isclose(float(m.theta_lo[0, 3]), math.log(0.08))  # above 0.5 x sigma_n = 0.05
+
+
+@pytest.mark.parametrize("hyp", ["rprop", "sgd"])
+@pytest.mark.parametrize("spread", [False, True])
+def test_learn_noise_false_keeps_every_leaf_noise_and_steps_the_rest(hyp: str, spread: bool) -> None:
+    g = torch.Generator().manual_seed(9)
+    X = torch.rand(400, 2, generator=g, dtype=F64)
+    Y = torch.cat([torch.sin(5 * X[:, :1]), X[:, 1:] ** 2], 1) + 0.05 * torch.randn(400, 2, generator=g, dtype=F64)
+    kw = {"n_bar": 30, "overlap_ratio": 0.2, "lengthscale": 0.4, "noise_std": [0.3, 0.02], "hyper_update": hyp}
+    moved = {}
+    for learn in (True, False):
+        ad = HyperAdaptation(learn_noise=learn, spread=spread, lr=1e-2, noise_min=1e-3)
+        m = LoGGP(2, 2, adaptation=ad, **kw)  # type: ignore[arg-type]
+        m.update(X, Y)
+        used = int(m.meta[1])
+        assert m.num_leaves > 4
+        d_sn = (m.log_sn[:used] - m.init_log_sn).abs().max()
+        d_ls = (m.log_ls[:used] - m.init_log_ls).abs().max()
+        moved[learn] = (float(d_sn), float(d_ls))
+        if not learn:
+            assert torch.equal(m.log_sn[:used], m.init_log_sn.expand(used, 2))  # exactly
+            if hyp == "rprop":  # no gradient, so neither a step size change nor a memory
+                assert torch.all(m.rp_step[:used, :, 3] == ad.init_step) and torch.all(m.rp_prev[:used, :, 3] == 0)
+        _check_factors(m)  # factors consistent with the (partly) adapted values
+    assert moved[True][0] > 1e-3 and moved[False][1] > 1e-3  # the noise moves when learned; lengthscales always
 
 
 def test_hyper_prior_adds_gaussian_log_prior_gradient() -> None:
