@@ -77,7 +77,7 @@ class Routing:
 
     def _leaf_weights(self, x: Any, leaves: set[int] | None = None) -> list[tuple[int, float]]:
         """Leaves with positive weight w_m(x) = product of p_n along the path (eq. (9))."""
-        cl, cr, sd, sv, ov = self._cl, self._cr, self._sd, self._sv, self._ov
+        cl, cr, sd = self._cl, self._cr, self._sd
         out: list[tuple[int, float]] = []
         stack = [(0, 1.0)]
         xl = x.tolist() if hasattr(x, "tolist") else [float(v) for v in x]
@@ -88,15 +88,7 @@ class Routing:
                 if leaves is None or node in leaves:
                     out.append((node, w))
                 continue
-            # p_n(x) of eq. (6), as _prob_right (inlined: this loop runs every tick)
-            xj = xl[sd[node]]
-            o = ov[node]
-            if o > 0.0:
-                pr = 0.5 + (xj - sv[node]) / o
-                pr = 0.0 if pr <= 0.0 else min(1.0, pr)
-            else:
-                s_ = sv[node]
-                pr = 1.0 if xj > s_ else (0.0 if xj < s_ else 0.5)
+            pr = self._prob_right(node, xl[sd[node]])
             if pr < 1.0:
                 stack.append((left, w * (1.0 - pr)))
             if pr > 0.0:
@@ -310,7 +302,7 @@ class TreeMixin(Routing):
                     if len(out) > K:
                         break
                 continue
-            # p_n(x) of eq. (6), as _prob_right (inlined: this loop runs every tick)
+            # p_n(x) of eq. (6), as _prob_right (inlined: this search runs at every prediction)
             xj = xl[sd[node]]
             o = ov[node]
             if o > 0.0:
