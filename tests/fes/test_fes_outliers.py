@@ -87,19 +87,22 @@ def test_controller_survives_acceleration_outliers(outs: list) -> None:
     spikes = {k: mag * sign for k, mag, sign in outs}
     dirty, clean = _controller(), _controller()
     # one thread count for both runs: the automatic choice of rehyb_torch.threads follows the
-    # machine's load, and another count rounds differently (the runs would then agree only to ~1e-15)
+    # machine's load, and another count rounds differently.  Even so, in about 2 % of runs (also
+    # with torch's own pool at one thread) the stimulation of one early tick differs in the last
+    # bits (~1.5e-13 mA of 30 mA; cause not found), so the runs are compared to 1e-12: a learned
+    # outlier (|qdd| >= 1e5 rad/s^2) would move them by many orders of magnitude more.
     with num_threads(1):
         for k in range(60):
             obs, a = _tick(k)
             s_d, info = dirty.step(obs, spikes.get(k, a))
             clean.learn = k not in spikes
             s_c, _ = clean.step(obs, a)
-            assert math.isfinite(s_d) and 0.0 <= s_d <= 60.0 and s_d == s_c
+            assert math.isfinite(s_d) and 0.0 <= s_d <= 60.0 and math.isclose(s_d, s_c, rel_tol=1e-12, abs_tol=1e-12)
             assert info["outlier_rejected"] == (k in spikes) and not info["measurement_rejected"]
         assert int(dirty.n_outliers) == len(spikes)
         qs = torch.linspace(0.4, 1.5, 7, dtype=T64)
         for a, b in zip(dirty.stim_map.predict(qs, 0.0, 35.0, 1.0), clean.stim_map.predict(qs, 0.0, 35.0, 1.0)):
-            assert torch.equal(a, b)
+            assert torch.allclose(a, b, rtol=1e-12, atol=1e-12)
 
 
 @settings(max_examples=6, deadline=None, suppress_health_check=[HealthCheck.too_slow])
