@@ -97,7 +97,6 @@ class HyperAdaptation:
         object.__setattr__(self, "box", (float(self.box[0]), float(self.box[1])))
         object.__setattr__(self, "prior_std", None if self.prior_std is None else float(self.prior_std))
         object.__setattr__(self, "spread", bool(self.spread))
-        object.__setattr__(self, "learn_noise", bool(self.learn_noise))
 
 
 class HyperMixin:

@@ -29,6 +29,12 @@ __all__ = ["Routing", "TreeMixin", "TreeStructure"]
 _POOL = 1024  # uniforms drawn from the generator at a time (buffer rng_pool)
 
 
+def _floats(x: Any) -> list[float]:
+    """``x`` (array, tensor or sequence ``[d]``) as Python floats: the routing loops read one
+    coordinate per visited node, and a list read is cheaper than an array element."""
+    return x.tolist() if hasattr(x, "tolist") else [float(v) for v in x]
+
+
 class Routing:
     """Eq. (6) ramps and eq. (9) weights on Python-list node arrays ``_cl``/``_cr`` (children,
     -1 at a leaf), ``_sd``, ``_sv``, ``_ov`` (split dimension, value, overlap width); a subclass
@@ -56,7 +62,7 @@ class Routing:
         cl, cr, sd, sv, ov = self._cl, self._cr, self._sd, self._sv, self._ov
         if cl[node] < 0:
             return node
-        xl = x.tolist() if hasattr(x, "tolist") else [float(v) for v in x]  # cheap scalar reads
+        xl = _floats(x)
         while True:
             left = cl[node]
             if left < 0:
@@ -80,7 +86,7 @@ class Routing:
         cl, cr, sd = self._cl, self._cr, self._sd
         out: list[tuple[int, float]] = []
         stack = [(0, 1.0)]
-        xl = x.tolist() if hasattr(x, "tolist") else [float(v) for v in x]
+        xl = _floats(x)
         while stack:
             node, w = stack.pop()
             left = cl[node]
@@ -286,7 +292,7 @@ class TreeMixin(Routing):
         out: list[tuple[int, float]] = []
         pop, push = heapq.heappop, heapq.heappush
         cap = 4 * K + 32
-        xl = x.tolist() if hasattr(x, "tolist") else [float(v) for v in x]
+        xl = _floats(x)
         while heap:
             if len(heap) > cap:
                 # many leaves overlap x (e.g. duplicate inputs): finish with the vectorised

@@ -87,9 +87,9 @@ def test_routing_reads_lists_and_arrays_alike() -> None:
         w_arr = m._pred_weights(xa)
         assert w_arr == m._pred_weights(xa.tolist()) == m._pred_weights(list(map(float, xa)))
         assert m._leaf_weights(xa) == m._leaf_weights(xa.tolist())
-        pool = int(m._a["rng_idx"][0])
+        snap = m._rng_snapshot()
         leaf = m._route_from(0, xa)
-        m._a["rng_idx"][0] = pool  # the same draws again
+        m._rng_restore(snap)  # the same draws again (also across a refill of the pool)
         assert m._route_from(0, xa.tolist()) == leaf
 
 
