@@ -86,6 +86,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--monotone-n", type=int, default=40_000, help="samples of the monotone (time) input stream")
     ap.add_argument("--dense-n", type=int, default=100_000, help="samples at one point")
     ap.add_argument("--only", choices=("prequential", "cliffs", "rprop"), default=None, help="run one section only (prints its JSON); rprop: held-out nMSE fixed vs RPROP on the prequential stream")
+    ap.add_argument("--tick-repeats", type=int, default=3, help="rounds of the fixed / RPROP / spread loops on the n-hyp stream (rotated order); "
+                    "the tick p99s are the median over the rounds (one round's p99 moves 10-30 %% with the machine's state)")
     ap.add_argument("--rate", type=float, default=200.0, help="sample rate of the stream [Hz]")
     ap.add_argument("--n-test", type=int, default=2000, help="held-out points")
     ap.add_argument("--exact-subset", type=int, default=4000, help="exact-GP subset size")
@@ -357,6 +359,7 @@ def _rprop_rows(args: argparse.Namespace, X: torch.Tensor, Y: torch.Tensor, Xt: 
     row: dict[str, object] = {"n": int(X.shape[0]), "input_dim": int(X.shape[1])}
     vals: dict[str, list[float]] = {"fixed": [], "rprop": [], "rprop_spread": []}
     tmax = {"fixed": 0.0, "rprop": 0.0, "rprop_spread": 0.0}
+    cmax = dict(tmax)  # the same in thread CPU time (wall - CPU: descheduled by other load)
     with BlasThreadLimit(1):
         for r in range(args.rprop_tree_seeds):
             for tag, kw in (("fixed", {}), ("rprop", hyper_kwargs(args)), ("rprop_spread", hyper_kwargs(args, spread=True))):
@@ -364,9 +367,11 @@ def _rprop_rows(args: argparse.Namespace, X: torch.Tensor, Y: torch.Tensor, Xt: 
                 if timed and r == 0:
                     rows_x, rows_y = list(X.unbind(0)), list(Y.unbind(0))
                     for k in range(X.shape[0]):
+                        c0 = time.thread_time_ns()
                         t0 = time.perf_counter_ns()
                         m.update(rows_x[k], rows_y[k])
                         tmax[tag] = max(tmax[tag], (time.perf_counter_ns() - t0) * 1e-3)
+                        cmax[tag] = max(cmax[tag], (time.thread_time_ns() - c0) * 1e-3)
                 else:
                     m.update(X, Y)
                 vals[tag].append(nmse_np(m.predict(Xt)[0].numpy(), Yt))
@@ -383,6 +388,8 @@ def _rprop_rows(args: argparse.Namespace, X: torch.Tensor, Y: torch.Tensor, Xt: 
     if timed:
         row["update_us_max_fixed"], row["update_us_max_rprop"] = tmax["fixed"], tmax["rprop"]
         row["update_us_max_rprop_spread"] = tmax["rprop_spread"]
+        for tag, v in cmax.items():
+            row[f"cpu_us_update_max_{tag}"] = v
     return row
 
 
@@ -516,7 +523,6 @@ def main(argv: list[str] | None = None) -> dict[str, object]:
         n_hyp = min(args.n_hyp, args.n)
         mh = LoGGP(7, 2, **kw, **hkw)  # type: ignore[arg-type]
         tph, tuh = stream_loop(mh, X[:n_hyp], Y[:n_hyp], prog, "loggp+rprop")
-        tick_h = tph + tuh
         Xt_h, Yt_h = gen.random(args.n_test, t_max=n_hyp / args.rate, seed=args.seed + 2)
         nmse_hyp = nmse(mh.predict(Xt_h)[0], Yt_h)
         # the same schedule with each step spread over two updates (adaptation.spread)
@@ -529,6 +535,19 @@ def main(argv: list[str] | None = None) -> dict[str, object]:
         m_fix_h = LoGGP(7, 2, **kw)  # type: ignore[arg-type]
         m_fix_h.update(X[:n_hyp], Y[:n_hyp])
         nmse_fix_h = nmse(m_fix_h.predict(Xt_h)[0], Yt_h)
+        # more rounds of the three loops on the same n_hyp samples (fresh models, same results),
+        # in rotated order: the tick p99 of one 20k-sample loop moves with the machine's state
+        # over those seconds, the median over rounds much less
+        rounds: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {"rprop": [(tph, tuh)], "spread": [(tphs, tuhs)], "fixed": []}
+        cfgs = {"rprop": hkw, "spread": hyper_kwargs(args, spread=True), "fixed": {}}
+        order = ["fixed", "rprop", "spread"]
+        for r in range(max(1, args.tick_repeats)):
+            for tag in order[r % 3 :] + order[: r % 3]:
+                if r == 0 and tag != "fixed":
+                    continue  # round 1's RPROP and spread loops are the ones above
+                mr = LoGGP(7, 2, **kw, **cfgs[tag])  # type: ignore[arg-type]
+                rounds[tag].append(stream_loop(mr, X[:n_hyp], Y[:n_hyp], prog, f"round {r + 1} {tag}"))
+    p99r = {tag: [float(np.percentile(a + b, 99)) for a, b in v] for tag, v in rounds.items()}
     # the same comparison averaged over tree seeds (the timed models above are seed args.seed)
     own_row = _rprop_rows(args, X[:n_hyp], Y[:n_hyp], Xt_h, Yt_h, kw, timed=False)
 
@@ -588,8 +607,11 @@ def main(argv: list[str] | None = None) -> dict[str, object]:
         "gc_us_max_in_an_update": float(max(GC["loggp"].max(), GC["loggp+rprop"].max(), GC["loggp+rprop spread"].max())),
         "cpu_us_update_max_hyp": float(CPU["loggp+rprop"][1].max()),
         "cpu_us_update_p99_hyp": float(np.percentile(CPU["loggp+rprop"][1], 99)),
-        "tick_us_p99_hyp": float(np.percentile(tick_h, 99)),
-        "tick_us_p99_hyp_spread": float(np.percentile(tphs + tuhs, 99)),
+        "tick_us_p99_hyp": float(np.median(p99r["rprop"])),
+        "tick_us_p99_hyp_spread": float(np.median(p99r["spread"])),
+        "tick_us_p99_fixed_at_n_hyp": float(np.median(p99r["fixed"])),
+        "tick_us_p99_rounds": {"rprop": p99r["rprop"], "rprop_spread": p99r["spread"], "fixed": p99r["fixed"]},
+        "update_us_max_rounds": {tag: max(float(b.max()) for _, b in v) for tag, v in rounds.items()},
         "update_us_max_hyp_spread": float(tuhs.max()),
         "cpu_us_tick_p99_hyp_spread": float(np.percentile(CPU["loggp+rprop spread"][0] + CPU["loggp+rprop spread"][1], 99)),
         "cpu_us_update_max_hyp_spread": float(CPU["loggp+rprop spread"][1].max()),
@@ -644,7 +666,8 @@ def main(argv: list[str] | None = None) -> dict[str, object]:
     res["rprop_no_worse_all_streams"] = bool(res["rprop_over_fixed_max"] <= 1.0)  # type: ignore[operator]
     res["rprop_spread_over_fixed_max"] = max([float(own_row["rprop_spread_over_fixed"])] + [float(r["rprop_spread_over_fixed"]) for r in rp["streams"].values()])  # type: ignore[union-attr, arg-type]
     res["rprop_spread_no_worse_all_streams"] = bool(res["rprop_spread_over_fixed_max"] <= 1.0)  # type: ignore[operator]
-    res["update_us_max_all_streams"] = max([float(tu.max()), float(tuh.max()), float(tuhs.max())] + [float(r[k]) for r in rp["streams"].values() for k in ("update_us_max_fixed", "update_us_max_rprop", "update_us_max_rprop_spread")])  # type: ignore[union-attr]
+    res["cpu_us_update_max_all_streams"] = max([float(v[1].max()) for v in CPU.values()] + [float(r[f"cpu_us_update_max_{k}"]) for r in rp["streams"].values() for k in ("fixed", "rprop", "rprop_spread")])  # type: ignore[union-attr]
+    res["update_us_max_all_streams"] = max([float(tu.max())] + list(res["update_us_max_rounds"].values()) + [float(r[k]) for r in rp["streams"].values() for k in ("update_us_max_fixed", "update_us_max_rprop", "update_us_max_rprop_spread")])  # type: ignore[union-attr]
     res["capacity_final"] = {"fixed": m.capacity, "rprop": mh.capacity}
     pq = prequential_section(args, prog)
     for k in ("prequential_nmse", "prequential_nmse_window_gp", "heldout_nmse_window_gp"):

@@ -189,6 +189,15 @@ class NumpyBackend:
         out.flat[:: n + 1] *= 0.5
         return out
 
+    def gram_slot(self, s: int, i: int, n: int, diag: float) -> np.ndarray:
+        """``L L^T`` ``[n, n]`` of the factor in slot ``(s, i)`` with its diagonal set to
+        ``diag``: the leaf's noise-free kernel matrix (``sigma_f^2`` on the diagonal) at the
+        cost of one GEMM instead of ``n^2`` exponentials."""
+        Lf = self.a["L"][s, i, :n, :n]
+        G = Lf @ Lf.T
+        G.flat[:: n + 1] = diag
+        return G
+
     def trial_factor(self, K: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
         """Factor the scratch matrix ``K~`` ``[n, n]`` (C-contiguous, overwritten) and solve
         ``z = L^{-1} y``, without touching any slot.
@@ -331,6 +340,12 @@ class TorchBackend:
 
     def chol_inverse_slot(self, s: int, i: int, n: int) -> torch.Tensor:
         return torch.cholesky_inverse(torch.tril(self.a["L"][s, i, :n, :n]))
+
+    def gram_slot(self, s: int, i: int, n: int, diag: float) -> torch.Tensor:
+        Lf = self.a["L"][s, i, :n, :n]
+        G = Lf @ Lf.T
+        G.diagonal().fill_(diag)
+        return G
 
     def trial_factor(self, K: torch.Tensor, y: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor] | None:
         Lc = self.cholesky(K)

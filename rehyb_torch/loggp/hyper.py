@@ -111,8 +111,10 @@ class HyperMixin:
         With ``W = alpha alpha^T - K~^{-1}`` and ``A = W o K_f``:
         ``d/d log l_j = sum_a rowsum(A)_a u_aj^2 - u_j^T A u_j`` (``u = x / l``),
         ``d/d log sigma_f = sum(A)``, ``d/d log sigma_n = sigma_n^2 tr(W)``.
-        ``Kf`` (noise-free kernel matrix ``[n, n]`` at the current hyperparameters) is computed
-        if not given.  Returns ``grad [d + 2]``.
+        ``Kf`` (noise-free kernel matrix ``[n, n]`` at the current hyperparameters) is, if not
+        given, ``L L^T`` of the leaf's factor with ``sigma_f^2`` on the diagonal (one GEMM),
+        and ``alpha = K~^{-1} y`` comes from the inverse that eq. (7) needs anyway.
+        Returns ``grad [d + 2]``.
         """
         a, be = self._a, self._be
         n = self._cnt[s]
@@ -120,12 +122,12 @@ class HyperMixin:
         inv_ls = a["inv_ls"][s, i]
         sf2, sn2 = float(a["sf2"][s, i]), float(a["sn2"][s, i])
         Kinv = be.chol_inverse_slot(s, i, n)
-        alpha = be.solve_t(s, i, n, a["z"][s, i, :n])
+        alpha = Kinv @ a["Y"][s, :n, i]
         if Xc is None:
             Xc = Xs - self._be.colmean(Xs)
         U = Xc * inv_ls
         if Kf is None:
-            Kf = self._kmat(Xc, inv_ls, sf2, centred=True)
+            Kf = be.gram_slot(s, i, n, sf2)
         tr_w = float(alpha @ alpha) - float(Kinv.diagonal().sum())  # tr(W)
         A = alpha[:, None] * alpha[None, :]
         A -= Kinv  # W = alpha alpha^T - K~^{-1}
@@ -182,10 +184,14 @@ class HyperMixin:
     def _log_posterior(self, i: int, n: int, theta: list[float], z: Any, half_logdet: float) -> float:
         """Objective of the step for output ``i``: LML (3) ``-z^T z / 2 - sum log L_aa - n/2 log 2 pi``
         plus, with ``prior_std = tau``, ``-|theta~ - theta~_0|^2 / (2 tau^2)``."""
-        v = -0.5 * float((z * z).sum()) - half_logdet - 0.5 * n * math.log(2.0 * math.pi)
+        v = -0.5 * float(z @ z) - half_logdet - 0.5 * n * math.log(2.0 * math.pi)
         tau = self.adaptation.prior_std
         if tau is not None:
-            v -= 0.5 * sum((t - t0) ** 2 for t, t0 in zip(theta, self._th0[i])) / tau**2
+            acc = 0.0
+            for t, t0 in zip(theta, self._th0[i]):
+                e = t - t0
+                acc += e * e
+            v -= 0.5 * acc / tau**2
         return v
 
     def _hyper_propose(self, s: int, i: int, Kf: Any, Xc: Any) -> bool | tuple[list[float], list[float], list[float] | None, list[float] | None]:

@@ -333,6 +333,7 @@ class LoGGP(StateMixin, AggregateMixin, HyperMixin, SplitMixin, TreeMixin, Store
         self._add_to_slot(s, x, y)
         # a tick that split already refactorised two leaves: its hyperparameter step is skipped
         # (bounds the worst tick; the children start from the parent's adapted values anyway)
+        heavy = guard > 0  # a split refactorised two leaves
         if self.hyper_update is not None and guard == 0:
             n = self._cnt[s]
             ad = self.adaptation
@@ -342,10 +343,11 @@ class LoGGP(StateMixin, AggregateMixin, HyperMixin, SplitMixin, TreeMixin, Store
             if ad.spread:
                 # one half of a step per update; "all" outputs: one output per step, in turn
                 i = (outs[0] if outs is not None else (n // ad.every) % p) if due else None
-                sp = self._hyper_spread_step(s, i)
+                sp = self._hyper_spread_step(s, i)  # half a step: as light as a plain update
                 if sp >= 0 and sp != s:
                     self._st["touched"].append(sp)
             elif due:
                 self._hyper_step(s, outs)
+                heavy = True
         self._a["meta"][2] += 1
-        self._grow_tick(s)
+        self._grow_tick(s, heavy)

@@ -464,12 +464,28 @@ class StoreMixin:
         if progress and self._release:
             self._release_step()
 
-    def _grow_tick(self, s: int) -> None:
+    def _grow_tick(self, s: int, heavy: bool = False) -> None:
         """End of an update that changed slot ``s``: while a growth is in progress, copy the
-        slots changed since the last call and make progress (also releases replaced buffers)."""
+        slots changed since the last call and make progress (also releases replaced buffers).
+
+        After a ``heavy`` update (a split or a whole hyperparameter step: the O(N_bar^3) ones)
+        the copies and the release wait for the next light update, unless the growth is behind
+        its schedule (the fraction of units done below twice the fraction of the reserve of
+        free slots used up): the memory work stays out of the longest ticks and the growth
+        still ends before the free slots do.  Only the timing of the memory work depends on
+        this, never a result."""
         st = self._st
-        if st["touched"] or self._a["meta"][5] or self._release:
+        a = self._a
+        if st["touched"] or a["meta"][5] or self._release:
             st["touched"].append(s)
+            if heavy:
+                target = int(a["meta"][5])
+                if not target:
+                    return
+                res = self._grow_reserve()
+                used = res - (self.capacity - int(a["meta"][1]))
+                if int(a["meta"][6]) * res >= target * min(res, 2 * used):
+                    return
             self._grow_step(st["touched"])
             st["touched"] = []
 
@@ -479,6 +495,10 @@ class StoreMixin:
         target, nxt = int(a["meta"][5]), int(a["meta"][6])
         if not target:
             return
+        for s in set(self._st["touched"]):  # slots changed since the last copies (heavy updates)
+            if s < min(nxt, self.capacity):
+                self._grow_units(s, s + 1)
+        self._st["touched"] = []
         self._grow_units(nxt, target)
         self._grow_switch()
 

@@ -51,7 +51,13 @@ def test_incremental_growth_equals_preallocated_model_and_bounds_copies(monkeypa
     def no_sync_growth(new_S: int) -> None:
         raise AssertionError("synchronous whole-buffer growth")
 
+    def no_rushed_growth() -> None:
+        raise AssertionError("growth completed at once: the free slots ran out first")
+
     monkeypatch.setattr(grow, "_grow", no_sync_growth)
+    # every update here is heavy (a step on every sample): the copies that wait for light
+    # updates must still finish every growth before its reserve of free slots is used up
+    monkeypatch.setattr(grow, "_grow_finish", no_rushed_growth)
     caps, max_units, checked = {grow.capacity}, 0, 0
     for k in range(3000):
         before = int(grow.meta[6]) if int(grow.meta[5]) else 0
@@ -62,12 +68,14 @@ def test_incremental_growth_equals_preallocated_model_and_bounds_copies(monkeypa
             units = int(grow.meta[6]) - before
             max_units = max(max_units, units)
             assert units <= grow._grow_rate()
-            # invariant: every slot already copied equals the live slot
+            # invariant: every slot already copied equals the live slot, except those changed
+            # by heavy updates (split, hyperparameter step) whose copies wait for a light one
             nxt = min(int(grow.meta[6]), grow.capacity)
             if nxt and k % 7 == 0:
                 views = grow._mig["views"]
+                same = [j for j in range(nxt) if j not in set(grow._st["touched"])]
                 for name in ("X", "Y", "L", "z", "count", "log_ls", "rp_step", "slot_node"):
-                    assert np.array_equal(views[name][:nxt], grow._a[name][:nxt]), name
+                    assert np.array_equal(views[name][same], grow._a[name][same]), name
                 checked += 1
     assert len(caps) >= 5 and checked > 0  # several growths happened, none synchronous
     assert 0 < max_units * grow._slot_bytes() <= 1 << 18  # at most 256 KiB of slot buffers copied per update
@@ -78,6 +86,41 @@ def test_incremental_growth_equals_preallocated_model_and_bounds_copies(monkeypa
     Xq = torch.rand(40, 2, generator=torch.Generator().manual_seed(3), dtype=F64)
     assert torch.equal(grow.predict(Xq)[0], pre.predict(Xq)[0])
     assert used <= grow.capacity <= 1.5 * used + 16  # memory stays proportional to the leaves
+
+
+def test_growth_copies_stay_out_of_updates_that_step_or_split() -> None:
+    """Capacity growth copies slots on light updates: an update that ran an O(N_bar^3) step (or a
+    split) copies nothing unless the growth is behind; the model equals a preallocated one."""
+    X, Y = _stream(3000, seed=2)
+    ad = HyperAdaptation(outputs="cycle", prior_std=0.3, every=2)
+    kw = {**_kw(), "adaptation": ad}
+    grow = LoGGP(2, 2, **kw)  # type: ignore[arg-type]
+    pre = LoGGP(2, 2, initial_slots=1000, **kw)  # type: ignore[arg-type]
+    flags = {"step": False, "copy": False}
+    step, units = grow._hyper_step, grow._grow_units
+
+    def rec_step(*a: object) -> bool:
+        flags["step"] = True
+        return step(*a)  # type: ignore[arg-type]
+
+    def rec_units(lo: int, hi: int) -> None:
+        flags["copy"] = flags["copy"] or hi > lo
+        units(lo, hi)
+
+    grow._hyper_step, grow._grow_units = rec_step, rec_units  # type: ignore[method-assign]
+    heavy_copy = light_copy = heavy = 0
+    for k in range(3000):
+        flags["step"] = flags["copy"] = False
+        grow.update(X[k], Y[k])
+        pre.update(X[k], Y[k])
+        heavy += flags["step"]
+        heavy_copy += flags["step"] and flags["copy"]
+        light_copy += (not flags["step"]) and flags["copy"]
+    assert heavy > 1000 and light_copy > 20
+    assert heavy_copy <= 0.1 * light_copy
+    used = int(grow.meta[1])
+    for name in ("X", "Y", "L", "z", "count", "log_ls", "log_sf", "rp_step"):
+        assert torch.equal(getattr(grow, name)[:used], getattr(pre, name)[:used]), name
 
 
 def test_mid_growth_checkpoint_copy_and_pickle_continue_identically() -> None:

@@ -112,3 +112,4 @@ def test_tensor_inputs_of_any_dtype_and_grad_flag_predict_alike() -> None:
     m.update(x, torch.tensor([0.3], dtype=F64))
     m.predict(x)
     assert torch.equal(x, keep)
+
