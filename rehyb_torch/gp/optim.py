@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -27,7 +28,7 @@ from torch import Tensor, nn
 from ._state import TransactionalLoad
 from .exact import ExactGP
 
-__all__ = ["fit_hyperparameters", "FitResult", "rprop_step", "RPROPState", "RPROP_ETA_PLUS", "RPROP_ETA_MINUS"]
+__all__ = ["fit_hyperparameters", "FitResult", "minimise", "rprop_step", "RPROPState", "RPROP_ETA_PLUS", "RPROP_ETA_MINUS"]
 
 #: RPROP step growth / shrink factors (the LoG-GP Simulink block's values, eq. (8)).
 RPROP_ETA_PLUS, RPROP_ETA_MINUS = 1.2, 0.5
@@ -171,6 +172,76 @@ class _NoBar:
 
     def close(self) -> None:
         pass
+
+
+def minimise(params: Sequence[Tensor], loss_fn: Callable[[], Tensor], method: Literal["lbfgs", "adam"] = "lbfgs",
+             steps: int = 100, lr: float | None = None, *, weight_decay: float = 0.0, stop_at: float | None = None,
+             failures: tuple[type[BaseException], ...] = (), restore_nonfinite: bool = False) -> list[float]:
+    """Minimise the scalar ``loss_fn()`` (differentiable by autograd) over ``params``, in place.
+
+    The one optimiser loop of the library's autograd fits: the Lagrangian GP's marginal
+    likelihood, the GP-SSM's eq. (10), the Lyapunov candidates' eqs. (18) and (23) and the DeLaN
+    baseline's torque error (the exact GP's :func:`fit_hyperparameters` runs on the analytic
+    gradient eq. (7) instead).
+
+    Args:
+        params: the tensors to optimise (``requires_grad``).
+        loss_fn: recomputes the loss from the current ``params``.
+        method: ``"lbfgs"``: one :class:`torch.optim.LBFGS` step of ``steps`` iterations with a
+            strong-Wolfe line search (``lr`` default 1); ``"adam"``: ``steps`` :class:`torch.optim.Adam`
+            steps (``lr`` default 0.05, ``weight_decay``).
+        stop_at: Adam stops before a step once the loss equals this value (e.g. 0 for a hinge loss
+            that is already satisfied).
+        failures: exceptions of ``loss_fn`` taken as an infinite loss without a gradient instead
+            of ending the fit, e.g. a Cholesky failure at a trial point (with
+            ``restore_nonfinite``, a run that then ends non-finite returns to its start).
+        restore_nonfinite: if a parameter ends non-finite, every parameter goes back to its start.
+
+    Returns:
+        the losses evaluated (Adam: one per step; L-BFGS: one per closure call).
+    """
+    if method not in ("lbfgs", "adam"):
+        raise ValueError(f"method must be 'lbfgs' or 'adam', got {method!r}")
+    if isinstance(steps, bool) or not isinstance(steps, int) or steps < 0:
+        raise ValueError(f"steps must be a non-negative int, got {steps!r}")
+    if lr is not None and not (math.isfinite(lr) and lr > 0):
+        raise ValueError(f"lr must be finite and > 0, got {lr!r}")
+    params = list(params)
+    start = [p.detach().clone() for p in params] if restore_nonfinite else []
+    history: list[float] = []
+    if steps == 0:
+        return history
+    if method == "lbfgs":
+        opt: torch.optim.Optimizer = torch.optim.LBFGS(params, lr=1.0 if lr is None else lr, max_iter=steps,
+                                                       line_search_fn="strong_wolfe")
+
+        def closure() -> Tensor:
+            opt.zero_grad()
+            try:
+                loss = loss_fn()
+            except failures:
+                history.append(math.inf)
+                return torch.tensor(math.inf, dtype=params[0].dtype)
+            loss.backward()
+            history.append(float(loss.detach()))
+            return loss
+
+        opt.step(closure)  # type: ignore[arg-type]
+    else:
+        opt = torch.optim.Adam(params, lr=0.05 if lr is None else lr, weight_decay=weight_decay)
+        for _ in range(steps):
+            opt.zero_grad()
+            loss = loss_fn()
+            if stop_at is not None and loss.item() == stop_at:
+                break
+            loss.backward()
+            opt.step()
+            history.append(float(loss.detach()))
+    if restore_nonfinite and not all(bool(torch.isfinite(p).all()) for p in params):
+        with torch.no_grad():
+            for p, s0 in zip(params, start):
+                p.copy_(s0)
+    return history
 
 
 def _flat_params(gp: ExactGP) -> list[tuple[str, nn.Parameter]]:

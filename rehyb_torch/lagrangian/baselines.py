@@ -24,6 +24,7 @@ from torch import Tensor, nn
 from torch.func import jacrev, vmap
 
 from rehyb_torch.gp import ExactGP, SEARDKernel
+from rehyb_torch.gp.optim import minimise
 from rehyb_torch.lagrangian.operators import lagrangian_operator
 from rehyb_torch.lagrangian.priors import LagrangianPrior
 
@@ -189,12 +190,5 @@ class DeLaNBaseline(nn.Module):
             if x.ndim != 2 or x.shape != q.shape or x.shape[-1] != self.dof or not torch.isfinite(x).all():
                 raise ValueError(f"{nm} must be a finite [D, {self.dof}] tensor like q, got {tuple(x.shape)}")
         params = list(self.net_L.parameters()) + list(self.net_V.parameters())
-        opt = torch.optim.Adam(params, lr=lr, weight_decay=weight_decay)
-        hist = []
-        for _ in range(steps):
-            opt.zero_grad()
-            loss = ((self.predict_torque(q, qd, qdd) - tau) ** 2).mean()
-            loss.backward()
-            opt.step()
-            hist.append(float(loss.detach()))
-        return hist
+        return minimise(params, lambda: ((self.predict_torque(q, qd, qdd) - tau) ** 2).mean(), "adam", steps, lr,
+                        weight_decay=weight_decay)

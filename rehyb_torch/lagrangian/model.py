@@ -23,6 +23,7 @@ import torch
 from torch import Tensor, nn
 
 from rehyb_torch.gp._state import TransactionalLoad
+from rehyb_torch.gp.optim import minimise
 from rehyb_torch.lagrangian.certify import CertifyMixin
 from rehyb_torch.lagrangian.fast import FastPath
 from rehyb_torch.lagrangian.kernels import KernelHypers
@@ -238,25 +239,7 @@ class LagrangianGP(CertifyMixin, TransactionalLoad, nn.Module):
             with torch.no_grad():
                 lml0 = float(self.log_marginal_likelihood())
             scale = 1.0 / max(1, self.num_data * self.dof)
-            if method == "lbfgs":
-                opt = torch.optim.LBFGS(params, lr=1.0 if lr is None else lr, max_iter=steps, line_search_fn="strong_wolfe")
-
-                def closure() -> Tensor:
-                    opt.zero_grad()
-                    loss = -self.log_marginal_likelihood() * scale
-                    loss.backward()
-                    return loss
-
-                opt.step(closure)
-            elif method == "adam":
-                opt = torch.optim.Adam(params, lr=0.05 if lr is None else lr)
-                for _ in range(steps):
-                    opt.zero_grad()
-                    loss = -self.log_marginal_likelihood() * scale
-                    loss.backward()
-                    opt.step()
-            else:
-                raise ValueError(f"method must be 'lbfgs' or 'adam', got {method!r}")
+            minimise(params, lambda: -self.log_marginal_likelihood() * scale, method, steps, lr)
             with torch.no_grad():
                 lml1 = float(self.log_marginal_likelihood())
             if not math.isfinite(lml1) or not all(torch.isfinite(p).all() for p in params):

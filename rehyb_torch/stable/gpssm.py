@@ -18,6 +18,7 @@ from rehyb_torch.gp._state import TransactionalLoad
 from rehyb_torch.gp.constraints import Interval, register_constraint
 from rehyb_torch.gp.kernels import se_ard_kernel
 from rehyb_torch.gp.numerics import check_matrix, psd_cholesky
+from rehyb_torch.gp.optim import minimise
 from rehyb_torch.threads import scoped
 
 __all__ = ["GPSSM"]
@@ -270,25 +271,9 @@ class GPSSM(SEARDHyperparameters, TransactionalLoad, nn.Module):
             self.log_signal_std.copy_(torch.log(ystd))
             self.log_fit_noise_std.copy_(torch.log(0.05 * ystd))
         params = [self.raw_lengthscale, self.log_signal_std, self.log_fit_noise_std]
-        opt = torch.optim.LBFGS(params, lr=1.0, max_iter=max_iter, line_search_fn="strong_wolfe")
         scale = float(X.shape[0])
-
-        def closure() -> Tensor:
-            opt.zero_grad()
-            try:
-                loss = -self.log_marginal_likelihood(X, Y).sum() / scale
-            except torch.linalg.LinAlgError:
-                loss = torch.tensor(float("inf"), dtype=X.dtype)
-                return loss
-            loss.backward()
-            return loss
-
-        best = [p.detach().clone() for p in params]
-        opt.step(closure)
-        if not all(bool(torch.isfinite(p).all()) for p in params):
-            with torch.no_grad():
-                for p, b in zip(params, best):
-                    p.copy_(b)
+        minimise(params, lambda: -self.log_marginal_likelihood(X, Y).sum() / scale, "lbfgs", max_iter,
+                 failures=(torch.linalg.LinAlgError,), restore_nonfinite=True)
 
     @torch.no_grad()
     def _condition(self, X: Tensor, Y: Tensor) -> None:

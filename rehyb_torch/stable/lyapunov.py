@@ -20,6 +20,7 @@ from torch import Tensor, nn
 from rehyb_torch.gp._state import TransactionalLoad
 from rehyb_torch.gp.kernels import se_ard_kernel
 from rehyb_torch.gp.numerics import check_matrix, psd_cholesky
+from rehyb_torch.gp.optim import minimise
 from rehyb_torch.stable.gpssm import MAX_JITTER_TRIES, SEARDHyperparameters
 from rehyb_torch.threads import scoped
 
@@ -150,14 +151,7 @@ class ParametricLyapunov(LyapunovFunction):
                     p.copy_(p0)
                 if r > 0:
                     self._randomise(gen)
-            opt = torch.optim.Adam(params, lr=lr)
-            for _ in range(steps):
-                opt.zero_grad()
-                loss = self.decrease_violation(x_k, x_k1)
-                if loss.item() == 0.0:
-                    break
-                loss.backward()
-                opt.step()
+            minimise(params, lambda: self.decrease_violation(x_k, x_k1), "adam", steps, lr, stop_at=0.0)
             with torch.no_grad():
                 final = float(self.decrease_violation(x_k, x_k1))
             if final < best_loss and math.isfinite(final):
@@ -432,21 +426,8 @@ class NonparametricLyapunov(SEARDHyperparameters, LyapunovFunction):
                 self.scale.copy_(x_k.norm(dim=-1).max().clamp_min(1e-12) if self.normalise else torch.ones_like(self.scale))
             if optimise:
                 params = [self.raw_lengthscale, self.log_signal_std, self.P0.raw]
-                opt = torch.optim.LBFGS(params, lr=1.0, max_iter=max_iter, line_search_fn="strong_wolfe")
                 M = float(x_k.shape[0])
-
-                def closure() -> Tensor:
-                    opt.zero_grad()
-                    loss = self.negative_log_likelihood(x_k, x_k1) / M
-                    loss.backward()
-                    return loss
-
-                start = [p.detach().clone() for p in params]
-                opt.step(closure)
-                if not all(bool(torch.isfinite(p).all()) for p in params):
-                    with torch.no_grad():
-                        for p, s in zip(params, start):
-                            p.copy_(s)
+                minimise(params, lambda: self.negative_log_likelihood(x_k, x_k1) / M, "lbfgs", max_iter, restore_nonfinite=True)
             self._condition(x_k, x_k1)
             if self.max_bellman_residual is not None:
                 self._cap_lengthscales(x_k, x_k1)
