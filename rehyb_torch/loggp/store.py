@@ -33,6 +33,7 @@ from ._backend import NumpyBackend, TorchBackend
 __all__ = ["StoreMixin"]
 
 _NEG_FILLED = ("child", "parent", "node_slot", "slot_node")  # index buffers, -1 = none
+_DEFER_MAX = 8  # heavy updates in a row (and changed slots) whose growth work may wait for a light one
 
 
 def _libc_madvise() -> Any:
@@ -156,7 +157,7 @@ class StoreMixin:
         # predict-then-update cache (see _leaves_at_np); _version counts changes of the model
         # (a plain dict: nn.Module.__setattr__ costs ~10 us per attribute write)
         st = self.__dict__.get("_st")
-        self.__dict__["_st"] = {"ver": (st["ver"] + 1) if st else 0, "pc": None, "touched": []}
+        self.__dict__["_st"] = {"ver": (st["ver"] + 1) if st else 0, "pc": None, "touched": [], "defer": 0}
         # buffers replaced by the last capacity growth, released a slice per update
         if "_release" not in self.__dict__:
             self.__dict__["_release"] = []
@@ -469,25 +470,31 @@ class StoreMixin:
         slots changed since the last call and make progress (also releases replaced buffers).
 
         After a ``heavy`` update (a split or a whole hyperparameter step: the O(N_bar^3) ones)
-        the copies and the release wait for the next light update, unless the growth is behind
-        its schedule (the fraction of units done below twice the fraction of the reserve of
-        free slots used up): the memory work stays out of the longest ticks and the growth
-        still ends before the free slots do.  Only the timing of the memory work depends on
-        this, never a result."""
+        that work waits for the next light update, unless the growth is behind its schedule (the
+        fraction of units done below twice the fraction of the reserve of free slots used up),
+        ``_DEFER_MAX`` updates in a row have waited, or ``_DEFER_MAX`` changed slots wait for
+        their copies: the memory work stays out of the longest ticks, each deferred flush is
+        bounded, and every growth still ends before the free slots do (also when every update
+        is heavy).  Only the timing of the memory work depends on this, never a result."""
         st = self._st
         a = self._a
-        if st["touched"] or a["meta"][5] or self._release:
+        target = int(a["meta"][5])
+        if not (st["touched"] or target or self._release):
+            return
+        if target:
             st["touched"].append(s)
-            if heavy:
-                target = int(a["meta"][5])
-                if not target:
-                    return
+        if heavy and st["defer"] < _DEFER_MAX and len(st["touched"]) <= _DEFER_MAX:
+            behind = False
+            if target:
                 res = self._grow_reserve()
                 used = res - (self.capacity - int(a["meta"][1]))
-                if int(a["meta"][6]) * res >= target * min(res, 2 * used):
-                    return
-            self._grow_step(st["touched"])
-            st["touched"] = []
+                behind = int(a["meta"][6]) * res < target * min(res, 2 * used)
+            if not behind:
+                st["defer"] += 1
+                return
+        st["defer"] = 0
+        self._grow_step(st["touched"])
+        st["touched"] = []
 
     def _grow_finish(self) -> None:
         """Complete a growth in progress at once (when the free slots ran out first)."""

@@ -123,6 +123,29 @@ def test_growth_copies_stay_out_of_updates_that_step_or_split() -> None:
         assert torch.equal(getattr(grow, name)[:used], getattr(pre, name)[:used]), name
 
 
+def test_deferred_growth_work_stays_bounded_when_every_update_is_heavy() -> None:
+    """With a step on every sample (every update heavy) the deferred copies and page releases
+    still run at least every ``_DEFER_MAX + 1`` updates: the list of changed slots stays short
+    and the replaced buffers are given back."""
+    from rehyb_torch.loggp import store
+
+    X, Y = _stream(6000, seed=3)
+    m = LoGGP(2, 2, **_kw(n_bar=100))  # type: ignore[arg-type]
+    longest, released_after, switched_at = 0, None, None
+    for k in range(6000):
+        had = bool(m._release)
+        m.update(X[k], Y[k])
+        longest = max(longest, len(m._st["touched"]), m._st["defer"])
+        if not had and m._release and switched_at is None:
+            switched_at = k  # a growth switched: its old buffers now wait to be released
+        if switched_at is not None and released_after is None and not m._release:
+            released_after = k - switched_at
+    assert switched_at is not None and released_after is not None
+    assert store._DEFER_MAX == 8 and longest <= 10
+    # one 1 MiB slice per release step, at least one step every 9 updates
+    assert released_after <= 9 * 64
+
+
 def test_mid_growth_checkpoint_copy_and_pickle_continue_identically() -> None:
     X, Y = _stream(2500, seed=1)
     m = LoGGP(2, 2, **_kw())  # type: ignore[arg-type]
