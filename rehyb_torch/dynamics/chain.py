@@ -318,7 +318,7 @@ class ChainDynamics(nn.Module):
         qd = self._check("qd", qd)
         if self.constant_inertia:
             q = self._check("q", q)
-            return torch.zeros(*torch.broadcast_shapes(q.shape, qd.shape), self.dof, dtype=qd.dtype, device=qd.device)
+            return torch.zeros(*np.broadcast_shapes(q.shape, qd.shape), self.dof, dtype=qd.dtype, device=qd.device)
         return torch.einsum("...ijk,...k->...ij", self.christoffel(q, method), qd)
 
     def potential(self, q: Tensor) -> Tensor:
