@@ -173,7 +173,7 @@ class _NumpyBackend:
         return a
 
     def _batched(self, fn: Any, ref: Tensor, *args: np.ndarray, out_shape: tuple[int, ...]) -> Tensor:
-        batch = np.broadcast_shapes(*(a.shape[:-1] for a in args))  # not torch's: its first call imports torch._refs (~0.4 s)
+        batch = np.broadcast_shapes(*(a.shape[:-1] for a in args))  # not torch's: its first call imports sympy (~0.4 s)
         flat = [np.ascontiguousarray(np.broadcast_to(a, (*batch, self.dof)).reshape(-1, self.dof)) for a in args]
         n = int(np.prod(batch)) if batch else 1
         out = np.empty((n, *out_shape))

@@ -272,7 +272,7 @@ class RigidBodyDynamics(nn.Module):
         ``C(q, qd) e_k = (Q(qd + s e_k) - Q(qd - s e_k)) / (4 s)`` with ``Q(x) = RNEA(q, x, 0) - g``,
         ``s = max(1, |qd|_inf)``; one batched RNEA over the ``2 d`` velocities."""
         q, qd = self._check("q", q), self._check("qd", qd)
-        batch = np.broadcast_shapes(q.shape[:-1], qd.shape[:-1])  # numpy: torch's first call imports torch._refs (~0.4 s)
+        batch = np.broadcast_shapes(q.shape[:-1], qd.shape[:-1])  # numpy: torch's first call imports sympy (~0.4 s)
         d = self.dof
         if self.constant_inertia:
             return torch.zeros(*batch, d, d, dtype=q.dtype, device=q.device)

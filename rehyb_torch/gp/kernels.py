@@ -104,7 +104,7 @@ def _se_ard_inference(z1: Tensor, z2: Tensor, log_sf2: Tensor) -> Tensor:
     if a.dim() == 2 and bt.dim() == 2 and row.dim() <= 2:
         K = torch.addmm(row.reshape(1, -1), a, bt)
     else:
-        shape = np.broadcast_shapes(a.shape[:-2], bt.shape[:-2], row.shape[:-2])  # torch's first call imports torch._refs (~0.4 s)
+        shape = np.broadcast_shapes(a.shape[:-2], bt.shape[:-2], row.shape[:-2])  # torch's first call imports sympy (~0.4 s)
         K = torch.baddbmm(
             row.expand(*shape, 1, bt.shape[-1]).reshape(-1, 1, bt.shape[-1]),
             a.expand(*shape, *a.shape[-2:]).reshape(-1, *a.shape[-2:]),

@@ -502,9 +502,7 @@ class StoreMixin:
         target, nxt = int(a["meta"][5]), int(a["meta"][6])
         if not target:
             return
-        for s in set(self._st["touched"]):  # slots changed since the last copies (heavy updates)
-            if s < min(nxt, self.capacity):
-                self._grow_units(s, s + 1)
+        self._grow_step(self._st["touched"], progress=False)  # slots changed since their copies (heavy updates)
         self._st["touched"] = []
         self._grow_units(nxt, target)
         self._grow_switch()

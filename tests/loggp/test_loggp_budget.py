@@ -73,7 +73,8 @@ def test_incremental_growth_equals_preallocated_model_and_bounds_copies(monkeypa
             nxt = min(int(grow.meta[6]), grow.capacity)
             if nxt and k % 7 == 0:
                 views = grow._mig["views"]
-                same = [j for j in range(nxt) if j not in set(grow._st["touched"])]
+                waiting = set(grow._st["touched"])
+                same = [j for j in range(nxt) if j not in waiting]
                 for name in ("X", "Y", "L", "z", "count", "log_ls", "rp_step", "slot_node"):
                     assert np.array_equal(views[name][same], grow._a[name][same]), name
                 checked += 1
@@ -144,6 +145,25 @@ def test_deferred_growth_work_stays_bounded_when_every_update_is_heavy() -> None
     assert store._DEFER_MAX == 8 and longest <= 10
     # one 1 MiB slice per release step, at least one step every 9 updates
     assert released_after <= 9 * 64
+
+
+def test_growth_completed_at_once_carries_the_slots_changed_while_copies_waited() -> None:
+    """A growth finished at once (free slots ran out) first copies the slots that heavy updates
+    changed since their copies: the model equals a preallocated one."""
+    X, Y = _stream(3000, seed=4)
+    grow = LoGGP(2, 2, **_kw())  # type: ignore[arg-type]
+    pre = LoGGP(2, 2, initial_slots=1000, **_kw())  # type: ignore[arg-type]
+    finished = 0
+    for k in range(3000):
+        grow.update(X[k], Y[k])
+        pre.update(X[k], Y[k])
+        if int(grow.meta[5]) and grow._st["touched"] and int(grow.meta[6]) > 0:
+            grow._grow_finish()
+            finished += 1
+    assert finished >= 3
+    used = int(grow.meta[1])
+    for name in ("X", "Y", "L", "z", "count", "log_ls", "log_sf", "rp_step"):
+        assert torch.equal(getattr(grow, name)[:used], getattr(pre, name)[:used]), name
 
 
 def test_mid_growth_checkpoint_copy_and_pickle_continue_identically() -> None:
